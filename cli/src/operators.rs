@@ -1,0 +1,8 @@
+//! The operators built into unimpa, so `graph check` knows their schemas
+//! without running them.
+
+use unimpa_msg::{NodeSchema, Operator};
+
+pub fn schemas() -> Vec<NodeSchema> {
+    vec![dataset_recorder::Recorder::schema()]
+}

@@ -1,0 +1,349 @@
+//! The dora node loop, written once for every operator.
+//!
+//! An operator is a type implementing [`Operator`]: its [`NodeSchema`], a
+//! constructor from its environment config, and a lifecycle (`on_start`,
+//! `on_input`, `on_input_closed`, `on_stop`; defaults are no-ops).
+//! [`run`] owns the dora event loop: each input is decoded against the
+//! schema ([`Dispatcher::decode`]); a malformed message is logged with its
+//! precise error, counted and dropped, and the loop goes on. Outputs are
+//! checked against the schema before they leave, so an operator bug shows up
+//! at the sender, not three nodes downstream.
+//!
+//! `<binary> --schema` prints the schema as YAML (used by `unimpa graph check`).
+//! `UNIMPA_REJECT_LOG=<file>` appends one JSON line per dropped message.
+
+use crate::bundle::{Bundle, BundleBuilder};
+use crate::dtype::DType;
+use crate::error::MsgError;
+use crate::image::ImageMsg;
+use crate::schema::{Bindings, NodeSchema, PortSpec};
+use crate::tensor::{decode_text, encode_text, TensorMsg};
+use arrow::array::ArrayRef;
+use dora_node_api::{dora_core::config::DataId, DoraNode, Event, MetadataParameters};
+use std::collections::BTreeMap;
+use std::io::Write;
+
+/// A decoded input, in the form its port's schema asks for.
+#[derive(Debug, Clone)]
+pub enum Payload {
+    Tensor(TensorMsg),
+    Image(ImageMsg),
+    Text(Vec<String>),
+    Bundle(Bundle),
+}
+
+impl Payload {
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Payload::Tensor(_) => "tensor",
+            Payload::Image(_) => "image",
+            Payload::Text(_) => "text",
+            Payload::Bundle(_) => "bundle",
+        }
+    }
+}
+
+/// One incoming message after validation.
+pub struct Input<'a> {
+    pub port: &'a str,
+    pub payload: Payload,
+    /// The sender's metadata (episode/step ids and the like).
+    pub params: &'a MetadataParameters,
+}
+
+/// A message an operator wants to send.
+pub enum Outgoing {
+    Array(MetadataParameters, ArrayRef),
+    /// A bundle written in place into dora's shared memory.
+    Raw(MetadataParameters, Vec<u8>),
+}
+
+/// Outputs collected during one callback; the runner sends them afterwards.
+pub struct Outputs<'s> {
+    schema: &'s NodeSchema,
+    bindings: &'s Bindings,
+    pending: Vec<(String, Outgoing)>,
+}
+
+impl<'s> Outputs<'s> {
+    pub fn new(schema: &'s NodeSchema, bindings: &'s Bindings) -> Self {
+        Self {
+            schema,
+            bindings,
+            pending: Vec::new(),
+        }
+    }
+
+    fn spec(&self, port: &str) -> Result<&PortSpec, MsgError> {
+        self.schema.outputs.get(port).ok_or_else(|| MsgError::UnknownPort {
+            node: self.schema.node.clone(),
+            port: port.into(),
+            known: self.schema.outputs.keys().cloned().collect::<Vec<_>>().join(", "),
+        })
+    }
+
+    /// Sends a tensor; `extra` metadata (episode ids, ...) is merged in.
+    pub fn tensor(&mut self, port: &str, t: &TensorMsg, extra: &MetadataParameters) -> Result<(), MsgError> {
+        self.spec(port)?.check(port, t.dtype, &t.shape, self.bindings)?;
+        let mut p = extra.clone();
+        p.extend(t.params());
+        self.pending.push((port.into(), Outgoing::Array(p, t.array().clone())));
+        Ok(())
+    }
+
+    pub fn image(&mut self, port: &str, img: &ImageMsg, extra: &MetadataParameters) -> Result<(), MsgError> {
+        self.spec(port)?.check(port, DType::Uint8, &[img.height, img.width, 3], self.bindings)?;
+        let (p0, arr) = img.encode();
+        let mut p = extra.clone();
+        p.extend(p0);
+        self.pending.push((port.into(), Outgoing::Array(p, arr)));
+        Ok(())
+    }
+
+    pub fn text(&mut self, port: &str, lines: &[&str], extra: &MetadataParameters) -> Result<(), MsgError> {
+        let spec = self.spec(port)?;
+        if spec.dtype != DType::Utf8 {
+            return Err(MsgError::Mismatch {
+                port: port.into(),
+                expected: spec.display(self.bindings),
+                got: "utf8".into(),
+            });
+        }
+        self.pending.push((port.into(), Outgoing::Array(extra.clone(), encode_text(lines))));
+        Ok(())
+    }
+
+    pub fn bundle(&mut self, port: &str, b: &BundleBuilder<'_>, extra: &MetadataParameters) -> Result<(), MsgError> {
+        let spec = self.spec(port)?;
+        if spec.dtype != DType::Bundle {
+            return Err(MsgError::Mismatch {
+                port: port.into(),
+                expected: spec.display(self.bindings),
+                got: "bundle".into(),
+            });
+        }
+        let mut buf = vec![0u8; b.byte_len()];
+        b.write_into(&mut buf);
+        let mut p = extra.clone();
+        p.extend(b.params());
+        self.pending.push((port.into(), Outgoing::Raw(p, buf)));
+        Ok(())
+    }
+
+    pub fn take(&mut self) -> Vec<(String, Outgoing)> {
+        std::mem::take(&mut self.pending)
+    }
+}
+
+/// A dataflow operator with typed ports and a lifecycle.
+pub trait Operator: Sized {
+    /// The port schema (also printed by `--schema`).
+    fn schema() -> NodeSchema;
+    /// Builds the operator from its config (environment variables set by the
+    /// graph's `env:`) and the bound symbolic dimensions of its schema.
+    fn from_env(env: &dyn Fn(&str) -> Option<String>, bindings: &Bindings) -> anyhow::Result<Self>;
+    /// Called once before the first input.
+    fn on_start(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
+        Ok(())
+    }
+    /// Called for every valid input message.
+    fn on_input(&mut self, input: Input<'_>, out: &mut Outputs) -> anyhow::Result<()>;
+    /// Called when the sender of an input exits.
+    fn on_input_closed(&mut self, _port: &str, _out: &mut Outputs) -> anyhow::Result<()> {
+        Ok(())
+    }
+    /// Called once at the end (dora stop, or all inputs closed).
+    fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
+        Ok(())
+    }
+}
+
+/// Counters of what a node accepted and dropped, per port.
+#[derive(Debug, Default, Clone, PartialEq)]
+pub struct Counters {
+    pub accepted: BTreeMap<String, u64>,
+    pub rejected: BTreeMap<String, u64>,
+    pub failed: BTreeMap<String, u64>,
+}
+
+/// Schema-driven decoding and dispatch, independent of dora (so it can be
+/// tested with plain Arrow arrays).
+pub struct Dispatcher<Op: Operator> {
+    pub op: Op,
+    pub schema: NodeSchema,
+    pub bindings: Bindings,
+    pub counters: Counters,
+    reject_log: Option<std::fs::File>,
+}
+
+impl<Op: Operator> Dispatcher<Op> {
+    pub fn new(env: &dyn Fn(&str) -> Option<String>) -> anyhow::Result<Self> {
+        let schema = Op::schema();
+        schema.validate()?;
+        let bindings = schema.bind(env)?;
+        let op = Op::from_env(env, &bindings)?;
+        let reject_log = match env("UNIMPA_REJECT_LOG") {
+            Some(path) if !path.is_empty() => Some(
+                std::fs::OpenOptions::new()
+                    .create(true)
+                    .append(true)
+                    .open(&path)
+                    .map_err(|e| anyhow::anyhow!("UNIMPA_REJECT_LOG={path}: {e}"))?,
+            ),
+            _ => None,
+        };
+        Ok(Self {
+            op,
+            schema,
+            bindings,
+            counters: Counters::default(),
+            reject_log,
+        })
+    }
+
+    /// Decodes a message for `port` according to the schema.
+    pub fn decode(&self, port: &str, array: ArrayRef, params: &MetadataParameters) -> Result<Payload, MsgError> {
+        let spec = self.schema.inputs.get(port).ok_or_else(|| MsgError::UnknownPort {
+            node: self.schema.node.clone(),
+            port: port.into(),
+            known: self.schema.inputs.keys().cloned().collect::<Vec<_>>().join(", "),
+        })?;
+        decode_for(spec, port, array, params, &self.bindings)
+    }
+
+    fn reject(&mut self, port: &str, err: &MsgError) {
+        tracing::error!(node = %self.schema.node, port, reason = err.reason(), "dropped message: {err}");
+        *self.counters.rejected.entry(port.into()).or_default() += 1;
+        if let Some(f) = &mut self.reject_log {
+            let line = format!(
+                "{{\"node\":{:?},\"port\":{:?},\"reason\":{:?},\"error\":{:?}}}\n",
+                self.schema.node,
+                port,
+                err.reason(),
+                err.to_string()
+            );
+            let _ = f.write_all(line.as_bytes());
+        }
+    }
+
+    /// Handles one input; returns the outputs to send. Never panics on bad data.
+    pub fn handle(&mut self, port: &str, array: ArrayRef, params: &MetadataParameters) -> Vec<(String, Outgoing)> {
+        let payload = match self.decode(port, array, params) {
+            Ok(p) => p,
+            Err(e) => {
+                self.reject(port, &e);
+                return Vec::new();
+            }
+        };
+        *self.counters.accepted.entry(port.into()).or_default() += 1;
+        let mut out = Outputs::new(&self.schema, &self.bindings);
+        let res = self.op.on_input(Input { port, payload, params }, &mut out);
+        let pending = out.take();
+        if let Err(e) = res {
+            tracing::error!(node = %self.schema.node, port, "input handler failed: {e:#}");
+            *self.counters.failed.entry(port.into()).or_default() += 1;
+        }
+        pending
+    }
+
+    pub fn lifecycle(&mut self, stage: Stage) -> Vec<(String, Outgoing)> {
+        let mut out = Outputs::new(&self.schema, &self.bindings);
+        let res = match stage {
+            Stage::Start => self.op.on_start(&mut out),
+            Stage::Closed(port) => self.op.on_input_closed(port, &mut out),
+            Stage::Stop => self.op.on_stop(&mut out),
+        };
+        if let Err(e) = res {
+            tracing::error!(node = %self.schema.node, "{stage:?} failed: {e:#}");
+        }
+        out.take()
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+pub enum Stage<'a> {
+    Start,
+    Closed(&'a str),
+    Stop,
+}
+
+/// Decodes one message against a port spec.
+pub fn decode_for(
+    spec: &PortSpec,
+    port: &str,
+    array: ArrayRef,
+    params: &MetadataParameters,
+    bindings: &Bindings,
+) -> Result<Payload, MsgError> {
+    match spec.dtype {
+        DType::Utf8 => Ok(Payload::Text(decode_text(port, &array)?)),
+        DType::Bundle => Ok(Payload::Bundle(Bundle::decode(port, array, params)?)),
+        _ if spec.is_image() => {
+            let img = ImageMsg::decode(port, array, params)?;
+            spec.check(port, DType::Uint8, &[img.height, img.width, 3], bindings)?;
+            Ok(Payload::Image(img))
+        }
+        _ => {
+            let t = TensorMsg::decode(port, array, params, spec.shape.len() == 1, spec.allow_nonfinite)?;
+            spec.check(port, t.dtype, &t.shape, bindings)?;
+            Ok(Payload::Tensor(t))
+        }
+    }
+}
+
+/// Installs the tracing subscriber used by every unimpa binary (stderr, `RUST_LOG`).
+pub fn init_tracing() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
+}
+
+fn send(node: &mut DoraNode, outs: Vec<(String, Outgoing)>) {
+    for (port, o) in outs {
+        let id = DataId::from(port.clone());
+        let res = match o {
+            Outgoing::Array(p, arr) => node.send_output(id, p, arr),
+            Outgoing::Raw(p, buf) => node.send_output_raw(id, p, buf.len(), |out| out.copy_from_slice(&buf)),
+        };
+        if let Err(e) = res {
+            tracing::error!(port = %port, "send failed: {e}");
+        }
+    }
+}
+
+/// Runs `Op` as a dora node: `--schema` prints its schema; otherwise the event loop.
+pub fn run<Op: Operator>() -> anyhow::Result<()> {
+    if std::env::args().any(|a| a == "--schema") {
+        print!("{}", Op::schema().to_yaml());
+        return Ok(());
+    }
+    init_tracing();
+    let env = |k: &str| std::env::var(k).ok();
+    let mut disp = Dispatcher::<Op>::new(&env)?;
+    let (mut node, mut events) = DoraNode::init_from_env().map_err(|e| anyhow::anyhow!("dora init: {e}"))?;
+    let span = tracing::info_span!("node", name = %disp.schema.node);
+    let _guard = span.enter();
+    let outs = disp.lifecycle(Stage::Start);
+    send(&mut node, outs);
+    let mut open: usize = disp.schema.inputs.len();
+    while let Some(event) = events.recv() {
+        match event {
+            Event::Input { id, metadata, data } => {
+                let outs = disp.handle(id.as_str(), data.into_inner(), &metadata.parameters);
+                send(&mut node, outs);
+            }
+            Event::InputClosed { id } => {
+                let outs = disp.lifecycle(Stage::Closed(id.as_str()));
+                send(&mut node, outs);
+                open = open.saturating_sub(1);
+                tracing::debug!(port = %id, remaining = open, "input closed");
+            }
+            Event::Stop(_) => break,
+            _ => {}
+        }
+    }
+    let outs = disp.lifecycle(Stage::Stop);
+    send(&mut node, outs);
+    let c = &disp.counters;
+    tracing::info!(accepted = ?c.accepted, rejected = ?c.rejected, failed = ?c.failed, "node finished");
+    Ok(())
+}

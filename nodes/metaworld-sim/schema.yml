@@ -1,0 +1,16 @@
+node: metaworld-sim
+description: Meta-World v3 closed-loop simulator (seeded episodes, two RGB cameras, proprio and full observation)
+params:                      # symbolic dimensions bound from the node's env in the graph
+  S: {env: IMAGE_SIZE, default: 128}
+  K: {}                      # free: unified with whatever the peer says
+inputs:
+  action: {dtype: float32, shape: [4], required: false}
+  action_chunk: {dtype: float32, shape: [K, 4], required: false}
+required_one_of: [[action, action_chunk]]
+outputs:
+  image_corner4: {dtype: uint8, shape: [S, S, 3], encoding: rgb8}
+  image_gripper: {dtype: uint8, shape: [S, S, 3], encoding: rgb8}
+  state: {dtype: float32, shape: [4]}
+  obs_full: {dtype: float32, shape: [39]}
+  instruction: {dtype: utf8, shape: [1]}
+  episode: {dtype: utf8, shape: [1]}

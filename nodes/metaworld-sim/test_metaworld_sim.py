@@ -1,0 +1,337 @@
+"""Tests of the Meta-World simulator node without dora (about 15 s on 2 cores).
+
+Run: pytest nodes/metaworld-sim/test_metaworld_sim.py
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pytest
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(HERE.parent / "metaworld-expert"))
+
+import metaworld_sim as ms  # noqa: E402
+
+# Pick the GL backend before anything imports mujoco (it binds at import time).
+ms.configure_gl(ms.SimConfig())
+pytestmark = pytest.mark.filterwarnings("ignore:Constant.*may be too high")
+
+OBS_PORTS = ["image_corner4", "image_gripper", "state", "obs_full"]
+BASE_ENV = {"TASKS": "reach,push", "EPISODES_PER_TASK": "2", "IMAGE_SIZE": "64"}
+
+
+# -- configuration ---------------------------------------------------------
+
+
+def test_config_defaults():
+    cfg = ms.SimConfig.from_env({})
+    assert cfg.tasks == (
+        "reach",
+        "push",
+        "pick-place",
+        "drawer-open",
+        "button-press-topdown",
+    )
+    assert (cfg.episodes_per_task, cfg.seed, cfg.max_steps, cfg.image_size) == (
+        10,
+        0,
+        200,
+        128,
+    )
+    assert cfg.stop_on_success and cfg.render and cfg.results == ""
+    assert cfg.mujoco_gl == "egl"
+    assert cfg.num_episodes == 50
+
+
+def test_config_seeds_and_tasks():
+    cfg = ms.SimConfig.from_env(
+        {"TASKS": " reach , push ", "EPISODES_PER_TASK": "3", "SEED": "2"}
+    )
+    assert cfg.tasks == ("reach", "push")
+    assert cfg.episode_task(2) == (0, "reach") and cfg.episode_task(3) == (1, "push")
+    assert cfg.episode_seed(4) == 200_004
+
+
+@pytest.mark.parametrize(
+    "env, message",
+    [
+        ({"TASKS": "reach,fly"}, "TASKS='reach,fly': unknown task 'fly'"),
+        ({"TASKS": "reach-v3"}, "drop the -v3 suffix"),
+        ({"TASKS": "reach,reach"}, "at most once"),
+        ({"EPISODES_PER_TASK": "0"}, "EPISODES_PER_TASK='0': expected an integer >= 1"),
+        ({"EPISODES_PER_TASK": "ten"}, "EPISODES_PER_TASK='ten': expected an integer"),
+        ({"SEED": "-1"}, "SEED='-1': expected an integer in [0, "),
+        ({"MAX_STEPS": "501"}, "MAX_STEPS='501': expected an integer in [1, 500]"),
+        (
+            {"IMAGE_SIZE": "12.5"},
+            "IMAGE_SIZE='12.5': expected an integer in [16, 1024]",
+        ),
+        ({"STOP_ON_SUCCESS": "yes"}, "STOP_ON_SUCCESS='yes': expected 0 or 1"),
+        ({"RENDER": "2"}, "RENDER='2': expected 0 or 1"),
+        ({"MUJOCO_GL": "vulkan"}, "MUJOCO_GL='vulkan': expected one of egl, osmesa"),
+    ],
+)
+def test_config_errors(env, message):
+    with pytest.raises(ms.ConfigError) as info:
+        ms.SimConfig.from_env(env)
+    assert message in str(info.value)
+
+
+def test_every_instruction_has_an_expert():
+    from metaworld.policies import ENV_POLICY_MAP
+
+    assert {f"{t}-v3" for t in ms.INSTRUCTIONS} <= set(ENV_POLICY_MAP)
+
+
+# -- action parsing ----------------------------------------------------------
+
+
+def test_parse_actions_ok():
+    a = ms.parse_actions("action", pa.array([0.1, 0.2, 0.3, 0.4], pa.float32()), {})
+    assert a.shape == (1, 4) and a.dtype == np.float32
+    chunk = pa.array(np.arange(12, dtype=np.float32) / 12)
+    assert ms.parse_actions("action_chunk", chunk, {"shape": [3, 4]}).shape == (3, 4)
+
+
+@pytest.mark.parametrize(
+    "port, value, meta, message",
+    [
+        ("action", [0.0, 0.0, 0.0], {}, "input 'action': expected 4 values, got 3"),
+        (
+            "action",
+            [0.0, float("nan"), 0.0, 0.0],
+            {},
+            "expected finite values, got 1 NaN/inf",
+        ),
+        (
+            "action",
+            ["a", "b", "c", "d"],
+            {},
+            "expected a flat float32 array, got arrow type string",
+        ),
+        ("action", [0.0, None, 0.0, 0.0], {}, "expected no nulls, got 1"),
+        (
+            "action",
+            [0.0] * 4,
+            {"shape": [2, 2]},
+            "expected metadata shape [4], got [2, 2]",
+        ),
+        ("action_chunk", [0.0] * 8, {}, "expected metadata shape [K, 4], got none"),
+        (
+            "action_chunk",
+            [0.0] * 8,
+            {"shape": [2, 3]},
+            "shape [K, 4] with K >= 1, got [2, 3]",
+        ),
+        ("action_chunk", [0.0] * 8, {"shape": [3, 4]}, "expected 3*4 = 12 values"),
+    ],
+)
+def test_parse_actions_errors(port, value, meta, message):
+    with pytest.raises(ms.InputError) as info:
+        ms.parse_actions(port, pa.array(value), meta)
+    assert message in str(info.value)
+
+
+# -- simulator ---------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    results = tmp_path_factory.mktemp("results") / "results.jsonl"
+    env = dict(BASE_ENV, MAX_STEPS="100", RESULTS=str(results))
+    s = ms.MetaWorldSim(ms.SimConfig.from_env(env))
+    yield s
+    s.close()
+
+
+@pytest.fixture(scope="module")
+def expert():
+    import metaworld_expert
+
+    return metaworld_expert.Expert()
+
+
+def test_reset_observation(sim):
+    obs = sim.reset(0)
+    out = sim.observation()
+    assert list(out) == OBS_PORTS
+    for port in OBS_PORTS[:2]:
+        assert out[port].shape == (64, 64, 3) and out[port].dtype == np.uint8
+        assert out[port].flags.c_contiguous and out[port].std() > 5  # not blank
+    assert out["state"].dtype == np.float32 and out["obs_full"].dtype == np.float32
+    np.testing.assert_array_equal(out["state"], obs[:4].astype(np.float32))
+    np.testing.assert_array_equal(out["obs_full"], obs.astype(np.float32))
+    assert (sim.episode, sim.t, sim.task, sim.task_index, sim.seed) == (
+        0,
+        0,
+        "reach",
+        0,
+        0,
+    )
+
+
+def test_corner4_is_rotated_180(sim):
+    sim.reset(0)
+    raw_renderer = sim._renderer
+    raw_renderer.update_scene(sim._env.unwrapped.data, camera="corner4")
+    raw = raw_renderer.render()  # scene flags differ slightly; compare loosely
+    flipped = sim.render("corner4")
+    same = np.abs(flipped.astype(int) - raw[::-1, ::-1].astype(int)).mean()
+    unflipped = np.abs(flipped.astype(int) - raw.astype(int)).mean()
+    assert same < 5 < unflipped
+
+
+def test_expert_reaches_success(sim, expert):
+    sim.reset(1)
+    for _ in range(sim.config.max_steps):
+        meta = {"task": sim.task}
+        action = expert.act(pa.array(sim.observation()["obs_full"]), meta)
+        result = sim.step(action)
+        if result.ended:
+            break
+    assert result.reason == "success" and result.first_success
+    assert sim.succeeded and sim.t < sim.config.max_steps
+
+
+def test_seeding(sim):
+    rng = np.random.default_rng(0)
+    first = sim.reset(0).copy()
+    for _ in range(20):
+        sim.step(rng.uniform(-1, 1, 4))
+    other = sim.reset(1).copy()
+    again = sim.reset(0).copy()
+    np.testing.assert_array_equal(first, again)  # independent of history
+    assert not np.allclose(first, other)
+    # Another process-level instance with the same SEED agrees; SEED=1 differs.
+    fresh = ms.MetaWorldSim(ms.SimConfig.from_env(dict(BASE_ENV, RENDER="0")))
+    np.testing.assert_array_equal(fresh.reset(0), first)
+    seeded = ms.MetaWorldSim(
+        ms.SimConfig.from_env(dict(BASE_ENV, RENDER="0", SEED="1"))
+    )
+    assert not np.allclose(seeded.reset(0), first)
+    fresh.close()
+    seeded.close()
+
+
+def test_max_steps_ends_episode():
+    cfg = ms.SimConfig.from_env(dict(BASE_ENV, RENDER="0", MAX_STEPS="3"))
+    s = ms.MetaWorldSim(cfg)
+    s.reset(0)
+    results = [s.step(np.zeros(4)) for _ in range(3)]
+    assert [r.ended for r in results] == [False, False, True]
+    assert results[-1].reason == "max_steps"
+    s.close()
+
+
+# -- message sequencing --------------------------------------------------------
+
+
+class Recorder:
+    """Stands in for dora's node.send_output."""
+
+    def __init__(self):
+        self.messages: list[tuple[str, pa.Array, dict]] = []
+
+    def __call__(self, port, value, metadata):
+        assert isinstance(value, pa.Array)
+        self.messages.append((port, value, dict(metadata)))
+
+    def take(self):
+        out, self.messages = self.messages, []
+        return out
+
+
+def test_node_messages(sim, expert, capsys):
+    """Message order and metadata; a full run driven by the expert (closes `sim`)."""
+    cfg = sim.config
+    send = Recorder()
+    node = ms.SimNode(sim, send)
+    node.start()
+    msgs = send.take()
+    assert [m[0] for m in msgs] == ["episode", "instruction"] + OBS_PORTS
+    assert msgs[0][1].to_pylist() == ["reset"] and msgs[0][2]["seed"] == 0
+    assert msgs[1][1].to_pylist() == [ms.INSTRUCTIONS["reach"]]
+    for port, value, meta in msgs:
+        assert (meta["episode"], meta["step"], meta["task"], meta["task_index"]) == (
+            0,
+            0,
+            "reach",
+            0,
+        )
+    port, image, meta = msgs[2]
+    assert image.type == pa.uint8() and len(image) == 64 * 64 * 3
+    assert meta["shape"] == [64, 64, 3] and meta["encoding"] == "rgb8"
+    assert (meta["width"], meta["height"], meta["dtype"]) == (64, 64, "uint8")
+    assert msgs[4][2]["shape"] == [4] and msgs[5][2]["shape"] == [39]
+    assert msgs[5][1].type == pa.float32()
+
+    node.on_input("action", pa.array([0.0, 0.0, 0.0]), {})  # bad: dropped
+    node.on_input("action", pa.array([0.0] * 4, pa.float32()), {"episode": 7})  # stale
+    assert send.take() == [] and sim.t == 0
+    assert "input 'action': expected 4 values, got 3" in capsys.readouterr().err
+
+    chunk = pa.array(np.zeros(8, dtype=np.float32))
+    node.on_input("action_chunk", chunk, {"shape": [2, 4], "episode": 0})
+    msgs = send.take()
+    assert [m[0] for m in msgs] == OBS_PORTS and msgs[0][2]["step"] == 2
+
+    # Drive the whole run with the expert.
+    obs, events = msgs[-1], []
+    for _ in range(cfg.num_episodes * cfg.max_steps):
+        if node.finished:
+            break
+        node.on_input(
+            "action",
+            pa.array(expert.act(obs[1], obs[2])),
+            {"episode": obs[2]["episode"]},
+        )
+        for m in send.take():
+            if m[0] == "obs_full":
+                obs = m
+            elif m[0] == "episode":
+                events.append((m[1].to_pylist()[0], m[2]))
+    else:
+        pytest.fail("run did not finish")
+    names = [e for e, _ in events]
+    assert names.count("reset") == 3 and names.count("done") == 4
+    assert names[-1] == "end_of_run"
+    done = [m for e, m in events if e == "done"]
+    assert [m["episode"] for m in done] == [0, 1, 2, 3]
+    assert all(m["success"] for m in done)
+    rows = [json.loads(line) for line in Path(cfg.results).read_text().splitlines()]
+    assert [r["episode"] for r in rows] == [0, 1, 2, 3]
+    assert set(rows[0]) == {"task", "task_index", "episode", "seed", "success", "steps"}
+    assert [r["task"] for r in rows] == ["reach", "reach", "push", "push"]
+    assert all(r["success"] and r["steps"] == m["steps"] for r, m in zip(rows, done))
+    node.close()
+
+
+# -- expert node -------------------------------------------------------------
+
+
+def test_expert_rejects_bad_input(expert):
+    import metaworld_expert
+
+    obs = pa.array(np.zeros(39, dtype=np.float32))
+    with pytest.raises(
+        metaworld_expert.InputError, match="expected 39 non-null values, got 4"
+    ):
+        expert.act(pa.array(np.zeros(4, dtype=np.float32)), {"task": "reach"})
+    with pytest.raises(
+        metaworld_expert.InputError, match="task 'fly' has no scripted expert"
+    ):
+        expert.act(obs, {"task": "fly"})
+    with pytest.raises(metaworld_expert.InputError, match="expected metadata 'task'"):
+        expert.act(obs, {})
+    action = expert.act(obs, {"task": "push"})
+    assert action.shape == (4,) and action.dtype == np.float32
+    assert np.all(np.abs(action) <= 1)
+    meta = metaworld_expert.action_metadata({"episode": 3, "step": 7, "task": "push"})
+    assert meta == {"dtype": "float32", "shape": [4], "episode": 3, "step": 7}

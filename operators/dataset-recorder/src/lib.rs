@@ -1,0 +1,311 @@
+//! `dataset-recorder`: turns a running graph's observation and action
+//! streams into a LeRobotDataset v3.0 (demonstration recording).
+//!
+//! Messages are aligned by their `episode` / `step` metadata: frame `t` of an
+//! episode is the observation the sim emitted at step `t` (both views and the
+//! state) plus the action taken at `t`. An episode is saved when the sim's
+//! `done` event says it succeeded (or always, with `KEEP=all`), otherwise
+//! dropped; every episode is logged to `<OUT>/generation.jsonl`.
+//!
+//! Config (env): `OUT` (dataset dir, required), `FPS` (80), `ROBOT_TYPE`
+//! (`sawyer`), `IMAGE_SIZE` (128), `STATE_DIM` (4), `ACTION_DIM` (4),
+//! `MAIN_VIEW` (`corner4`), `WRIST_VIEW` (`gripper`), `KEEP` (`success`|`all`).
+
+use anyhow::{bail, Context};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::PathBuf;
+use unimpa_datasets::{DatasetWriter, Feature, Frame, FrameValue};
+use unimpa_msg::meta::{get_int, get_str};
+use unimpa_msg::{Bindings, DType, Dim, Input, NodeSchema, Operator, Outputs, Payload, PortSpec};
+
+#[derive(Default)]
+struct Partial {
+    main: Option<(usize, usize, Vec<u8>)>,
+    wrist: Option<(usize, usize, Vec<u8>)>,
+    state: Option<Vec<f32>>,
+    action: Option<Vec<f32>>,
+}
+
+impl Partial {
+    fn complete(&self, wrist: bool) -> bool {
+        self.main.is_some() && (!wrist || self.wrist.is_some()) && self.state.is_some() && self.action.is_some()
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Done {
+    success: bool,
+    steps: usize,
+    seed: i64,
+}
+
+struct EpisodeBuf {
+    episode: i64,
+    task: String,
+    instruction: String,
+    frames: BTreeMap<i64, Partial>,
+    next_step: i64,
+    done: Option<Done>,
+}
+
+pub struct Recorder {
+    out: PathBuf,
+    writer: Option<DatasetWriter>,
+    main_key: String,
+    wrist_key: String,
+    use_wrist: bool,
+    keep_all: bool,
+    ep: Option<EpisodeBuf>,
+    log: std::fs::File,
+    pub kept: usize,
+    pub dropped: usize,
+}
+
+fn env_or(env: &dyn Fn(&str) -> Option<String>, k: &str, d: &str) -> String {
+    env(k).filter(|v| !v.is_empty()).unwrap_or_else(|| d.to_string())
+}
+
+impl Recorder {
+    /// Writes the buffered frames of the current episode in step order.
+    fn drain_complete(&mut self) -> anyhow::Result<()> {
+        let Some(ep) = self.ep.as_mut() else { return Ok(()) };
+        let writer = self.writer.as_mut().context("recorder already finished")?;
+        while let Some(p) = ep.frames.get(&ep.next_step) {
+            if !p.complete(self.use_wrist) {
+                break;
+            }
+            let p = ep.frames.remove(&ep.next_step).unwrap_or_default();
+            let mut f = Frame::new();
+            if let Some((w, h, d)) = p.main {
+                f.insert(self.main_key.clone(), FrameValue::Rgb { width: w, height: h, data: d });
+            }
+            if let Some((w, h, d)) = p.wrist {
+                f.insert(self.wrist_key.clone(), FrameValue::Rgb { width: w, height: h, data: d });
+            }
+            f.insert("observation.state".into(), FrameValue::Floats(p.state.unwrap_or_default()));
+            f.insert("action".into(), FrameValue::Floats(p.action.unwrap_or_default()));
+            writer.add_frame(&f, &ep.instruction)?;
+            ep.next_step += 1;
+        }
+        Ok(())
+    }
+
+    /// Saves or drops the current episode once its `done` is known and every
+    /// frame has arrived (or unconditionally when `force`).
+    fn maybe_finish(&mut self, force: bool) -> anyhow::Result<()> {
+        self.drain_complete()?;
+        let Some(ep) = self.ep.as_ref() else { return Ok(()) };
+        let ready = match &ep.done {
+            Some(d) => ep.next_step as usize >= d.steps,
+            None => false,
+        };
+        if !ready && !force {
+            return Ok(());
+        }
+        let ep = self.ep.take().context("episode vanished")?;
+        let writer = self.writer.as_mut().context("recorder already finished")?;
+        let done = ep.done.clone();
+        let complete = done.as_ref().is_some_and(|d| ep.next_step as usize >= d.steps);
+        let success = done.as_ref().is_some_and(|d| d.success);
+        let keep = complete && (success || self.keep_all) && writer.frames_buffered() > 0;
+        let frames = writer.frames_buffered();
+        let dataset_episode = if keep {
+            self.kept += 1;
+            Some(writer.save_episode()?)
+        } else {
+            writer.clear_episode();
+            self.dropped += 1;
+            None
+        };
+        let why = if keep {
+            "kept"
+        } else if !complete {
+            "incomplete"
+        } else {
+            "failed"
+        };
+        tracing::info!(episode = ep.episode, task = %ep.task, success, frames, "{why}");
+        let line = serde_json::json!({
+            "episode": ep.episode,
+            "task": ep.task,
+            "seed": done.as_ref().map(|d| d.seed),
+            "success": success,
+            "steps": done.as_ref().map(|d| d.steps),
+            "frames": frames,
+            "kept": keep,
+            "why": why,
+            "dataset_episode": dataset_episode,
+        });
+        writeln!(self.log, "{line}")?;
+        self.log.flush()?;
+        Ok(())
+    }
+
+    fn finish(&mut self) -> anyhow::Result<()> {
+        if self.ep.is_some() {
+            self.maybe_finish(true)?;
+        }
+        if let Some(w) = self.writer.take() {
+            let info = w.finish()?;
+            tracing::info!(
+                out = %self.out.display(),
+                episodes = info.total_episodes,
+                frames = info.total_frames,
+                dropped = self.dropped,
+                "dataset written"
+            );
+        }
+        Ok(())
+    }
+
+    fn slot(&mut self, params: &unimpa_msg::MetadataParameters, port: &str) -> anyhow::Result<Option<&mut Partial>> {
+        let (Some(e), Some(t)) = (get_int(params, port, "episode")?, get_int(params, port, "step")?) else {
+            bail!("port '{port}': missing metadata 'episode'/'step' (needed to align frames)");
+        };
+        match &mut self.ep {
+            Some(ep) if ep.episode == e => {
+                if t < ep.next_step {
+                    bail!("port '{port}': step {t} of episode {e} arrived after that frame was written");
+                }
+                Ok(Some(ep.frames.entry(t).or_default()))
+            }
+            _ => {
+                tracing::warn!(port, episode = e, "message for an episode that is not being recorded; ignored");
+                Ok(None)
+            }
+        }
+    }
+}
+
+impl Operator for Recorder {
+    fn schema() -> NodeSchema {
+        let s = || Dim::Sym("S".into());
+        NodeSchema::new("dataset-recorder", "records observation/action streams as a LeRobotDataset v3.0")
+            .param("S", Some("IMAGE_SIZE"), Some(128))
+            .param("SD", Some("STATE_DIM"), Some(4))
+            .param("AD", Some("ACTION_DIM"), Some(4))
+            .input("image_main", PortSpec::image(s(), s()).describe("main camera (MAIN_VIEW)"))
+            .input("image_wrist", PortSpec::image(s(), s()).optional().describe("wrist camera (WRIST_VIEW)"))
+            .input("state", PortSpec::tensor(DType::Float32, &[Dim::Sym("SD".into())]))
+            .input("action", PortSpec::tensor(DType::Float32, &[Dim::Sym("AD".into())]))
+            .input("instruction", PortSpec::text())
+            .input("episode", PortSpec::text().describe("sim episode events: reset / success / done / end_of_run"))
+    }
+
+    fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
+        let out = PathBuf::from(env("OUT").filter(|v| !v.is_empty()).context("env OUT: expected the output dataset directory")?);
+        let fps: f64 = env_or(env, "FPS", "80").parse().context("env FPS: expected a number of frames per second")?;
+        let keep = env_or(env, "KEEP", "success");
+        let keep_all = match keep.as_str() {
+            "all" => true,
+            "success" => false,
+            other => bail!("env KEEP = {other:?}: expected 'success' or 'all'"),
+        };
+        let main_key = format!("observation.images.{}", env_or(env, "MAIN_VIEW", "corner4"));
+        let wrist_view = env_or(env, "WRIST_VIEW", "gripper");
+        let use_wrist = wrist_view != "none";
+        let wrist_key = format!("observation.images.{wrist_view}");
+        let (s, sd, ad) = (b["S"], b["SD"], b["AD"]);
+        let mut features = vec![(main_key.clone(), Feature::image(s, s))];
+        if use_wrist {
+            features.push((wrist_key.clone(), Feature::image(s, s)));
+        }
+        features.push(("observation.state".into(), Feature::vector(sd, &[])));
+        features.push(("action".into(), Feature::vector(ad, &[])));
+        let robot = env_or(env, "ROBOT_TYPE", "sawyer");
+        let writer = DatasetWriter::create(&out, fps, Some(&robot), features)?;
+        let log_path = out.join("generation.jsonl");
+        let log = std::fs::File::create(&log_path).with_context(|| format!("{}", log_path.display()))?;
+        Ok(Self {
+            out,
+            writer: Some(writer),
+            main_key,
+            wrist_key,
+            use_wrist,
+            keep_all,
+            ep: None,
+            log,
+            kept: 0,
+            dropped: 0,
+        })
+    }
+
+    fn on_input(&mut self, input: Input<'_>, _out: &mut Outputs) -> anyhow::Result<()> {
+        let params = input.params;
+        match (input.port, input.payload) {
+            ("episode", Payload::Text(lines)) => {
+                let event = get_str(params, "episode", "event")?.map(str::to_string).or_else(|| lines.first().cloned()).unwrap_or_default();
+                match event.as_str() {
+                    "reset" => {
+                        if self.ep.is_some() {
+                            tracing::warn!("reset before the previous episode finished; closing it");
+                            self.maybe_finish(true)?;
+                        }
+                        let episode = get_int(params, "episode", "episode")?.context("episode event without 'episode'")?;
+                        let task = get_str(params, "episode", "task")?.unwrap_or("").to_string();
+                        self.ep = Some(EpisodeBuf {
+                            episode,
+                            instruction: task.clone(),
+                            task,
+                            frames: BTreeMap::new(),
+                            next_step: 0,
+                            done: None,
+                        });
+                    }
+                    "done" => {
+                        let steps = get_int(params, "episode", "steps")?.context("done event without 'steps'")?;
+                        let success = matches!(params.get("success"), Some(unimpa_msg::Parameter::Bool(true)));
+                        let seed = get_int(params, "episode", "seed")?.unwrap_or(-1);
+                        if let Some(ep) = &mut self.ep {
+                            ep.done = Some(Done {
+                                success,
+                                steps: steps.max(0) as usize,
+                                seed,
+                            });
+                        }
+                        self.maybe_finish(false)?;
+                    }
+                    "end_of_run" => self.finish()?,
+                    _ => {}
+                }
+            }
+            ("instruction", Payload::Text(lines)) => {
+                if let (Some(ep), Some(text)) = (&mut self.ep, lines.first()) {
+                    ep.instruction = text.clone();
+                }
+            }
+            ("image_main", Payload::Image(img)) => {
+                if let Some(p) = self.slot(params, "image_main")? {
+                    p.main = Some((img.width, img.height, img.rgb().to_vec()));
+                }
+            }
+            ("image_wrist", Payload::Image(img)) => {
+                if let Some(p) = self.slot(params, "image_wrist")? {
+                    p.wrist = Some((img.width, img.height, img.rgb().to_vec()));
+                }
+            }
+            ("state", Payload::Tensor(t)) => {
+                let v = t.values::<f32>()?.into_owned();
+                if let Some(p) = self.slot(params, "state")? {
+                    p.state = Some(v);
+                }
+            }
+            ("action", Payload::Tensor(t)) => {
+                let v = t.values::<f32>()?.into_owned();
+                if let Some(p) = self.slot(params, "action")? {
+                    p.action = Some(v);
+                }
+            }
+            (port, p) => bail!("port '{port}': unexpected {} payload", p.kind()),
+        }
+        self.maybe_finish(false)
+    }
+
+    fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
+        self.finish()
+    }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,37 @@
+#!/usr/bin/env bash
+# Installs what unimpa needs on a fresh Debian machine: EGL/OSMesa for MuJoCo's
+# offscreen rendering, a Python venv with the dora CLI + Meta-World, and the
+# Rust workspace build. Safe to rerun (each step is skipped when done).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+apt_pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 libgles2)
+missing=()
+for p in "${apt_pkgs[@]}"; do dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p"); done
+if [ ${#missing[@]} -gt 0 ]; then
+  echo "== apt: ${missing[*]}"
+  SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo
+  $SUDO apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
+fi
+
+if [ ! -x .venv/bin/python ]; then
+  echo "== python venv (.venv)"
+  python3 -m venv .venv
+fi
+if ! .venv/bin/python -c "import dora, metaworld, mujoco, pyarrow, pandas, PIL, pytest" 2>/dev/null; then
+  echo "== pip install -r nodes/requirements.txt"
+  .venv/bin/pip install -q --upgrade pip
+  .venv/bin/pip install -q -r nodes/requirements.txt
+fi
+
+# Build outputs may live in a cache outside the clone (CI keeps it between runs):
+# `target` is then a symlink to it, so graph paths like ../../target/debug/x still work.
+if [ -n "${UNIMPA_TARGET_CACHE:-}" ] && [ ! -e target ]; then
+  mkdir -p "$UNIMPA_TARGET_CACHE"
+  ln -s "$UNIMPA_TARGET_CACHE" target
+fi
+
+echo "== cargo build --workspace"
+cargo build --workspace --quiet
+echo "setup done: activate the environment with  . .venv/bin/activate"

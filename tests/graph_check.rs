@@ -1,0 +1,82 @@
+//! `unimpa graph check`: every malformed graph in tests/graphs/bad is
+//! rejected with its own message; every graph shipped in graphs/ passes.
+
+use std::path::{Path, PathBuf};
+use unimpa::graph::{check_file, Level, Registry};
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn yml_files(dir: &Path, out: &mut Vec<PathBuf>) {
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            yml_files(&p, out);
+        } else if p.extension().is_some_and(|x| x == "yml" || x == "yaml") {
+            out.push(p);
+        }
+    }
+    out.sort();
+}
+
+#[test]
+fn each_malformed_graph_is_rejected_with_its_message() {
+    let reg = Registry::builtin();
+    let mut files = Vec::new();
+    yml_files(&root().join("tests/graphs/bad"), &mut files);
+    assert!(files.len() >= 10, "need at least 10 malformed graphs, found {}", files.len());
+    let mut seen = std::collections::BTreeSet::new();
+    for f in &files {
+        let text = std::fs::read_to_string(f).unwrap();
+        let expect = text.lines().next().and_then(|l| l.strip_prefix("# expect: ")).unwrap_or_else(|| panic!("{}: first line must be '# expect: ...'", f.display()));
+        let diags = check_file(f, &reg);
+        let errors: Vec<String> = diags.iter().filter(|d| d.level == Level::Error).map(|d| d.to_string()).collect();
+        assert!(
+            errors.iter().any(|e| e.contains(expect)),
+            "{}: expected an error containing\n  {expect}\ngot:\n  {}",
+            f.display(),
+            errors.join("\n  ")
+        );
+        // The message names the file.
+        assert!(errors.iter().all(|e| e.contains(&f.display().to_string())));
+        assert!(seen.insert(expect.to_string()), "two fixtures expect the same message: {expect}");
+    }
+}
+
+#[test]
+fn every_shipped_graph_checks() {
+    let reg = Registry::builtin();
+    let mut files = Vec::new();
+    yml_files(&root().join("graphs"), &mut files);
+    assert!(!files.is_empty());
+    for f in &files {
+        let errors: Vec<String> = check_file(f, &reg).iter().filter(|d| d.level == Level::Error).map(|d| d.to_string()).collect();
+        assert!(errors.is_empty(), "{}:\n{}", f.display(), errors.join("\n"));
+    }
+}
+
+#[test]
+fn unconsumed_output_is_a_warning_not_an_error() {
+    let reg = Registry::builtin();
+    let f = root().join("graphs/data/generate.yml");
+    let diags = check_file(&f, &reg);
+    assert!(diags.iter().all(|d| d.level == Level::Warning));
+    // the sim's image outputs are all consumed, nothing else is expected to warn
+    assert!(!diags.iter().any(|d| d.msg.contains("image_corner4")), "{diags:?}");
+}
+
+#[test]
+fn cli_exit_codes() {
+    let exe = env!("CARGO_BIN_EXE_unimpa");
+    let ok = std::process::Command::new(exe).args(["graph", "check"]).arg(root().join("graphs/data/generate.yml")).output().unwrap();
+    assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
+    let bad = std::process::Command::new(exe)
+        .args(["graph", "check"])
+        .arg(root().join("tests/graphs/bad/05-shape-mismatch.yml"))
+        .output()
+        .unwrap();
+    assert_eq!(bad.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("shape mismatch at dim 0"), "{err}");
+}

@@ -1,0 +1,3 @@
+# expect: no 'nodes' list (expected a dora dataflow with 'nodes:')
+node:
+  - id: sim

@@ -1,0 +1,3 @@
+# expect: not valid YAML
+nodes: [
+  - id: : :
