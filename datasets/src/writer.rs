@@ -218,12 +218,14 @@ impl DatasetWriter {
                     if let Some(png) = enc {
                         bytes.push(png);
                     }
-                    if let FrameValue::Rgb { data, .. } = v {
-                        sample_pixels(data, &mut self.image_samples[img_i]);
-                    } else if let Some(FrameValue::Png { bytes: b, .. }) = Some(v) {
-                        if let Ok((_, _, rgb)) = unimpa_msg::image::decode_png(b) {
-                            sample_pixels(&rgb, &mut self.image_samples[img_i]);
+                    match v {
+                        FrameValue::Rgb { data, .. } => sample_pixels(data, &mut self.image_samples[img_i]),
+                        FrameValue::Png { bytes: b, .. } => {
+                            if let Ok((_, _, rgb)) = unimpa_msg::image::decode_png(b) {
+                                sample_pixels(&rgb, &mut self.image_samples[img_i]);
+                            }
                         }
+                        _ => {}
                     }
                     img_i += 1;
                 }
@@ -280,7 +282,10 @@ impl DatasetWriter {
                     let paths: ArrayRef = Arc::new(StringArray::from(vec![None::<&str>; n]));
                     let s = StructArray::new(image_struct_fields(), vec![Arc::new(b.finish()), paths], None);
                     arrays.push(Arc::new(s));
-                    stats.insert(name.clone(), FeatureStats::compute(&self.image_samples[img_i], 3));
+                    // Per-channel stats from sampled pixels; LeRobot counts images, not pixels.
+                    let mut st = FeatureStats::compute(&self.image_samples[img_i], 3);
+                    st.count = vec![n as f64];
+                    stats.insert(name.clone(), st);
                     img_i += 1;
                 }
                 Column::Floats { dim, values } => {

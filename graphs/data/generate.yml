@@ -34,12 +34,12 @@ nodes:
     path: ../../target/debug/dataset-recorder
     # The recorder must see every message: a deep queue instead of dora's default 10 (drop-oldest).
     inputs:
-      image_main: {source: sim/image_corner4, queue_size: 1000}
-      image_wrist: {source: sim/image_gripper, queue_size: 1000}
-      state: {source: sim/state, queue_size: 1000}
-      action: {source: expert/action, queue_size: 1000}
-      instruction: {source: sim/instruction, queue_size: 100}
-      episode: {source: sim/episode, queue_size: 100}
+      image_main: {source: sim/image_corner4, queue_size: 1000, queue_policy: backpressure}
+      image_wrist: {source: sim/image_gripper, queue_size: 1000, queue_policy: backpressure}
+      state: {source: sim/state, queue_size: 1000, queue_policy: backpressure}
+      action: {source: expert/action, queue_size: 1000, queue_policy: backpressure}
+      instruction: {source: sim/instruction, queue_size: 100, queue_policy: backpressure}
+      episode: {source: sim/episode, queue_size: 100, queue_policy: backpressure}
     env:
       OUT: data/demo
       IMAGE_SIZE: 128

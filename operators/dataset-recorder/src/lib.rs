@@ -1,7 +1,8 @@
 //! `dataset-recorder`: turns a running graph's observation and action
 //! streams into a LeRobotDataset v3.0 (demonstration recording).
 //!
-//! Messages are aligned by their `episode` / `step` metadata: frame `t` of an
+//! Messages are aligned by their `episode` / `step` metadata, never by arrival
+//! order (dora interleaves inputs round-robin across ports): frame `t` of an
 //! episode is the observation the sim emitted at step `t` (both views and the
 //! state) plus the action taken at `t`. An episode is saved when the sim's
 //! `done` event says it succeeded (or always, with `KEEP=all`), otherwise
@@ -12,7 +13,7 @@
 //! `MAIN_VIEW` (`corner4`), `WRIST_VIEW` (`gripper`), `KEEP` (`success`|`all`).
 
 use anyhow::{bail, Context};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::io::Write;
 use std::path::PathBuf;
 use unimpa_datasets::{DatasetWriter, Feature, Frame, FrameValue};
@@ -37,16 +38,22 @@ impl Partial {
 struct Done {
     success: bool,
     steps: usize,
-    seed: i64,
 }
 
 struct EpisodeBuf {
     episode: i64,
     task: String,
     instruction: String,
+    seed: i64,
     frames: BTreeMap<i64, Partial>,
-    next_step: i64,
     done: Option<Done>,
+}
+
+impl EpisodeBuf {
+    /// Number of leading frames (0, 1, ...) that are complete.
+    fn complete_frames(&self, wrist: bool) -> usize {
+        (0..).take_while(|t| self.frames.get(t).is_some_and(|p| p.complete(wrist))).count()
+    }
 }
 
 pub struct Recorder {
@@ -56,7 +63,15 @@ pub struct Recorder {
     wrist_key: String,
     use_wrist: bool,
     keep_all: bool,
-    ep: Option<EpisodeBuf>,
+    /// Episodes being assembled, by sim episode index. dora delivers inputs
+    /// round-robin across ports, not in send order, so a `done` (or the next
+    /// `reset`) can overtake the last frames of an episode: each episode is
+    /// buffered until its `done` is known and all its frames are complete.
+    episodes: BTreeMap<i64, EpisodeBuf>,
+    /// Episodes already saved or dropped (late messages for them are ignored).
+    closed: BTreeSet<i64>,
+    /// The sim said it has no more episodes (finish once the buffers drain).
+    end_of_run: bool,
     log: std::fs::File,
     pub kept: usize,
     pub dropped: usize,
@@ -67,57 +82,67 @@ fn env_or(env: &dyn Fn(&str) -> Option<String>, k: &str, d: &str) -> String {
 }
 
 impl Recorder {
-    /// Writes the buffered frames of the current episode in step order.
-    fn drain_complete(&mut self) -> anyhow::Result<()> {
-        let Some(ep) = self.ep.as_mut() else { return Ok(()) };
-        let writer = self.writer.as_mut().context("recorder already finished")?;
-        while let Some(p) = ep.frames.get(&ep.next_step) {
-            if !p.complete(self.use_wrist) {
-                break;
+    fn episode(&mut self, e: i64) -> Option<&mut EpisodeBuf> {
+        if self.closed.contains(&e) {
+            return None;
+        }
+        Some(self.episodes.entry(e).or_insert_with(|| EpisodeBuf {
+            episode: e,
+            task: String::new(),
+            instruction: String::new(),
+            seed: -1,
+            frames: BTreeMap::new(),
+            done: None,
+        }))
+    }
+
+    /// Saves or drops every episode whose `done` is known and whose frames
+    /// have all arrived; with `force`, closes every open episode.
+    fn flush(&mut self, force: bool) -> anyhow::Result<()> {
+        let ready: Vec<i64> = self
+            .episodes
+            .values()
+            .filter(|ep| force || ep.done.as_ref().is_some_and(|d| ep.complete_frames(self.use_wrist) >= d.steps))
+            .map(|ep| ep.episode)
+            .collect();
+        for e in ready {
+            if let Some(ep) = self.episodes.remove(&e) {
+                self.close(ep)?;
             }
-            let p = ep.frames.remove(&ep.next_step).unwrap_or_default();
-            let mut f = Frame::new();
-            if let Some((w, h, d)) = p.main {
-                f.insert(self.main_key.clone(), FrameValue::Rgb { width: w, height: h, data: d });
-            }
-            if let Some((w, h, d)) = p.wrist {
-                f.insert(self.wrist_key.clone(), FrameValue::Rgb { width: w, height: h, data: d });
-            }
-            f.insert("observation.state".into(), FrameValue::Floats(p.state.unwrap_or_default()));
-            f.insert("action".into(), FrameValue::Floats(p.action.unwrap_or_default()));
-            writer.add_frame(&f, &ep.instruction)?;
-            ep.next_step += 1;
         }
         Ok(())
     }
 
-    /// Saves or drops the current episode once its `done` is known and every
-    /// frame has arrived (or unconditionally when `force`).
-    fn maybe_finish(&mut self, force: bool) -> anyhow::Result<()> {
-        self.drain_complete()?;
-        let Some(ep) = self.ep.as_ref() else { return Ok(()) };
-        let ready = match &ep.done {
-            Some(d) => ep.next_step as usize >= d.steps,
-            None => false,
-        };
-        if !ready && !force {
-            return Ok(());
-        }
-        let ep = self.ep.take().context("episode vanished")?;
+    fn close(&mut self, ep: EpisodeBuf) -> anyhow::Result<()> {
+        self.closed.insert(ep.episode);
         let writer = self.writer.as_mut().context("recorder already finished")?;
-        let done = ep.done.clone();
-        let complete = done.as_ref().is_some_and(|d| ep.next_step as usize >= d.steps);
-        let success = done.as_ref().is_some_and(|d| d.success);
-        let keep = complete && (success || self.keep_all) && writer.frames_buffered() > 0;
-        let frames = writer.frames_buffered();
-        let dataset_episode = if keep {
+        let steps = ep.done.as_ref().map(|d| d.steps);
+        let complete = steps.is_some_and(|n| n > 0 && ep.complete_frames(self.use_wrist) >= n);
+        let success = ep.done.as_ref().is_some_and(|d| d.success);
+        let keep = complete && (success || self.keep_all);
+        let mut dataset_episode = None;
+        if keep {
+            let n = steps.unwrap_or(0) as i64;
+            let instruction = if ep.instruction.is_empty() { ep.task.clone() } else { ep.instruction.clone() };
+            let mut frames = ep.frames;
+            for t in 0..n {
+                let p = frames.remove(&t).context("frame vanished")?;
+                let mut f = Frame::new();
+                if let Some((w, h, d)) = p.main {
+                    f.insert(self.main_key.clone(), FrameValue::Rgb { width: w, height: h, data: d });
+                }
+                if let Some((w, h, d)) = p.wrist {
+                    f.insert(self.wrist_key.clone(), FrameValue::Rgb { width: w, height: h, data: d });
+                }
+                f.insert("observation.state".into(), FrameValue::Floats(p.state.unwrap_or_default()));
+                f.insert("action".into(), FrameValue::Floats(p.action.unwrap_or_default()));
+                writer.add_frame(&f, &instruction)?;
+            }
+            dataset_episode = Some(writer.save_episode()?);
             self.kept += 1;
-            Some(writer.save_episode()?)
         } else {
-            writer.clear_episode();
             self.dropped += 1;
-            None
-        };
+        }
         let why = if keep {
             "kept"
         } else if !complete {
@@ -125,14 +150,13 @@ impl Recorder {
         } else {
             "failed"
         };
-        tracing::info!(episode = ep.episode, task = %ep.task, success, frames, "{why}");
+        tracing::info!(episode = ep.episode, task = %ep.task, success, steps = ?steps, "{why}");
         let line = serde_json::json!({
             "episode": ep.episode,
             "task": ep.task,
-            "seed": done.as_ref().map(|d| d.seed),
+            "seed": ep.seed,
             "success": success,
-            "steps": done.as_ref().map(|d| d.steps),
-            "frames": frames,
+            "steps": steps,
             "kept": keep,
             "why": why,
             "dataset_episode": dataset_episode,
@@ -143,9 +167,7 @@ impl Recorder {
     }
 
     fn finish(&mut self) -> anyhow::Result<()> {
-        if self.ep.is_some() {
-            self.maybe_finish(true)?;
-        }
+        self.flush(true)?;
         if let Some(w) = self.writer.take() {
             let info = w.finish()?;
             tracing::info!(
@@ -159,19 +181,18 @@ impl Recorder {
         Ok(())
     }
 
+    /// The frame buffer a message belongs to, by its `episode`/`step` metadata.
     fn slot(&mut self, params: &unimpa_msg::MetadataParameters, port: &str) -> anyhow::Result<Option<&mut Partial>> {
         let (Some(e), Some(t)) = (get_int(params, port, "episode")?, get_int(params, port, "step")?) else {
             bail!("port '{port}': missing metadata 'episode'/'step' (needed to align frames)");
         };
-        match &mut self.ep {
-            Some(ep) if ep.episode == e => {
-                if t < ep.next_step {
-                    bail!("port '{port}': step {t} of episode {e} arrived after that frame was written");
-                }
-                Ok(Some(ep.frames.entry(t).or_default()))
-            }
-            _ => {
-                tracing::warn!(port, episode = e, "message for an episode that is not being recorded; ignored");
+        if t < 0 {
+            bail!("port '{port}': negative step {t}");
+        }
+        match self.episode(e) {
+            Some(ep) => Ok(Some(ep.frames.entry(t).or_default())),
+            None => {
+                tracing::warn!(port, episode = e, step = t, "message for an episode that was already closed; ignored");
                 Ok(None)
             }
         }
@@ -224,7 +245,9 @@ impl Operator for Recorder {
             wrist_key,
             use_wrist,
             keep_all,
-            ep: None,
+            episodes: BTreeMap::new(),
+            closed: BTreeSet::new(),
+            end_of_run: false,
             log,
             kept: 0,
             dropped: 0,
@@ -236,43 +259,36 @@ impl Operator for Recorder {
         match (input.port, input.payload) {
             ("episode", Payload::Text(lines)) => {
                 let event = get_str(params, "episode", "event")?.map(str::to_string).or_else(|| lines.first().cloned()).unwrap_or_default();
+                let e = get_int(params, "episode", "episode")?.context("episode event without 'episode' metadata")?;
                 match event.as_str() {
                     "reset" => {
-                        if self.ep.is_some() {
-                            tracing::warn!("reset before the previous episode finished; closing it");
-                            self.maybe_finish(true)?;
-                        }
-                        let episode = get_int(params, "episode", "episode")?.context("episode event without 'episode'")?;
                         let task = get_str(params, "episode", "task")?.unwrap_or("").to_string();
-                        self.ep = Some(EpisodeBuf {
-                            episode,
-                            instruction: task.clone(),
-                            task,
-                            frames: BTreeMap::new(),
-                            next_step: 0,
-                            done: None,
-                        });
+                        let seed = get_int(params, "episode", "seed")?.unwrap_or(-1);
+                        if let Some(ep) = self.episode(e) {
+                            ep.task = task;
+                            ep.seed = seed;
+                        }
                     }
                     "done" => {
                         let steps = get_int(params, "episode", "steps")?.context("done event without 'steps'")?;
                         let success = matches!(params.get("success"), Some(unimpa_msg::Parameter::Bool(true)));
-                        let seed = get_int(params, "episode", "seed")?.unwrap_or(-1);
-                        if let Some(ep) = &mut self.ep {
+                        if let Some(ep) = self.episode(e) {
                             ep.done = Some(Done {
                                 success,
                                 steps: steps.max(0) as usize,
-                                seed,
                             });
                         }
-                        self.maybe_finish(false)?;
                     }
-                    "end_of_run" => self.finish()?,
+                    "end_of_run" => self.end_of_run = true,
                     _ => {}
                 }
             }
             ("instruction", Payload::Text(lines)) => {
-                if let (Some(ep), Some(text)) = (&mut self.ep, lines.first()) {
-                    ep.instruction = text.clone();
+                let e = get_int(params, "instruction", "episode")?;
+                if let (Some(e), Some(text)) = (e, lines.first()) {
+                    if let Some(ep) = self.episode(e) {
+                        ep.instruction = text.clone();
+                    }
                 }
             }
             ("image_main", Payload::Image(img)) => {
@@ -299,7 +315,11 @@ impl Operator for Recorder {
             }
             (port, p) => bail!("port '{port}': unexpected {} payload", p.kind()),
         }
-        self.maybe_finish(false)
+        self.flush(false)?;
+        if self.end_of_run && self.episodes.is_empty() {
+            self.finish()?;
+        }
+        Ok(())
     }
 
     fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {

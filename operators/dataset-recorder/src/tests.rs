@@ -56,7 +56,7 @@ fn records_successful_episodes_in_step_order_and_drops_bad_messages() {
     // the same step, and one state message is malformed (7 values) — the good
     // one follows.
     feed(&mut d, "episode", event("reset", 0, &[]));
-    feed(&mut d, "instruction", (Arc::new(StringArray::from(vec!["reach the goal"])), MetadataParameters::new()));
+    feed(&mut d, "instruction", (Arc::new(StringArray::from(vec!["reach the goal"])), ids(0, 0)));
     for t in 0..3 {
         feed(&mut d, "action", vec4(0, t, [t as f32, 0.5, -0.5, 1.0]));
         feed(&mut d, "image_main", image(0, t, 8, 3));
@@ -72,8 +72,10 @@ fn records_successful_episodes_in_step_order_and_drops_bad_messages() {
         feed(&mut d, "state", vec4(0, t, [10.0 + t as f32, 1.0, 2.0, 3.0]));
     }
     feed(&mut d, "episode", event("done", 0, &[("success", Parameter::Bool(true)), ("steps", Parameter::Integer(3))]));
-    // Episode 1 fails: dropped.
+    // Episode 1 fails: dropped. Its reset overtakes nothing, but a late
+    // message of the closed episode 0 arrives in the middle and is ignored.
     feed(&mut d, "episode", event("reset", 1, &[]));
+    feed(&mut d, "state", vec4(0, 1, [99.0; 4]));
     for t in 0..2 {
         feed(&mut d, "image_main", image(1, t, 8, 7));
         feed(&mut d, "image_wrist", image(1, t, 8, 7));
