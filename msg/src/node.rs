@@ -228,6 +228,7 @@ impl<Op: Operator> Dispatcher<Op> {
 
     /// Handles one input; returns the outputs to send. Never panics on bad data.
     pub fn handle(&mut self, port: &str, array: ArrayRef, params: &MetadataParameters) -> Vec<(String, Outgoing)> {
+        tracing::trace!(port, episode = ?params.get("episode"), step = ?params.get("step"), len = array.len(), "input");
         let payload = match self.decode(port, array, params) {
             Ok(p) => p,
             Err(e) => {

@@ -1,0 +1,188 @@
+//! End-to-end tests through a real `dora run` with the Meta-World sim:
+//! demonstrations are recorded frame-exactly even when malformed messages are
+//! injected on the way, and the dataset is readable by the Rust reader and by
+//! pyarrow/pandas in LeRobot's layout.
+//!
+//! Needs the dora CLI and the Python nodes' packages (`bash scripts/setup.sh`,
+//! then `. .venv/bin/activate`).
+
+use sha2::{Digest, Sha256};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+use unimpa::graph::derive_graph;
+use unimpa_datasets::LeRobotDataset;
+
+fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn bin_dir() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_unimpa")).parent().unwrap().to_path_buf()
+}
+
+fn require_dora() {
+    let found = std::env::split_paths(&std::env::var_os("PATH").unwrap_or_default()).any(|d| d.join("dora").is_file());
+    assert!(found, "the dora CLI is not on PATH: run `bash scripts/setup.sh` and `. .venv/bin/activate` first");
+}
+
+/// Runs a graph (paths made absolute, env overridden) in `work`, with a time limit.
+fn dora_run(graph: &Path, work: &Path, overrides: &[(&str, String)], limit: Duration) {
+    require_dora();
+    let text = std::fs::read_to_string(graph).unwrap();
+    let ov: Vec<(String, String)> = overrides.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
+    let derived = derive_graph(&text, graph.parent().unwrap(), &[bin_dir()], &ov).unwrap();
+    let g = work.join("graph.yml");
+    std::fs::write(&g, derived).unwrap();
+    let log = std::fs::File::create(work.join("dora.log")).unwrap();
+    let mut child = Command::new("dora")
+        .arg("run")
+        .arg(&g)
+        .current_dir(work)
+        .stdin(Stdio::null())
+        .stdout(log.try_clone().unwrap())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed() > limit {
+            let _ = child.kill();
+            panic!("dora run exceeded {limit:?}; log:\n{}", std::fs::read_to_string(work.join("dora.log")).unwrap_or_default());
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let log = std::fs::read_to_string(work.join("dora.log")).unwrap_or_default();
+    assert!(status.success(), "dora run failed: {status}\n{}", &log[log.len().saturating_sub(4000)..]);
+}
+
+#[derive(Default, Debug)]
+struct Sent {
+    state: Option<Vec<f32>>,
+    action: Option<Vec<f32>>,
+    corner4: Option<String>,
+    gripper: Option<String>,
+}
+
+fn read_dump(path: &Path) -> BTreeMap<(i64, i64), Sent> {
+    let mut out: BTreeMap<(i64, i64), Sent> = BTreeMap::new();
+    for line in std::fs::read_to_string(path).unwrap().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let key = (v["episode"].as_i64().unwrap(), v["step"].as_i64().unwrap());
+        let floats = || v["values"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap() as f32).collect::<Vec<f32>>();
+        let e = out.entry(key).or_default();
+        match v["port"].as_str().unwrap() {
+            "state" => e.state = Some(floats()),
+            "action" => e.action = Some(floats()),
+            "image_corner4" => e.corner4 = v["sha256"].as_str().map(str::to_string),
+            "image_gripper" => e.gripper = v["sha256"].as_str().map(str::to_string),
+            other => panic!("unexpected port {other}"),
+        }
+    }
+    out
+}
+
+fn sha(b: &[u8]) -> String {
+    Sha256::digest(b).iter().map(|x| format!("{x:02x}")).collect()
+}
+
+#[test]
+fn recorded_dataset_is_frame_exact_despite_injected_faults() {
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    dora_run(
+        &root().join("tests/graphs/record-with-faults.yml"),
+        w,
+        &[
+            ("OUT", w.join("dataset").display().to_string()),
+            ("DUMP", w.join("frames.jsonl").display().to_string()),
+            ("UNIMPA_REJECT_LOG", w.join("rejects.jsonl").display().to_string()),
+        ],
+        Duration::from_secs(180),
+    );
+
+    // Every malformed action was dropped with its own error, 4 per episode.
+    let rejects = std::fs::read_to_string(w.join("rejects.jsonl")).unwrap();
+    let errors: Vec<String> = rejects
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["error"].as_str().unwrap().to_string())
+        .collect();
+    assert_eq!(errors.len(), 8, "{rejects}");
+    for expected in [
+        "port 'action': expected f32 [4], got f32 [7]",
+        "port 'action': non-finite value NaN at flat index 0",
+        "port 'action': expected f32 [4], got i64 [4]",
+        "port 'action': expected f32 [4], got f32 [5]",
+    ] {
+        assert_eq!(errors.iter().filter(|e| *e == expected).count(), 2, "{expected}\n{rejects}");
+    }
+
+    // The dataset holds exactly what the sim and expert sent.
+    let ds = LeRobotDataset::open(&w.join("dataset")).unwrap();
+    let sent = read_dump(&w.join("frames.jsonl"));
+    assert_eq!(ds.episodes.len(), 2);
+    let mut checked = 0;
+    for (ei, ep) in ds.episodes.iter().enumerate() {
+        assert!(ep.length > 3, "episode {ei} too short to contain the faults");
+        for g in ep.from..ep.to {
+            let t = (g - ep.from) as i64;
+            let s = &sent[&(ei as i64, t)];
+            assert_eq!(ds.row("observation.state", g).unwrap(), s.state.as_deref().unwrap(), "state e{ei} t{t}");
+            assert_eq!(ds.row("action", g).unwrap(), s.action.as_deref().unwrap(), "action e{ei} t{t}");
+            let (w, h, px) = ds.image("observation.images.corner4", g).unwrap();
+            assert_eq!((w, h), (64, 64));
+            assert_eq!(&sha(&px), s.corner4.as_ref().unwrap(), "corner4 e{ei} t{t}");
+            let (_, _, px) = ds.image("observation.images.gripper", g).unwrap();
+            assert_eq!(&sha(&px), s.gripper.as_ref().unwrap(), "gripper e{ei} t{t}");
+            checked += 1;
+        }
+        // No action was taken after the episode's last frame.
+        assert!(sent.get(&(ei as i64, ep.length as i64)).is_none_or(|s| s.action.is_none()));
+    }
+    assert_eq!(checked, ds.num_frames());
+
+    // Readable the way LeRobot reads it (pyarrow + pandas).
+    let py = Command::new("python")
+        .arg(root().join("tests/python/check_lerobot_layout.py"))
+        .arg(w.join("dataset"))
+        .args(["--expect-episodes", "2"])
+        .output()
+        .unwrap();
+    assert!(py.status.success(), "{}\n{}", String::from_utf8_lossy(&py.stdout), String::from_utf8_lossy(&py.stderr));
+
+    // `unimpa data info --json` agrees.
+    let info = Command::new(env!("CARGO_BIN_EXE_unimpa")).args(["data", "info", "--json"]).arg(w.join("dataset")).output().unwrap();
+    assert!(info.status.success());
+    let v: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
+    assert_eq!(v["episodes"], 2);
+    assert_eq!(v["frames"].as_u64().unwrap() as usize, ds.num_frames());
+}
+
+#[test]
+fn data_generate_command_records_and_refuses_to_overwrite() {
+    require_dora();
+    let work = tempfile::tempdir().unwrap();
+    let out = work.path().join("demo");
+    let run = || {
+        Command::new(env!("CARGO_BIN_EXE_unimpa"))
+            .args(["data", "generate", "--tasks", "reach", "--episodes-per-task", "1", "--image-size", "32", "--max-steps", "100", "--out"])
+            .arg(&out)
+            .output()
+            .unwrap()
+    };
+    let first = run();
+    let stdout = String::from_utf8_lossy(&first.stdout);
+    assert!(first.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&first.stderr));
+    assert!(stdout.contains("1 episodes run, 1 kept, 0 dropped"), "{stdout}");
+    let ds = LeRobotDataset::open(&out).unwrap();
+    assert_eq!(ds.episodes.len(), 1);
+    assert_eq!(ds.info.feature("observation.images.corner4").unwrap().shape, vec![32, 32, 3]);
+    assert_eq!(ds.tasks, vec!["move the gripper to the goal position".to_string()]);
+    let second = run();
+    assert!(!second.status.success());
+    assert!(String::from_utf8_lossy(&second.stderr).contains("a dataset already exists there"));
+}
