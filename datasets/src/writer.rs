@@ -59,6 +59,8 @@ pub struct DatasetWriter {
     features: Vec<(String, Feature)>,
     data_file_limit: u64,
     tasks: Vec<String>,
+    /// Tasks of saved episodes are `tasks[..saved_tasks]`; later ones belong to the pending episode.
+    saved_tasks: usize,
     // current episode
     columns: Vec<Column>,
     image_samples: Vec<Vec<f32>>,
@@ -131,6 +133,7 @@ impl DatasetWriter {
             features,
             data_file_limit: 100 * 1024 * 1024,
             tasks: Vec::new(),
+            saved_tasks: 0,
             columns,
             image_samples: vec![Vec::new(); n_images],
             frame_tasks: Vec::new(),
@@ -252,6 +255,7 @@ impl DatasetWriter {
             s.clear();
         }
         self.frame_tasks.clear();
+        self.tasks.truncate(self.saved_tasks);
     }
 
     fn data_path(&self, file_index: usize) -> PathBuf {
@@ -364,6 +368,7 @@ impl DatasetWriter {
             stats,
         });
         self.global_index += n;
+        self.saved_tasks = self.tasks.len();
         self.clear_episode();
         Ok(ep)
     }
