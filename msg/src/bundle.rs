@@ -174,7 +174,7 @@ impl Bundle {
                 .filter(|t| t.size_of().is_some())
                 .ok_or_else(|| err(format!("entry '{}': unsupported dtype {:?}", names[i], dtypes[i])))?;
             let rank = usize::try_from(ranks[i]).map_err(|_| err(format!("entry '{}': negative rank", names[i])))?;
-            if d + rank > dims.len() {
+            if d.checked_add(rank).is_none_or(|end| end > dims.len()) {
                 return Err(err(format!("entry '{}': bundle_dims too short", names[i])));
             }
             let shape = dims[d..d + rank]

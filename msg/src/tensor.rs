@@ -59,7 +59,7 @@ macro_rules! same_native {
     };
 }
 same_native!(f32, DType::Float32, Float32Type, |v: &f32| f32::is_finite(*v), |v: &f32| *v);
-same_native!(f16, DType::Float16, Float16Type, |v: &f16| f16::is_finite(*v), |v: &f16| v.to_f32());
+same_native!(f16, DType::Float16, Float16Type, |v: &f16| f16::is_finite(*v), |v: &f16| f16::to_f32(*v));
 same_native!(u8, DType::Uint8, UInt8Type, |_: &u8| true, |v: &u8| *v as f32);
 same_native!(i64, DType::Int64, Int64Type, |_: &i64| true, |v: &i64| *v as f32);
 
@@ -91,8 +91,10 @@ pub struct TensorMsg {
     array: ArrayRef,
 }
 
+/// Number of elements of a shape; saturates at `usize::MAX` (a shape from a
+/// message can be arbitrary, and a saturated count never matches a real array).
 pub fn numel(shape: &[usize]) -> usize {
-    shape.iter().product()
+    shape.iter().try_fold(1usize, |a, &d| a.checked_mul(d)).unwrap_or(usize::MAX)
 }
 
 /// `f32 [10, 4]`
