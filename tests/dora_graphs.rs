@@ -155,7 +155,8 @@ fn recorded_dataset_is_frame_exact_despite_injected_faults() {
     assert!(py.status.success(), "{}\n{}", String::from_utf8_lossy(&py.stdout), String::from_utf8_lossy(&py.stderr));
 
     // `unimpa data info --json` agrees.
-    let info = Command::new(env!("CARGO_BIN_EXE_unimpa")).args(["data", "info", "--json"]).arg(w.join("dataset")).output().unwrap();
+    let info =
+        Command::new(env!("CARGO_BIN_EXE_unimpa")).args(["data", "info", "--json"]).arg(w.join("dataset")).output().unwrap();
     assert!(info.status.success());
     let v: serde_json::Value = serde_json::from_slice(&info.stdout).unwrap();
     assert_eq!(v["episodes"], 2);
@@ -169,7 +170,19 @@ fn data_generate_command_records_and_refuses_to_overwrite() {
     let out = work.path().join("demo");
     let run = || {
         Command::new(env!("CARGO_BIN_EXE_unimpa"))
-            .args(["data", "generate", "--tasks", "reach", "--episodes-per-task", "1", "--image-size", "32", "--max-steps", "100", "--out"])
+            .args([
+                "data",
+                "generate",
+                "--tasks",
+                "reach",
+                "--episodes-per-task",
+                "1",
+                "--image-size",
+                "32",
+                "--max-steps",
+                "100",
+                "--out",
+            ])
             .arg(&out)
             .output()
             .unwrap()

@@ -29,7 +29,11 @@ fn each_malformed_graph_is_rejected_with_its_message() {
     let mut seen = std::collections::BTreeSet::new();
     for f in &files {
         let text = std::fs::read_to_string(f).unwrap();
-        let expect = text.lines().next().and_then(|l| l.strip_prefix("# expect: ")).unwrap_or_else(|| panic!("{}: first line must be '# expect: ...'", f.display()));
+        let expect = text
+            .lines()
+            .next()
+            .and_then(|l| l.strip_prefix("# expect: "))
+            .unwrap_or_else(|| panic!("{}: first line must be '# expect: ...'", f.display()));
         let diags = check_file(f, &reg);
         let errors: Vec<String> = diags.iter().filter(|d| d.level == Level::Error).map(|d| d.to_string()).collect();
         assert!(
@@ -69,7 +73,8 @@ fn unconsumed_output_is_a_warning_not_an_error() {
 #[test]
 fn cli_exit_codes() {
     let exe = env!("CARGO_BIN_EXE_unimpa");
-    let ok = std::process::Command::new(exe).args(["graph", "check"]).arg(root().join("graphs/data/generate.yml")).output().unwrap();
+    let ok =
+        std::process::Command::new(exe).args(["graph", "check"]).arg(root().join("graphs/data/generate.yml")).output().unwrap();
     assert!(ok.status.success(), "{}", String::from_utf8_lossy(&ok.stderr));
     let bad = std::process::Command::new(exe)
         .args(["graph", "check"])

@@ -131,7 +131,12 @@ pub fn info_json(ds: &LeRobotDataset) -> serde_json::Value {
 pub fn print_info(ds: &LeRobotDataset) {
     let v = info_json(ds);
     println!("dataset   {}", ds.root.display());
-    println!("version   {}  robot {}  fps {}", ds.info.codebase_version, ds.info.robot_type.as_deref().unwrap_or("-"), ds.info.fps);
+    println!(
+        "version   {}  robot {}  fps {}",
+        ds.info.codebase_version,
+        ds.info.robot_type.as_deref().unwrap_or("-"),
+        ds.info.fps
+    );
     println!("episodes  {}  frames {}", ds.episodes.len(), ds.num_frames());
     println!("tasks");
     for t in v["tasks"].as_array().into_iter().flatten() {

@@ -178,12 +178,7 @@ pub fn check_file(file: &Path, reg: &Registry) -> Vec<Diagnostic> {
     let text = match std::fs::read_to_string(file) {
         Ok(t) => t,
         Err(e) => {
-            return vec![Diagnostic {
-                level: Level::Error,
-                file: file.into(),
-                node: None,
-                msg: format!("cannot read: {e}"),
-            }]
+            return vec![Diagnostic { level: Level::Error, file: file.into(), node: None, msg: format!("cannot read: {e}") }]
         }
     };
     let dir = file.parent().unwrap_or(Path::new("."));
@@ -193,12 +188,7 @@ pub fn check_file(file: &Path, reg: &Registry) -> Vec<Diagnostic> {
 pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Diagnostic> {
     let mut diags = Vec::new();
     let mut err = |node: Option<&str>, msg: String| {
-        diags.push(Diagnostic {
-            level: Level::Error,
-            file: file.into(),
-            node: node.map(str::to_string),
-            msg,
-        })
+        diags.push(Diagnostic { level: Level::Error, file: file.into(), node: node.map(str::to_string), msg })
     };
     let nodes = match parse_graph(text) {
         Ok(n) => n,
@@ -236,7 +226,9 @@ pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Di
             }
             Ok(None) => warnings.push((
                 Some(n.id.clone()),
-                format!("no schema for path '{path}' (not a built-in operator, no schema.yml beside it): connections not checked"),
+                format!(
+                    "no schema for path '{path}' (not a built-in operator, no schema.yml beside it): connections not checked"
+                ),
             )),
             Err(e) => err(Some(&n.id), format!("bad schema: {e}")),
         }
@@ -249,7 +241,11 @@ pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Di
                 if !s.outputs.contains_key(o) {
                     err(
                         Some(&n.id),
-                        format!("output '{o}' is not a port of {} (outputs: {})", s.node, s.outputs.keys().cloned().collect::<Vec<_>>().join(", ")),
+                        format!(
+                            "output '{o}' is not a port of {} (outputs: {})",
+                            s.node,
+                            s.outputs.keys().cloned().collect::<Vec<_>>().join(", ")
+                        ),
                     );
                 }
             }
@@ -268,7 +264,10 @@ pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Di
             let Some(src) = by_id.get(sn.as_str()) else {
                 err(
                     Some(&n.id),
-                    format!("input '{port}': source node '{sn}' does not exist (nodes: {})", by_id.keys().cloned().collect::<Vec<_>>().join(", ")),
+                    format!(
+                        "input '{port}': source node '{sn}' does not exist (nodes: {})",
+                        by_id.keys().cloned().collect::<Vec<_>>().join(", ")
+                    ),
                 );
                 continue;
             };
@@ -285,7 +284,11 @@ pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Di
                     None => {
                         err(
                             Some(&n.id),
-                            format!("input '{port}' is not a port of {} (inputs: {})", s.node, s.inputs.keys().cloned().collect::<Vec<_>>().join(", ")),
+                            format!(
+                                "input '{port}' is not a port of {} (inputs: {})",
+                                s.node,
+                                s.inputs.keys().cloned().collect::<Vec<_>>().join(", ")
+                            ),
                         );
                         continue;
                     }
@@ -327,12 +330,7 @@ pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Di
         }
     }
     for (node, msg) in warnings {
-        diags.push(Diagnostic {
-            level: Level::Warning,
-            file: file.into(),
-            node,
-            msg,
-        });
+        diags.push(Diagnostic { level: Level::Warning, file: file.into(), node, msg });
     }
     diags
 }
@@ -341,7 +339,12 @@ pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Di
 /// graph can live anywhere), bare executable names are resolved on `PATH`
 /// (with `extra_bin` first), and `env` keys in `overrides` are set on every
 /// node that already declares them.
-pub fn derive_graph(text: &str, graph_dir: &Path, extra_bin: &[PathBuf], overrides: &[(String, String)]) -> Result<String, String> {
+pub fn derive_graph(
+    text: &str,
+    graph_dir: &Path,
+    extra_bin: &[PathBuf],
+    overrides: &[(String, String)],
+) -> Result<String, String> {
     let mut doc: Value = serde_yaml::from_str(text).map_err(|e| format!("not valid YAML: {e}"))?;
     let nodes = doc.get_mut("nodes").and_then(|n| n.as_sequence_mut()).ok_or("no 'nodes' list")?;
     for n in nodes.iter_mut() {
@@ -349,7 +352,10 @@ pub fn derive_graph(text: &str, graph_dir: &Path, extra_bin: &[PathBuf], overrid
         if let Some(Value::String(p)) = m.get(Value::from("path")).cloned() {
             if p != "dynamic" {
                 let abs = resolve_path(&p, graph_dir, extra_bin).ok_or_else(|| {
-                    format!("node path '{p}' not found (relative to {} or on PATH; build with `cargo build --workspace`)", graph_dir.display())
+                    format!(
+                        "node path '{p}' not found (relative to {} or on PATH; build with `cargo build --workspace`)",
+                        graph_dir.display()
+                    )
                 })?;
                 m.insert(Value::from("path"), Value::from(abs.to_string_lossy().to_string()));
             }
@@ -375,10 +381,5 @@ pub fn resolve_path(p: &str, graph_dir: &Path, extra_bin: &[PathBuf]) -> Option<
         return rel.exists().then(|| rel.canonicalize().unwrap_or(rel));
     }
     let path_var = std::env::var_os("PATH").unwrap_or_default();
-    extra_bin
-        .iter()
-        .cloned()
-        .chain(std::env::split_paths(&path_var))
-        .map(|d| d.join(p))
-        .find(|c| c.is_file())
+    extra_bin.iter().cloned().chain(std::env::split_paths(&path_var)).map(|d| d.join(p)).find(|c| c.is_file())
 }

@@ -101,9 +101,9 @@ fn main() -> anyhow::Result<()> {
             print!("{}", s.to_yaml());
             Ok(())
         }
-        Cmd::Data {
-            cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph },
-        } => data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph }),
+        Cmd::Data { cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph } } => {
+            data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph })
+        }
         Cmd::Data { cmd: DataCmd::Info { dir, json } } => {
             let ds = unimpa_datasets::LeRobotDataset::open(&dir)?;
             if json {

@@ -23,11 +23,7 @@ pub struct Feature {
 
 impl Feature {
     pub fn image(height: usize, width: usize) -> Self {
-        Self {
-            dtype: "image".into(),
-            shape: vec![height, width, 3],
-            names: serde_json::json!(["height", "width", "channels"]),
-        }
+        Self { dtype: "image".into(), shape: vec![height, width, 3], names: serde_json::json!(["height", "width", "channels"]) }
     }
     pub fn vector(n: usize, names: &[&str]) -> Self {
         Self {
@@ -37,11 +33,7 @@ impl Feature {
         }
     }
     pub fn scalar(dtype: &str) -> Self {
-        Self {
-            dtype: dtype.into(),
-            shape: vec![1],
-            names: Value::Null,
-        }
+        Self { dtype: dtype.into(), shape: vec![1], names: Value::Null }
     }
     pub fn is_visual(&self) -> bool {
         self.dtype == "image" || self.dtype == "video"
@@ -95,15 +87,10 @@ impl Info {
     pub fn load(root: &Path) -> Result<Self, DatasetError> {
         let path = root.join("meta/info.json");
         let text = std::fs::read_to_string(&path).map_err(|e| DatasetError::io(&path, e))?;
-        let info: Info = serde_json::from_str(&text).map_err(|e| DatasetError::Format {
-            path: path.clone(),
-            detail: format!("not a LeRobot info.json: {e}"),
-        })?;
+        let info: Info = serde_json::from_str(&text)
+            .map_err(|e| DatasetError::Format { path: path.clone(), detail: format!("not a LeRobot info.json: {e}") })?;
         // Every feature must parse; the required index features must exist.
-        info.feature_list().map_err(|detail| DatasetError::Format {
-            path: path.clone(),
-            detail,
-        })?;
+        info.feature_list().map_err(|detail| DatasetError::Format { path: path.clone(), detail })?;
         for f in INDEX_FEATURES {
             if !info.features.contains_key(f) {
                 return Err(DatasetError::Format {
@@ -120,9 +107,7 @@ impl Info {
         self.features
             .iter()
             .map(|(k, v)| {
-                serde_json::from_value::<Feature>(v.clone())
-                    .map(|f| (k.clone(), f))
-                    .map_err(|e| format!("feature '{k}': {e}"))
+                serde_json::from_value::<Feature>(v.clone()).map(|f| (k.clone(), f)).map_err(|e| format!("feature '{k}': {e}"))
             })
             .collect()
     }
@@ -133,11 +118,7 @@ impl Info {
 
     /// User features (not the index bookkeeping), in file order.
     pub fn user_features(&self) -> Vec<(String, Feature)> {
-        self.feature_list()
-            .unwrap_or_default()
-            .into_iter()
-            .filter(|(k, _)| !INDEX_FEATURES.contains(&k.as_str()))
-            .collect()
+        self.feature_list().unwrap_or_default().into_iter().filter(|(k, _)| !INDEX_FEATURES.contains(&k.as_str())).collect()
     }
 }
 

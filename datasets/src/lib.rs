@@ -41,10 +41,7 @@ pub enum DatasetError {
 
 impl DatasetError {
     pub fn io(path: &Path, source: std::io::Error) -> Self {
-        DatasetError::Io {
-            path: path.to_path_buf(),
-            source,
-        }
+        DatasetError::Io { path: path.to_path_buf(), source }
     }
 }
 

@@ -34,27 +34,15 @@ impl Normalizer {
             }
         };
         Ok(match mode {
-            NormMode::MeanStd => Self {
-                mode,
-                lo: need(&s.mean, "mean")?,
-                scale: need(&s.std, "std")?,
-            },
+            NormMode::MeanStd => Self { mode, lo: need(&s.mean, "mean")?, scale: need(&s.std, "std")? },
             NormMode::Quantile => {
                 let q01 = need(&s.q01, "q01")?;
                 let q99 = need(&s.q99, "q99")?;
-                Self {
-                    mode,
-                    scale: q01.iter().zip(&q99).map(|(a, b)| b - a).collect(),
-                    lo: q01,
-                }
+                Self { mode, scale: q01.iter().zip(&q99).map(|(a, b)| b - a).collect(), lo: q01 }
             }
             NormMode::Identity => {
                 let n = s.mean.len();
-                Self {
-                    mode,
-                    lo: vec![0.0; n],
-                    scale: vec![1.0; n],
-                }
+                Self { mode, lo: vec![0.0; n], scale: vec![1.0; n] }
             }
         })
     }
@@ -111,6 +99,9 @@ mod tests {
         m.normalize(&mut y);
         assert!(y[0].abs() < 1e-6);
         let empty = FeatureStats::default();
-        assert!(Normalizer::from_stats("state", &empty, NormMode::Quantile).unwrap_err().to_string().contains("'state' have no 'q01'"));
+        assert!(Normalizer::from_stats("state", &empty, NormMode::Quantile)
+            .unwrap_err()
+            .to_string()
+            .contains("'state' have no 'q01'"));
     }
 }

@@ -53,20 +53,12 @@ pub struct LeRobotDataset {
 
 fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| DatasetError::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file).map_err(|e| DatasetError::Format {
-        path: path.to_path_buf(),
-        detail: format!("not a readable parquet file: {e}"),
-    })?;
-    let reader = builder.build().map_err(|e| DatasetError::Format {
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    })?;
+    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+        .map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: format!("not a readable parquet file: {e}") })?;
+    let reader = builder.build().map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: e.to_string() })?;
     reader
         .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| DatasetError::Format {
-            path: path.to_path_buf(),
-            detail: format!("corrupt parquet data: {e}"),
-        })
+        .map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: format!("corrupt parquet data: {e}") })
 }
 
 fn col<'a>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a ArrayRef> {
@@ -80,10 +72,7 @@ fn col<'a>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a ArrayRef> 
 }
 
 fn wrong_type(path: &Path, name: &str, want: &str, got: &DataType) -> DatasetError {
-    DatasetError::Format {
-        path: path.to_path_buf(),
-        detail: format!("column '{name}': expected {want}, got {got:?}"),
-    }
+    DatasetError::Format { path: path.to_path_buf(), detail: format!("column '{name}': expected {want}, got {got:?}") }
 }
 
 fn ints(a: &ArrayRef, name: &str, path: &Path) -> Result<Vec<i64>> {
@@ -108,7 +97,10 @@ fn floats_into(a: &ArrayRef, name: &str, dim: usize, path: &Path, out: &mut Vec<
             out.extend(x.values().iter().map(|&v| v as f32));
         }
         DataType::FixedSizeList(_, n) if *n as usize == dim => {
-            let l = a.as_any().downcast_ref::<FixedSizeListArray>().ok_or_else(|| wrong_type(path, name, "fixed_size_list", a.data_type()))?;
+            let l = a
+                .as_any()
+                .downcast_ref::<FixedSizeListArray>()
+                .ok_or_else(|| wrong_type(path, name, "fixed_size_list", a.data_type()))?;
             let start = l.offset() * dim;
             let v = l.values();
             let v = v.slice(start, l.len() * dim);
@@ -243,10 +235,8 @@ impl LeRobotDataset {
                 .iter()
                 .map(|e| {
                     let chunk = e.episode_index / self.info.chunks_size.max(1);
-                    self.root.join(format_path(
-                        &self.info.data_path,
-                        &[("episode_chunk", chunk), ("episode_index", e.episode_index)],
-                    ))
+                    self.root
+                        .join(format_path(&self.info.data_path, &[("episode_chunk", chunk), ("episode_index", e.episode_index)]))
                 })
                 .collect()),
         }
@@ -255,10 +245,7 @@ impl LeRobotDataset {
     fn load_data(&mut self) -> Result<()> {
         let files = self.data_files()?;
         if files.is_empty() {
-            return Err(DatasetError::Format {
-                path: self.root.join("data"),
-                detail: "no data parquet files".into(),
-            });
+            return Err(DatasetError::Format { path: self.root.join("data"), detail: "no data parquet files".into() });
         }
         let mut numeric: BTreeMap<String, (usize, Vec<f32>)> = BTreeMap::new();
         let mut images: BTreeMap<String, Vec<Vec<u8>>> = BTreeMap::new();
@@ -348,9 +335,8 @@ impl LeRobotDataset {
 
     /// Decoded RGB8 image of frame `i`.
     pub fn image(&self, feature: &str, i: usize) -> Result<(usize, usize, Vec<u8>)> {
-        let png = self
-            .png(feature, i)
-            .ok_or_else(|| DatasetError::Frame(format!("no image feature '{feature}' at frame {i}")))?;
+        let png =
+            self.png(feature, i).ok_or_else(|| DatasetError::Frame(format!("no image feature '{feature}' at frame {i}")))?;
         unimpa_msg::image::decode_png(png).map_err(|e| DatasetError::Format {
             path: self.root.join("data"),
             detail: format!("feature '{feature}' frame {i}: {e}"),
@@ -370,14 +356,9 @@ type Meta = (Vec<Episode>, Vec<String>, BTreeMap<String, FeatureStats>);
 
 fn parse_stats_json(path: &Path) -> Result<BTreeMap<String, FeatureStats>> {
     let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
-    let v: Value = serde_json::from_str(&text).map_err(|e| DatasetError::Format {
-        path: path.to_path_buf(),
-        detail: e.to_string(),
-    })?;
-    stats_from_value(&v).map_err(|detail| DatasetError::Format {
-        path: path.to_path_buf(),
-        detail,
-    })
+    let v: Value =
+        serde_json::from_str(&text).map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: e.to_string() })?;
+    stats_from_value(&v).map_err(|detail| DatasetError::Format { path: path.to_path_buf(), detail })
 }
 
 fn flatten_numbers(v: &Value, out: &mut Vec<f64>) -> std::result::Result<(), String> {
@@ -417,11 +398,13 @@ fn read_tasks_v30(path: &Path) -> Result<Vec<String>> {
         let idx = ints(col(&b, "task_index", path)?, "task_index", path)?;
         // The task text is the pandas index column (`__index_level_0__`), or a
         // `task` column in files written without pandas.
-        let text = b.column_by_name("__index_level_0__").or_else(|| b.column_by_name("task")).ok_or_else(|| DatasetError::Format {
-            path: path.to_path_buf(),
-            detail: "no task text column ('__index_level_0__' or 'task')".into(),
-        })?;
-        let s = text.as_any().downcast_ref::<StringArray>().ok_or_else(|| wrong_type(path, "task", "string", text.data_type()))?;
+        let text =
+            b.column_by_name("__index_level_0__").or_else(|| b.column_by_name("task")).ok_or_else(|| DatasetError::Format {
+                path: path.to_path_buf(),
+                detail: "no task text column ('__index_level_0__' or 'task')".into(),
+            })?;
+        let s =
+            text.as_any().downcast_ref::<StringArray>().ok_or_else(|| wrong_type(path, "task", "string", text.data_type()))?;
         for (i, t) in idx.into_iter().enumerate() {
             pairs.push((t, s.value(i).to_string()));
         }
@@ -443,16 +426,15 @@ fn read_meta_v30(root: &Path) -> Result<Meta> {
     let dir = root.join("meta/episodes");
     let first = root.join(format_path(EPISODES_PATH_V30, &[("chunk_index", 0), ("file_index", 0)]));
     if !first.exists() {
-        return Err(DatasetError::Format {
-            path: first,
-            detail: "missing episodes metadata".into(),
-        });
+        return Err(DatasetError::Format { path: first, detail: "missing episodes metadata".into() });
     }
     let mut files = Vec::new();
-    let mut chunks: Vec<_> = std::fs::read_dir(&dir).map_err(|e| DatasetError::io(&dir, e))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+    let mut chunks: Vec<_> =
+        std::fs::read_dir(&dir).map_err(|e| DatasetError::io(&dir, e))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
     chunks.sort();
     for c in chunks {
-        let mut fs: Vec<_> = std::fs::read_dir(&c).map_err(|e| DatasetError::io(&c, e))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
+        let mut fs: Vec<_> =
+            std::fs::read_dir(&c).map_err(|e| DatasetError::io(&c, e))?.filter_map(|e| e.ok().map(|e| e.path())).collect();
         fs.sort();
         files.extend(fs.into_iter().filter(|p| p.extension().is_some_and(|x| x == "parquet")));
     }
@@ -464,10 +446,14 @@ fn read_meta_v30(root: &Path) -> Result<Meta> {
             let from = ints(col(&b, "dataset_from_index", path)?, "dataset_from_index", path)?;
             let to = ints(col(&b, "dataset_to_index", path)?, "dataset_to_index", path)?;
             let t = col(&b, "tasks", path)?;
-            let tl = t.as_any().downcast_ref::<ListArray>().ok_or_else(|| wrong_type(path, "tasks", "list<string>", t.data_type()))?;
+            let tl =
+                t.as_any().downcast_ref::<ListArray>().ok_or_else(|| wrong_type(path, "tasks", "list<string>", t.data_type()))?;
             for i in 0..b.num_rows() {
                 let row = tl.value(i);
-                let names = row.as_any().downcast_ref::<StringArray>().ok_or_else(|| wrong_type(path, "tasks", "list<string>", row.data_type()))?;
+                let names = row
+                    .as_any()
+                    .downcast_ref::<StringArray>()
+                    .ok_or_else(|| wrong_type(path, "tasks", "list<string>", row.data_type()))?;
                 let ep = Episode {
                     episode_index: idx[i] as usize,
                     length: len[i] as usize,
@@ -478,7 +464,10 @@ fn read_meta_v30(root: &Path) -> Result<Meta> {
                 if ep.to < ep.from || ep.to - ep.from != ep.length {
                     return Err(DatasetError::Format {
                         path: path.clone(),
-                        detail: format!("episode {}: length {} but index range {}..{}", ep.episode_index, ep.length, ep.from, ep.to),
+                        detail: format!(
+                            "episode {}: length {} but index range {}..{}",
+                            ep.episode_index, ep.length, ep.from, ep.to
+                        ),
                     });
                 }
                 episodes.push(ep);
@@ -497,10 +486,8 @@ fn read_jsonl(path: &Path) -> Result<Vec<Value>> {
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| DatasetError::Format {
-                path: path.to_path_buf(),
-                detail: format!("line {}: {e}", i + 1),
-            })
+            serde_json::from_str(l)
+                .map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: format!("line {}: {e}", i + 1) })
         })
         .collect()
 }
@@ -513,12 +500,7 @@ fn read_meta_v21(root: &Path) -> Result<Meta> {
         let t = v["task"].as_str();
         match (i, t) {
             (Some(i), Some(t)) => tasks.push((i, t.to_string())),
-            _ => {
-                return Err(DatasetError::Format {
-                    path: tpath,
-                    detail: format!("expected {{task_index, task}}, got {v}"),
-                })
-            }
+            _ => return Err(DatasetError::Format { path: tpath, detail: format!("expected {{task_index, task}}, got {v}") }),
         }
     }
     tasks.sort();
@@ -534,14 +516,9 @@ fn read_meta_v21(root: &Path) -> Result<Meta> {
                 detail: format!("expected {{episode_index, tasks, length}}, got {v}"),
             });
         };
-        let ts = v["tasks"].as_array().map(|a| a.iter().filter_map(|t| t.as_str().map(str::to_string)).collect()).unwrap_or_default();
-        episodes.push(Episode {
-            episode_index: i as usize,
-            length: len as usize,
-            from,
-            to: from + len as usize,
-            tasks: ts,
-        });
+        let ts =
+            v["tasks"].as_array().map(|a| a.iter().filter_map(|t| t.as_str().map(str::to_string)).collect()).unwrap_or_default();
+        episodes.push(Episode { episode_index: i as usize, length: len as usize, from, to: from + len as usize, tasks: ts });
         from += len as usize;
     }
     let stats_path = root.join("meta/stats.json");
@@ -551,10 +528,7 @@ fn read_meta_v21(root: &Path) -> Result<Meta> {
     } else if eps_stats.exists() {
         let mut per: BTreeMap<String, Vec<FeatureStats>> = BTreeMap::new();
         for v in read_jsonl(&eps_stats)? {
-            let s = stats_from_value(&v["stats"]).map_err(|detail| DatasetError::Format {
-                path: eps_stats.clone(),
-                detail,
-            })?;
+            let s = stats_from_value(&v["stats"]).map_err(|detail| DatasetError::Format { path: eps_stats.clone(), detail })?;
             for (k, fs) in s {
                 per.entry(k).or_default().push(fs);
             }

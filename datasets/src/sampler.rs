@@ -102,7 +102,8 @@ pub struct BatchSampler<'a> {
 
 impl<'a> BatchSampler<'a> {
     pub fn new(ds: &'a LeRobotDataset, cfg: SamplerConfig) -> Result<Self> {
-        let views = if cfg.views.is_empty() { ds.image_features().iter().map(|s| s.to_string()).collect() } else { cfg.views.clone() };
+        let views =
+            if cfg.views.is_empty() { ds.image_features().iter().map(|s| s.to_string()).collect() } else { cfg.views.clone() };
         for v in &views {
             if ds.png(v, 0).is_none() {
                 return Err(DatasetError::Frame(format!(
@@ -122,8 +123,8 @@ impl<'a> BatchSampler<'a> {
         }
         let mut frame_ep = vec![(0, 0); ds.num_frames()];
         for (ei, e) in ds.episodes.iter().enumerate() {
-            for g in e.from..e.to {
-                frame_ep[g] = (ei, g - e.from);
+            for (t, slot) in frame_ep[e.from..e.to].iter_mut().enumerate() {
+                *slot = (ei, t);
             }
         }
         let mut s = Self {
@@ -159,10 +160,7 @@ impl<'a> BatchSampler<'a> {
         if !self.cfg.load_images {
             return Ok(Vec::new());
         }
-        self.views
-            .iter()
-            .map(|v| self.ds.image(v, g).map(|(width, height, rgb)| Image { width, height, rgb }))
-            .collect()
+        self.views.iter().map(|v| self.ds.image(v, g).map(|(width, height, rgb)| Image { width, height, rgb })).collect()
     }
 
     /// The sample for global frame index `g`.

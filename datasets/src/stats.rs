@@ -60,11 +60,8 @@ impl FeatureStats {
 
     /// Exact statistics of `rows` samples of width `dim` (row-major).
     pub fn compute(values: &[f32], dim: usize) -> Self {
-        let n = if dim == 0 { 0 } else { values.len() / dim };
-        let mut s = FeatureStats {
-            count: vec![n as f64],
-            ..Default::default()
-        };
+        let n = values.len().checked_div(dim).unwrap_or(0);
+        let mut s = FeatureStats { count: vec![n as f64], ..Default::default() };
         let mut col: Vec<f64> = Vec::with_capacity(n);
         for d in 0..dim {
             col.clear();
@@ -96,17 +93,10 @@ impl FeatureStats {
         };
         let dim = first.mean.len();
         let total: f64 = parts.iter().map(|p| p.count[0]).sum();
-        let mut s = FeatureStats {
-            count: vec![total],
-            ..Default::default()
-        };
+        let mut s = FeatureStats { count: vec![total], ..Default::default() };
         for d in 0..dim {
             let mean = parts.iter().map(|p| p.mean[d] * p.count[0]).sum::<f64>() / total;
-            let var = parts
-                .iter()
-                .map(|p| (p.std[d] * p.std[d] + (p.mean[d] - mean).powi(2)) * p.count[0])
-                .sum::<f64>()
-                / total;
+            let var = parts.iter().map(|p| (p.std[d] * p.std[d] + (p.mean[d] - mean).powi(2)) * p.count[0]).sum::<f64>() / total;
             s.mean.push(mean);
             s.std.push(var.max(0.0).sqrt());
             s.min.push(parts.iter().map(|p| p.min[d]).fold(f64::INFINITY, f64::min));

@@ -24,9 +24,17 @@ use std::sync::Arc;
 #[derive(Debug, Clone)]
 pub enum FrameValue {
     /// RGB8 HWC pixels; encoded to PNG on `add_frame`.
-    Rgb { width: usize, height: usize, data: Vec<u8> },
+    Rgb {
+        width: usize,
+        height: usize,
+        data: Vec<u8>,
+    },
     /// Already-encoded PNG bytes (with their size for checking).
-    Png { width: usize, height: usize, bytes: Vec<u8> },
+    Png {
+        width: usize,
+        height: usize,
+        bytes: Vec<u8>,
+    },
     Floats(Vec<f32>),
     Int(i64),
 }
@@ -114,10 +122,7 @@ impl DatasetWriter {
             columns.push(match f.dtype.as_str() {
                 "image" => Column::Image(Vec::new()),
                 "int64" => Column::Ints(Vec::new()),
-                _ => Column::Floats {
-                    dim: f.width(),
-                    values: Vec::new(),
-                },
+                _ => Column::Floats { dim: f.width(), values: Vec::new() },
             });
         }
         fields.push(Field::new("timestamp", DataType::Float32, true));
@@ -189,7 +194,10 @@ impl DatasetWriter {
                 }
                 ("image", FrameValue::Png { width, height, bytes }) => {
                     if [*height, *width, 3] != f.shape[..] {
-                        return Err(DatasetError::Frame(format!("feature '{name}': expected {:?}, got {height}x{width}", f.shape)));
+                        return Err(DatasetError::Frame(format!(
+                            "feature '{name}': expected {:?}, got {height}x{width}",
+                            f.shape
+                        )));
                     }
                     encoded.push(Some(bytes.clone()));
                 }
@@ -259,10 +267,7 @@ impl DatasetWriter {
     }
 
     fn data_path(&self, file_index: usize) -> PathBuf {
-        self.root.join(format_path(
-            DATA_PATH_V30,
-            &[("chunk_index", file_index / 1000), ("file_index", file_index % 1000)],
-        ))
+        self.root.join(format_path(DATA_PATH_V30, &[("chunk_index", file_index / 1000), ("file_index", file_index % 1000)]))
     }
 
     /// Writes the buffered frames as one episode (one row group). Returns its index.
@@ -437,11 +442,7 @@ impl DatasetWriter {
     }
 
     fn all_feature_names(&self) -> Vec<String> {
-        self.features
-            .iter()
-            .map(|(n, _)| n.clone())
-            .chain(INDEX_FEATURES.iter().map(|s| s.to_string()))
-            .collect()
+        self.features.iter().map(|(n, _)| n.clone()).chain(INDEX_FEATURES.iter().map(|s| s.to_string())).collect()
     }
 }
 
@@ -457,11 +458,7 @@ pub fn stats_json(s: &FeatureStats, is_image: bool) -> Value {
     let mut m = serde_json::Map::new();
     for name in STAT_NAMES {
         let v = s.get(name);
-        let val = if is_image && name != "count" {
-            json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>())
-        } else {
-            json!(v)
-        };
+        let val = if is_image && name != "count" { json!(v.iter().map(|x| json!([[x]])).collect::<Vec<_>>()) } else { json!(v) };
         m.insert(name.to_string(), val);
     }
     Value::Object(m)
@@ -521,7 +518,9 @@ fn write_episodes(path: &Path, eps: &[EpisodeRecord], stat_features: &[String]) 
         Field::new("dataset_from_index", DataType::Int64, true),
         Field::new("dataset_to_index", DataType::Int64, true),
     ];
-    let ints = |f: &dyn Fn(&EpisodeRecord) -> usize| -> ArrayRef { Arc::new(Int64Array::from(eps.iter().map(|e| f(e) as i64).collect::<Vec<_>>())) };
+    let ints = |f: &dyn Fn(&EpisodeRecord) -> usize| -> ArrayRef {
+        Arc::new(Int64Array::from(eps.iter().map(|e| f(e) as i64).collect::<Vec<_>>()))
+    };
     let mut tasks = ListBuilder::new(StringBuilder::new());
     for e in eps {
         for t in &e.tasks {

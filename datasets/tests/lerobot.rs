@@ -108,7 +108,8 @@ fn round_trip_is_exact() {
 #[test]
 fn data_files_roll_over_and_still_read_back() {
     let dir = tempfile::tempdir().unwrap();
-    let features = vec![("observation.state".to_string(), Feature::vector(4, &[])), ("action".to_string(), Feature::vector(4, &[]))];
+    let features =
+        vec![("observation.state".to_string(), Feature::vector(4, &[])), ("action".to_string(), Feature::vector(4, &[]))];
     let mut w = DatasetWriter::create(dir.path(), 10.0, None, features).unwrap();
     w.set_data_file_limit_mb(0.0); // every episode in a new file
     for ep in 0..3 {
@@ -207,7 +208,8 @@ fn to_v21(v3: &Path, v21: &Path) {
     std::fs::create_dir_all(v21.join("meta")).unwrap();
     std::fs::create_dir_all(v21.join("data/chunk-000")).unwrap();
     let f = std::fs::File::open(v3.join("data/chunk-000/file-000.parquet")).unwrap();
-    let batches: Vec<RecordBatch> = ParquetRecordBatchReaderBuilder::try_new(f).unwrap().build().unwrap().map(|b| b.unwrap()).collect();
+    let batches: Vec<RecordBatch> =
+        ParquetRecordBatchReaderBuilder::try_new(f).unwrap().build().unwrap().map(|b| b.unwrap()).collect();
     let all = arrow::compute::concat_batches(&batches[0].schema(), &batches).unwrap();
     for e in &ds.episodes {
         let b = all.slice(e.from, e.length);
@@ -223,7 +225,8 @@ fn to_v21(v3: &Path, v21: &Path) {
     info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet".into();
     info["total_chunks"] = 1.into();
     std::fs::write(v21.join("meta/info.json"), info.to_string()).unwrap();
-    let tasks: String = ds.tasks.iter().enumerate().map(|(i, t)| format!("{}\n", serde_json::json!({"task_index": i, "task": t}))).collect();
+    let tasks: String =
+        ds.tasks.iter().enumerate().map(|(i, t)| format!("{}\n", serde_json::json!({"task_index": i, "task": t}))).collect();
     std::fs::write(v21.join("meta/tasks.jsonl"), tasks).unwrap();
     let eps: String = ds
         .episodes
@@ -330,7 +333,11 @@ fn sampler_epochs_cover_every_frame_and_are_reproducible() {
     assert_ne!(shuffled, seen, "shuffled");
     let mut bad = sampler_cfg(1);
     bad.views = vec!["observation.images.top".into()];
-    assert!(BatchSampler::new(&ds, bad).err().unwrap().to_string().contains("view 'observation.images.top' is not an image feature"));
+    assert!(BatchSampler::new(&ds, bad)
+        .err()
+        .unwrap()
+        .to_string()
+        .contains("view 'observation.images.top' is not an image feature"));
 }
 
 #[test]

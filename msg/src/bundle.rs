@@ -67,20 +67,12 @@ impl<'a> BundleBuilder<'a> {
             });
         }
         if self.entries.iter().any(|e| e.name == name) {
-            return Err(MsgError::Bundle {
-                port: "<outgoing>".into(),
-                detail: format!("entry '{name}' added twice"),
-            });
+            return Err(MsgError::Bundle { port: "<outgoing>".into(), detail: format!("entry '{name}' added twice") });
         }
         let offset = self.len.div_ceil(ALIGN) * ALIGN;
         let bytes = as_bytes(values);
         self.len = offset + bytes.len();
-        self.entries.push(BundleEntry {
-            name: name.into(),
-            dtype: T::DTYPE,
-            shape: shape.to_vec(),
-            offset,
-        });
+        self.entries.push(BundleEntry { name: name.into(), dtype: T::DTYPE, shape: shape.to_vec(), offset });
         self.data.push(bytes);
         Ok(self)
     }
@@ -140,10 +132,7 @@ pub struct Bundle {
 
 impl Bundle {
     pub fn decode(port: &str, array: ArrayRef, params: &MetadataParameters) -> Result<Self, MsgError> {
-        let err = |detail: String| MsgError::Bundle {
-            port: port.into(),
-            detail,
-        };
+        let err = |detail: String| MsgError::Bundle { port: port.into(), detail };
         let missing = |key: &'static str| MsgError::MissingMetadata {
             port: port.into(),
             key,
@@ -183,12 +172,7 @@ impl Bundle {
                 .collect::<Result<Vec<_>, _>>()?;
             d += rank;
             let offset = usize::try_from(offsets[i]).map_err(|_| err(format!("entry '{}': negative offset", names[i])))?;
-            let e = BundleEntry {
-                name: names[i].clone(),
-                dtype,
-                shape,
-                offset,
-            };
+            let e = BundleEntry { name: names[i].clone(), dtype, shape, offset };
             let end = numel(&e.shape)
                 .checked_mul(dtype.size_of().unwrap_or(1))
                 .and_then(|nb| nb.checked_add(offset))
@@ -215,11 +199,7 @@ impl Bundle {
     }
 
     fn bytes(&self) -> &[u8] {
-        self.array
-            .as_any()
-            .downcast_ref::<PrimitiveArray<UInt8Type>>()
-            .map(|a| a.values().as_ref())
-            .unwrap_or(&[])
+        self.array.as_any().downcast_ref::<PrimitiveArray<UInt8Type>>().map(|a| a.values().as_ref()).unwrap_or(&[])
     }
 
     /// The values of one entry, borrowed from the payload when aligned.
@@ -292,9 +272,8 @@ mod tests {
         let mut b = BundleBuilder::new();
         b.push("x", &[100], &v).unwrap();
         let full = b.to_array();
-        let short: ArrayRef = Arc::new(UInt8Array::from(
-            full.as_any().downcast_ref::<UInt8Array>().unwrap().values()[..200].to_vec(),
-        ));
+        let short: ArrayRef =
+            Arc::new(UInt8Array::from(full.as_any().downcast_ref::<UInt8Array>().unwrap().values()[..200].to_vec()));
         let e = Bundle::decode("kv", short, &b.params()).unwrap_err();
         assert_eq!(e.to_string(), "port 'kv': bundle: entry 'x' (f32 [100]) ends at byte 400, the payload has 200");
     }

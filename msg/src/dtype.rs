@@ -25,16 +25,8 @@ pub enum DType {
 }
 
 impl DType {
-    pub const ALL: [DType; 8] = [
-        DType::Float32,
-        DType::Float16,
-        DType::Bfloat16,
-        DType::Uint8,
-        DType::Int64,
-        DType::Bool,
-        DType::Utf8,
-        DType::Bundle,
-    ];
+    pub const ALL: [DType; 8] =
+        [DType::Float32, DType::Float16, DType::Bfloat16, DType::Uint8, DType::Int64, DType::Bool, DType::Utf8, DType::Bundle];
 
     /// The name used in metadata and schema files.
     pub fn name(self) -> &'static str {

@@ -64,22 +64,15 @@ impl ImageMsg {
                 detail: format!("{}x{} rgb8 needs {} bytes, got {}", width, height, width * height * 3, data.len()),
             });
         }
-        Ok(Self {
-            width,
-            height,
-            source_encoding: Encoding::Rgb8,
-            pixels: Pixels::Owned(data),
-        })
+        Ok(Self { width, height, source_encoding: Encoding::Rgb8, pixels: Pixels::Owned(data) })
     }
 
     /// RGB8 bytes, row-major HWC.
     pub fn rgb(&self) -> &[u8] {
         match &self.pixels {
-            Pixels::Shared(a) => a
-                .as_any()
-                .downcast_ref::<PrimitiveArray<UInt8Type>>()
-                .map(|a| a.values().as_ref())
-                .unwrap_or(&[]),
+            Pixels::Shared(a) => {
+                a.as_any().downcast_ref::<PrimitiveArray<UInt8Type>>().map(|a| a.values().as_ref()).unwrap_or(&[])
+            }
             Pixels::Owned(v) => v,
         }
     }
@@ -105,10 +98,7 @@ impl ImageMsg {
 
     /// Decodes an incoming image message.
     pub fn decode(port: &str, array: ArrayRef, params: &MetadataParameters) -> Result<Self, MsgError> {
-        let err = |detail: String| MsgError::Image {
-            port: port.into(),
-            detail,
-        };
+        let err = |detail: String| MsgError::Image { port: port.into(), detail };
         let bytes = array
             .as_any()
             .downcast_ref::<PrimitiveArray<UInt8Type>>()
@@ -124,7 +114,8 @@ impl ImageMsg {
             key: "encoding",
             hint: "rgb8, bgr8, jpeg or png",
         })?;
-        let encoding = Encoding::parse(enc_s).ok_or_else(|| err(format!("unsupported encoding {enc_s:?} (expected rgb8, bgr8, jpeg or png)")))?;
+        let encoding = Encoding::parse(enc_s)
+            .ok_or_else(|| err(format!("unsupported encoding {enc_s:?} (expected rgb8, bgr8, jpeg or png)")))?;
         let dims = |key: &'static str| -> Result<Option<usize>, MsgError> {
             match meta::get_int(params, port, key)? {
                 None => Ok(None),
@@ -157,14 +148,7 @@ impl ImageMsg {
                     }
                 };
                 if bytes.len() != w * h * 3 {
-                    return Err(err(format!(
-                        "{} {}x{} needs {} bytes, got {}",
-                        encoding.name(),
-                        w,
-                        h,
-                        w * h * 3,
-                        bytes.len()
-                    )));
+                    return Err(err(format!("{} {}x{} needs {} bytes, got {}", encoding.name(), w, h, w * h * 3, bytes.len())));
                 }
                 let pixels = if encoding == Encoding::Rgb8 {
                     Pixels::Shared(array.clone())
@@ -175,12 +159,7 @@ impl ImageMsg {
                     }
                     Pixels::Owned(v)
                 };
-                Ok(Self {
-                    width: w,
-                    height: h,
-                    source_encoding: encoding,
-                    pixels,
-                })
+                Ok(Self { width: w, height: h, source_encoding: encoding, pixels })
             }
             Encoding::Png | Encoding::Jpeg => {
                 let (width, height, rgb) = if encoding == Encoding::Png {
@@ -193,12 +172,7 @@ impl ImageMsg {
                         return Err(err(format!("metadata says {w}x{h}, the {} is {width}x{height}", encoding.name())));
                     }
                 }
-                Ok(Self {
-                    width,
-                    height,
-                    source_encoding: encoding,
-                    pixels: Pixels::Owned(rgb),
-                })
+                Ok(Self { width, height, source_encoding: encoding, pixels: Pixels::Owned(rgb) })
             }
         }
     }

@@ -31,22 +31,16 @@ pub fn get_str<'a>(params: &'a MetadataParameters, port: &str, key: &'static str
     match params.get(key) {
         None => Ok(None),
         Some(Parameter::String(s)) => Ok(Some(s.as_str())),
-        Some(other) => Err(MsgError::BadMetadata {
-            port: port.to_string(),
-            key,
-            detail: format!("expected a string, got {}", kind(other)),
-        }),
+        Some(other) => {
+            Err(MsgError::BadMetadata { port: port.to_string(), key, detail: format!("expected a string, got {}", kind(other)) })
+        }
     }
 }
 
 /// Reads a list of non-negative integers (`shape`). Accepts a dora `ListInt`,
 /// or a string like `"[10, 4]"` / `"10x4"` for senders that can only send text.
 pub fn get_dims(params: &MetadataParameters, port: &str, key: &'static str) -> Result<Option<Vec<usize>>, MsgError> {
-    let bad = |detail: String| MsgError::BadMetadata {
-        port: port.to_string(),
-        key,
-        detail,
-    };
+    let bad = |detail: String| MsgError::BadMetadata { port: port.to_string(), key, detail };
     let raw: Vec<i64> = match params.get(key) {
         None => return Ok(None),
         Some(Parameter::ListInt(v)) => v.clone(),

@@ -67,11 +67,7 @@ pub struct Outputs<'s> {
 
 impl<'s> Outputs<'s> {
     pub fn new(schema: &'s NodeSchema, bindings: &'s Bindings) -> Self {
-        Self {
-            schema,
-            bindings,
-            pending: Vec::new(),
-        }
+        Self { schema, bindings, pending: Vec::new() }
     }
 
     fn spec(&self, port: &str) -> Result<&PortSpec, MsgError> {
@@ -103,11 +99,7 @@ impl<'s> Outputs<'s> {
     pub fn text(&mut self, port: &str, lines: &[&str], extra: &MetadataParameters) -> Result<(), MsgError> {
         let spec = self.spec(port)?;
         if spec.dtype != DType::Utf8 {
-            return Err(MsgError::Mismatch {
-                port: port.into(),
-                expected: spec.display(self.bindings),
-                got: "utf8".into(),
-            });
+            return Err(MsgError::Mismatch { port: port.into(), expected: spec.display(self.bindings), got: "utf8".into() });
         }
         self.pending.push((port.into(), Outgoing::Array(extra.clone(), encode_text(lines))));
         Ok(())
@@ -116,11 +108,7 @@ impl<'s> Outputs<'s> {
     pub fn bundle(&mut self, port: &str, b: &BundleBuilder<'_>, extra: &MetadataParameters) -> Result<(), MsgError> {
         let spec = self.spec(port)?;
         if spec.dtype != DType::Bundle {
-            return Err(MsgError::Mismatch {
-                port: port.into(),
-                expected: spec.display(self.bindings),
-                got: "bundle".into(),
-            });
+            return Err(MsgError::Mismatch { port: port.into(), expected: spec.display(self.bindings), got: "bundle".into() });
         }
         let mut buf = vec![0u8; b.byte_len()];
         b.write_into(&mut buf);
@@ -192,13 +180,7 @@ impl<Op: Operator> Dispatcher<Op> {
             ),
             _ => None,
         };
-        Ok(Self {
-            op,
-            schema,
-            bindings,
-            counters: Counters::default(),
-            reject_log,
-        })
+        Ok(Self { op, schema, bindings, counters: Counters::default(), reject_log })
     }
 
     /// Decodes a message for `port` according to the schema.
@@ -294,7 +276,8 @@ pub fn decode_for(
 
 /// Installs the tracing subscriber used by every unimpa binary (stderr, `RUST_LOG`).
 pub fn init_tracing() {
-    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let filter =
+        tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
     let _ = tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).try_init();
 }
 

@@ -73,20 +73,10 @@ pub struct PortSpec {
 
 impl PortSpec {
     pub fn tensor(dtype: DType, shape: &[Dim]) -> Self {
-        Self {
-            dtype,
-            shape: shape.to_vec(),
-            encoding: None,
-            required: true,
-            allow_nonfinite: false,
-            description: None,
-        }
+        Self { dtype, shape: shape.to_vec(), encoding: None, required: true, allow_nonfinite: false, description: None }
     }
     pub fn image(height: Dim, width: Dim) -> Self {
-        Self {
-            encoding: Some("rgb8".into()),
-            ..Self::tensor(DType::Uint8, &[height, width, Dim::Fixed(3)])
-        }
+        Self { encoding: Some("rgb8".into()), ..Self::tensor(DType::Uint8, &[height, width, Dim::Fixed(3)]) }
     }
     pub fn text() -> Self {
         Self::tensor(DType::Utf8, &[])
@@ -193,20 +183,10 @@ pub enum SchemaError {
 
 impl NodeSchema {
     pub fn new(node: &str, description: &str) -> Self {
-        Self {
-            node: node.into(),
-            description: description.into(),
-            ..Default::default()
-        }
+        Self { node: node.into(), description: description.into(), ..Default::default() }
     }
     pub fn param(mut self, sym: &str, env: Option<&str>, default: Option<usize>) -> Self {
-        self.params.insert(
-            sym.into(),
-            ParamSpec {
-                env: env.map(str::to_string),
-                default,
-            },
-        );
+        self.params.insert(sym.into(), ParamSpec { env: env.map(str::to_string), default });
         self
     }
     pub fn input(mut self, name: &str, spec: PortSpec) -> Self {
@@ -291,11 +271,7 @@ pub fn unify(out: &PortSpec, out_b: &Bindings, inp: &PortSpec, in_b: &Bindings) 
         return Ok(());
     }
     if out.shape.len() != inp.shape.len() {
-        return Err(format!(
-            "rank mismatch: output is {}, input expects {}",
-            out.display(out_b),
-            inp.display(in_b)
-        ));
+        return Err(format!("rank mismatch: output is {}, input expects {}", out.display(out_b), inp.display(in_b)));
     }
     // Free symbols on either side may take any value, but consistently.
     let mut free_out: BTreeMap<&str, usize> = BTreeMap::new();

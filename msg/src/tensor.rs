@@ -115,12 +115,7 @@ impl TensorMsg {
         }
         let native = T::to_native(values);
         let array: PrimitiveArray<T::Arrow> = PrimitiveArray::new(ScalarBuffer::from(native), None);
-        Ok(Self {
-            dtype: T::DTYPE,
-            shape: shape.to_vec(),
-            name: None,
-            array: Arc::new(array),
-        })
+        Ok(Self { dtype: T::DTYPE, shape: shape.to_vec(), name: None, array: Arc::new(array) })
     }
 
     pub fn from_bools(shape: &[usize], values: &[bool]) -> Result<Self, MsgError> {
@@ -132,12 +127,7 @@ impl TensorMsg {
                 got: values.len(),
             });
         }
-        Ok(Self {
-            dtype: DType::Bool,
-            shape: shape.to_vec(),
-            name: None,
-            array: Arc::new(BooleanArray::from(values.to_vec())),
-        })
+        Ok(Self { dtype: DType::Bool, shape: shape.to_vec(), name: None, array: Arc::new(BooleanArray::from(values.to_vec())) })
     }
 
     pub fn with_name(mut self, name: impl Into<String>) -> Self {
@@ -162,9 +152,7 @@ impl TensorMsg {
     }
 
     /// From any ndarray (one copy only if the array is not in standard layout).
-    pub fn from_ndarray<T: Element, S: ndarray::Data<Elem = T>, D: ndarray::Dimension>(
-        a: &ndarray::ArrayBase<S, D>,
-    ) -> Self {
+    pub fn from_ndarray<T: Element, S: ndarray::Data<Elem = T>, D: ndarray::Dimension>(a: &ndarray::ArrayBase<S, D>) -> Self {
         let shape = a.shape().to_vec();
         let values: Vec<T> = a.iter().copied().collect();
         Self::from_vec(&shape, values).expect("ndarray shape matches its element count")
@@ -240,14 +228,11 @@ impl TensorMsg {
             });
         }
         if array.null_count() > 0 {
-            return Err(MsgError::Nulls {
-                port: port.into(),
-                count: array.null_count(),
-            });
+            return Err(MsgError::Nulls { port: port.into(), count: array.null_count() });
         }
         let elem_count = if raw_bytes {
             let size = dtype.size_of().unwrap_or(1);
-            if array.len() % size != 0 {
+            if !array.len().is_multiple_of(size) {
                 return Err(MsgError::Mismatch {
                     port: port.into(),
                     expected: format!("raw payload of whole {} elements ({size} bytes each)", dtype.name()),
@@ -270,12 +255,7 @@ impl TensorMsg {
             }
         };
         if numel(&shape) != elem_count {
-            return Err(MsgError::ElementCount {
-                port: port.into(),
-                expected: numel(&shape),
-                shape,
-                got: elem_count,
-            });
+            return Err(MsgError::ElementCount { port: port.into(), expected: numel(&shape), shape, got: elem_count });
         }
         let name = meta::get_str(params, port, meta::NAME)?.map(str::to_string);
         let msg = Self { dtype, shape, name, array };
@@ -289,11 +269,7 @@ impl TensorMsg {
         fn scan<T: Element>(v: &[T], port: &str) -> Result<(), MsgError> {
             match v.iter().position(|x| !x.is_finite()) {
                 None => Ok(()),
-                Some(i) => Err(MsgError::NonFinite {
-                    port: port.into(),
-                    index: i,
-                    value: v[i].to_f32(),
-                }),
+                Some(i) => Err(MsgError::NonFinite { port: port.into(), index: i, value: v[i].to_f32() }),
             }
         }
         match self.dtype {
@@ -332,15 +308,11 @@ impl TensorMsg {
 
     /// Bool tensors (bit-packed in Arrow, so this copies).
     pub fn bools(&self) -> Result<Vec<bool>, MsgError> {
-        let a = self
-            .array
-            .as_any()
-            .downcast_ref::<BooleanArray>()
-            .ok_or_else(|| MsgError::Mismatch {
-                port: self.name.clone().unwrap_or_default(),
-                expected: "dtype bool".into(),
-                got: format!("dtype {}", self.dtype),
-            })?;
+        let a = self.array.as_any().downcast_ref::<BooleanArray>().ok_or_else(|| MsgError::Mismatch {
+            port: self.name.clone().unwrap_or_default(),
+            expected: "dtype bool".into(),
+            got: format!("dtype {}", self.dtype),
+        })?;
         Ok(a.iter().map(|v| v.unwrap_or(false)).collect())
     }
 
@@ -364,7 +336,9 @@ impl TensorMsg {
         match self.dtype {
             DType::Float32 => candle_core::Tensor::from_slice(&self.values::<f32>().map_err(err)?, self.shape.as_slice(), device),
             DType::Float16 => candle_core::Tensor::from_slice(&self.values::<f16>().map_err(err)?, self.shape.as_slice(), device),
-            DType::Bfloat16 => candle_core::Tensor::from_slice(&self.values::<bf16>().map_err(err)?, self.shape.as_slice(), device),
+            DType::Bfloat16 => {
+                candle_core::Tensor::from_slice(&self.values::<bf16>().map_err(err)?, self.shape.as_slice(), device)
+            }
             DType::Uint8 => candle_core::Tensor::from_slice(&self.values::<u8>().map_err(err)?, self.shape.as_slice(), device),
             DType::Int64 => candle_core::Tensor::from_slice(&self.values::<i64>().map_err(err)?, self.shape.as_slice(), device),
             DType::Bool => {
@@ -380,7 +354,7 @@ impl TensorMsg {
 pub(crate) fn cast_bytes<T: Element>(bytes: &[u8]) -> Cow<'_, [T]> {
     let size = std::mem::size_of::<T>();
     let n = bytes.len() / size;
-    if (bytes.as_ptr() as usize) % std::mem::align_of::<T>() == 0 {
+    if (bytes.as_ptr() as usize).is_multiple_of(std::mem::align_of::<T>()) {
         // SAFETY: alignment checked above; every bit pattern is a valid value
         // for the element types implementing `Element` (f32, f16, bf16, u8, i64).
         Cow::Borrowed(unsafe { std::slice::from_raw_parts(bytes.as_ptr() as *const T, n) })
@@ -399,10 +373,7 @@ pub(crate) fn cast_bytes<T: Element>(bytes: &[u8]) -> Cow<'_, [T]> {
 pub fn decode_text(port: &str, array: &ArrayRef) -> Result<Vec<String>, MsgError> {
     if let Some(s) = array.as_any().downcast_ref::<StringArray>() {
         if s.null_count() > 0 {
-            return Err(MsgError::Nulls {
-                port: port.into(),
-                count: s.null_count(),
-            });
+            return Err(MsgError::Nulls { port: port.into(), count: s.null_count() });
         }
         return Ok(s.iter().map(|v| v.unwrap_or_default().to_string()).collect());
     }
@@ -410,13 +381,11 @@ pub fn decode_text(port: &str, array: &ArrayRef) -> Result<Vec<String>, MsgError
         return Ok(s.iter().map(|v| v.unwrap_or_default().to_string()).collect());
     }
     if let Some(b) = array.as_any().downcast_ref::<PrimitiveArray<UInt8Type>>() {
-        return std::str::from_utf8(b.values())
-            .map(|s| vec![s.to_string()])
-            .map_err(|e| MsgError::Mismatch {
-                port: port.into(),
-                expected: "utf8 text".into(),
-                got: format!("bytes that are not UTF-8 ({e})"),
-            });
+        return std::str::from_utf8(b.values()).map(|s| vec![s.to_string()]).map_err(|e| MsgError::Mismatch {
+            port: port.into(),
+            expected: "utf8 text".into(),
+            got: format!("bytes that are not UTF-8 ({e})"),
+        });
     }
     Err(MsgError::ArrowType {
         port: port.into(),

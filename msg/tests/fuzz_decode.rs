@@ -39,7 +39,8 @@ fn param() -> impl Strategy<Value = Parameter> {
         .prop_map(Parameter::String),
         prop::collection::vec(prop_oneof![any::<i64>(), -2i64..9, Just(i64::MAX)], 0..5).prop_map(Parameter::ListInt),
         prop::collection::vec(any::<f64>(), 0..4).prop_map(Parameter::ListFloat),
-        prop::collection::vec(prop_oneof![Just("float32".to_string()), Just("x".to_string())], 0..4).prop_map(Parameter::ListString),
+        prop::collection::vec(prop_oneof![Just("float32".to_string()), Just("x".to_string())], 0..4)
+            .prop_map(Parameter::ListString),
     ]
 }
 

@@ -258,7 +258,10 @@ impl Operator for Recorder {
         let params = input.params;
         match (input.port, input.payload) {
             ("episode", Payload::Text(lines)) => {
-                let event = get_str(params, "episode", "event")?.map(str::to_string).or_else(|| lines.first().cloned()).unwrap_or_default();
+                let event = get_str(params, "episode", "event")?
+                    .map(str::to_string)
+                    .or_else(|| lines.first().cloned())
+                    .unwrap_or_default();
                 let e = get_int(params, "episode", "episode")?.context("episode event without 'episode' metadata")?;
                 match event.as_str() {
                     "reset" => {
@@ -273,10 +276,7 @@ impl Operator for Recorder {
                         let steps = get_int(params, "episode", "steps")?.context("done event without 'steps'")?;
                         let success = matches!(params.get("success"), Some(unimpa_msg::Parameter::Bool(true)));
                         if let Some(ep) = self.episode(e) {
-                            ep.done = Some(Done {
-                                success,
-                                steps: steps.max(0) as usize,
-                            });
+                            ep.done = Some(Done { success, steps: steps.max(0) as usize });
                         }
                     }
                     "end_of_run" => self.end_of_run = true,
