@@ -266,6 +266,26 @@ mod tests {
         assert!(got.get::<f32>("layer.0.k").unwrap_err().to_string().contains("is bfloat16, read as float32"));
     }
 
+    /// The `paper` preset's per-step prefix cache: 18 layers x (K, V) x
+    /// 1000 tokens x 256 (head dim, 1 K/V head), bf16 = 18.4 MB in one message.
+    #[test]
+    fn paper_sized_kv_cache_is_one_zero_copy_message() {
+        let per = 1000 * 256;
+        let data: Vec<bf16> = (0..per).map(|i| bf16::from_f32((i % 97) as f32)).collect();
+        let mut b = BundleBuilder::new();
+        let names: Vec<String> = (0..18).flat_map(|l| [format!("layer.{l}.k"), format!("layer.{l}.v")]).collect();
+        for n in &names {
+            b.push(n, &[1, 1000, 256], &data).unwrap();
+        }
+        assert_eq!(b.byte_len(), 36 * per * 2);
+        let got = Bundle::decode("prefix_kv", b.to_array(), &b.params()).unwrap();
+        assert_eq!(got.entries.len(), 36);
+        let (shape, v) = got.get::<bf16>("layer.17.v").unwrap();
+        assert_eq!(shape, &[1, 1000, 256]);
+        assert!(matches!(v, Cow::Borrowed(_)), "read in place");
+        assert_eq!(v[12345], data[12345]);
+    }
+
     #[test]
     fn truncated_payload_is_refused() {
         let v = vec![1f32; 100];

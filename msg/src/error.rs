@@ -23,8 +23,8 @@ pub enum MsgError {
     Image { port: String, detail: String },
     #[error("port '{port}': bundle: {detail}")]
     Bundle { port: String, detail: String },
-    #[error("unknown input port '{port}' (the schema of node '{node}' has: {known})")]
-    UnknownPort { node: String, port: String, known: String },
+    #[error("unknown {dir} port '{port}' (the schema of node '{node}' has: {known})")]
+    UnknownPort { dir: &'static str, node: String, port: String, known: String },
 }
 
 impl MsgError {

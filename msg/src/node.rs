@@ -54,24 +54,56 @@ pub struct Input<'a> {
 /// A message an operator wants to send.
 pub enum Outgoing {
     Array(MetadataParameters, ArrayRef),
-    /// A bundle written in place into dora's shared memory.
+    /// Raw bytes (a bundle), when no live sink was available.
     Raw(MetadataParameters, Vec<u8>),
 }
 
-/// Outputs collected during one callback; the runner sends them afterwards.
+/// Something that can send a raw payload by letting the caller write it in
+/// place (dora's `send_output_raw` writes straight into shared memory).
+pub trait RawSink {
+    fn send_raw(
+        &mut self,
+        port: &str,
+        params: MetadataParameters,
+        len: usize,
+        write: &mut dyn FnMut(&mut [u8]),
+    ) -> Result<(), String>;
+}
+
+impl RawSink for DoraNode {
+    fn send_raw(
+        &mut self,
+        port: &str,
+        params: MetadataParameters,
+        len: usize,
+        write: &mut dyn FnMut(&mut [u8]),
+    ) -> Result<(), String> {
+        self.send_output_raw(DataId::from(port.to_string()), params, len, |buf| write(buf)).map_err(|e| e.to_string())
+    }
+}
+
+/// Outputs of one callback. Arrays are collected and sent by the runner
+/// afterwards; bundles go straight into the sink when there is one (one copy
+/// of each tensor, into shared memory), else they are collected as bytes.
 pub struct Outputs<'s> {
     schema: &'s NodeSchema,
     bindings: &'s Bindings,
     pending: Vec<(String, Outgoing)>,
+    sink: Option<&'s mut dyn RawSink>,
 }
 
 impl<'s> Outputs<'s> {
     pub fn new(schema: &'s NodeSchema, bindings: &'s Bindings) -> Self {
-        Self { schema, bindings, pending: Vec::new() }
+        Self { schema, bindings, pending: Vec::new(), sink: None }
+    }
+
+    pub fn with_sink(schema: &'s NodeSchema, bindings: &'s Bindings, sink: Option<&'s mut dyn RawSink>) -> Self {
+        Self { schema, bindings, pending: Vec::new(), sink }
     }
 
     fn spec(&self, port: &str) -> Result<&PortSpec, MsgError> {
         self.schema.outputs.get(port).ok_or_else(|| MsgError::UnknownPort {
+            dir: "output",
             node: self.schema.node.clone(),
             port: port.into(),
             known: self.schema.outputs.keys().cloned().collect::<Vec<_>>().join(", "),
@@ -110,12 +142,19 @@ impl<'s> Outputs<'s> {
         if spec.dtype != DType::Bundle {
             return Err(MsgError::Mismatch { port: port.into(), expected: spec.display(self.bindings), got: "bundle".into() });
         }
-        let mut buf = vec![0u8; b.byte_len()];
-        b.write_into(&mut buf);
         let mut p = extra.clone();
         p.extend(b.params());
-        self.pending.push((port.into(), Outgoing::Raw(p, buf)));
-        Ok(())
+        match self.sink.as_mut() {
+            Some(sink) => sink
+                .send_raw(port, p, b.byte_len(), &mut |buf| b.write_into(buf))
+                .map_err(|e| MsgError::Bundle { port: port.into(), detail: format!("send failed: {e}") }),
+            None => {
+                let mut buf = vec![0u8; b.byte_len()];
+                b.write_into(&mut buf);
+                self.pending.push((port.into(), Outgoing::Raw(p, buf)));
+                Ok(())
+            }
+        }
     }
 
     pub fn take(&mut self) -> Vec<(String, Outgoing)> {
@@ -186,6 +225,7 @@ impl<Op: Operator> Dispatcher<Op> {
     /// Decodes a message for `port` according to the schema.
     pub fn decode(&self, port: &str, array: ArrayRef, params: &MetadataParameters) -> Result<Payload, MsgError> {
         let spec = self.schema.inputs.get(port).ok_or_else(|| MsgError::UnknownPort {
+            dir: "input",
             node: self.schema.node.clone(),
             port: port.into(),
             known: self.schema.inputs.keys().cloned().collect::<Vec<_>>().join(", "),
@@ -210,6 +250,17 @@ impl<Op: Operator> Dispatcher<Op> {
 
     /// Handles one input; returns the outputs to send. Never panics on bad data.
     pub fn handle(&mut self, port: &str, array: ArrayRef, params: &MetadataParameters) -> Vec<(String, Outgoing)> {
+        self.handle_with(port, array, params, None)
+    }
+
+    /// [`handle`](Self::handle), with a live sink for in-place bundle sends.
+    pub fn handle_with<'a>(
+        &'a mut self,
+        port: &str,
+        array: ArrayRef,
+        params: &MetadataParameters,
+        sink: Option<&'a mut (dyn RawSink + 'a)>,
+    ) -> Vec<(String, Outgoing)> {
         tracing::trace!(port, episode = ?params.get("episode"), step = ?params.get("step"), len = array.len(), "input");
         let payload = match self.decode(port, array, params) {
             Ok(p) => p,
@@ -219,7 +270,7 @@ impl<Op: Operator> Dispatcher<Op> {
             }
         };
         *self.counters.accepted.entry(port.into()).or_default() += 1;
-        let mut out = Outputs::new(&self.schema, &self.bindings);
+        let mut out = Outputs::with_sink(&self.schema, &self.bindings, sink);
         let res = self.op.on_input(Input { port, payload, params }, &mut out);
         let pending = out.take();
         if let Err(e) = res {
@@ -312,7 +363,7 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
     while let Some(event) = events.recv() {
         match event {
             Event::Input { id, metadata, data } => {
-                let outs = disp.handle(id.as_str(), data.into_inner(), &metadata.parameters);
+                let outs = disp.handle_with(id.as_str(), data.into_inner(), &metadata.parameters, Some(&mut node));
                 send(&mut node, outs);
             }
             Event::InputClosed { id } => {
@@ -330,4 +381,51 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
     let c = &disp.counters;
     tracing::info!(accepted = ?c.accepted, rejected = ?c.rejected, failed = ?c.failed, "node finished");
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::schema::PortSpec;
+
+    struct Capture(Vec<(String, MetadataParameters, Vec<u8>)>);
+    impl RawSink for Capture {
+        fn send_raw(
+            &mut self,
+            port: &str,
+            params: MetadataParameters,
+            len: usize,
+            write: &mut dyn FnMut(&mut [u8]),
+        ) -> Result<(), String> {
+            let mut buf = vec![0xAAu8; len];
+            write(&mut buf);
+            self.0.push((port.into(), params, buf));
+            Ok(())
+        }
+    }
+
+    #[test]
+    fn bundles_are_written_into_the_sink_in_place_and_checked_outputs_refuse_bad_ports() {
+        let schema = NodeSchema::new("t", "")
+            .output("kv", PortSpec::tensor(DType::Bundle, &[]))
+            .output("a", PortSpec::tensor(DType::Float32, &[crate::Dim::Fixed(2)]));
+        let b = Bindings::new();
+        let mut cap = Capture(Vec::new());
+        let k = [1f32, 2., 3.];
+        let mut bb = BundleBuilder::new();
+        bb.push("k", &[3], &k).unwrap();
+        {
+            let mut out = Outputs::with_sink(&schema, &b, Some(&mut cap));
+            out.bundle("kv", &bb, &MetadataParameters::new()).unwrap();
+            assert!(out.take().is_empty(), "sent through the sink, nothing pending");
+            let e = out.tensor("a", &TensorMsg::from_vec(&[3], vec![0f32; 3]).unwrap(), &MetadataParameters::new()).unwrap_err();
+            assert_eq!(e.to_string(), "port 'a': expected f32 [2], got f32 [3]");
+            let e = out.text("nope", &["x"], &MetadataParameters::new()).unwrap_err();
+            assert_eq!(e.to_string(), "unknown output port 'nope' (the schema of node 't' has: a, kv)");
+        }
+        let (port, params, bytes) = &cap.0[0];
+        assert_eq!(port, "kv");
+        let got = Bundle::decode("kv", std::sync::Arc::new(arrow::array::UInt8Array::from(bytes.clone())), params).unwrap();
+        assert_eq!(&*got.get::<f32>("k").unwrap().1, &k);
+    }
 }
