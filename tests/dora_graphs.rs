@@ -199,3 +199,20 @@ fn data_generate_command_records_and_refuses_to_overwrite() {
     assert!(!second.status.success());
     assert!(String::from_utf8_lossy(&second.stderr).contains("a dataset already exists there"));
 }
+
+#[test]
+fn dora_validate_strict_types_accepts_every_shipped_graph() {
+    require_dora();
+    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("graphs/data")).unwrap().map(|e| e.unwrap().path()).collect();
+    files.push(root().join("tests/graphs/record-with-faults.yml"));
+    for f in files.iter().filter(|p| p.extension().is_some_and(|x| x == "yml")) {
+        let out = Command::new("dora").args(["validate", "--strict-types", "--offline"]).arg(f).output().unwrap();
+        assert!(
+            out.status.success(),
+            "{}: {}{}",
+            f.display(),
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+}

@@ -96,6 +96,8 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
     println!("{} episodes run, {kept} kept, {} dropped (failed or incomplete demonstrations)", done, done - kept);
     let ds = LeRobotDataset::open(&out_abs)?;
     print_info(&ds);
+    // The derived graph and dora's logs are kept only when something failed.
+    let _ = std::fs::remove_dir_all(&work);
     Ok(())
 }
 
