@@ -4,5 +4,5 @@
 use unimpa_msg::{NodeSchema, Operator};
 
 pub fn schemas() -> Vec<NodeSchema> {
-    vec![dataset_recorder::Recorder::schema()]
+    vec![dataset_recorder::Recorder::schema(), chunk_broker::ChunkBroker::schema()]
 }

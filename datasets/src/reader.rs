@@ -354,7 +354,8 @@ impl LeRobotDataset {
 
 type Meta = (Vec<Episode>, Vec<String>, BTreeMap<String, FeatureStats>);
 
-fn parse_stats_json(path: &Path) -> Result<BTreeMap<String, FeatureStats>> {
+/// Reads a LeRobot `stats.json` (image stats flattened per channel).
+pub fn read_stats_json(path: &Path) -> Result<BTreeMap<String, FeatureStats>> {
     let text = std::fs::read_to_string(path).map_err(|e| DatasetError::io(path, e))?;
     let v: Value =
         serde_json::from_str(&text).map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: e.to_string() })?;
@@ -476,7 +477,7 @@ fn read_meta_v30(root: &Path) -> Result<Meta> {
     }
     episodes.sort_by_key(|e| e.episode_index);
     let stats_path = root.join("meta/stats.json");
-    let stats = if stats_path.exists() { parse_stats_json(&stats_path)? } else { BTreeMap::new() };
+    let stats = if stats_path.exists() { read_stats_json(&stats_path)? } else { BTreeMap::new() };
     Ok((episodes, tasks, stats))
 }
 
@@ -524,7 +525,7 @@ fn read_meta_v21(root: &Path) -> Result<Meta> {
     let stats_path = root.join("meta/stats.json");
     let eps_stats = root.join("meta/episodes_stats.jsonl");
     let stats = if stats_path.exists() {
-        parse_stats_json(&stats_path)?
+        read_stats_json(&stats_path)?
     } else if eps_stats.exists() {
         let mut per: BTreeMap<String, Vec<FeatureStats>> = BTreeMap::new();
         for v in read_jsonl(&eps_stats)? {

@@ -1,0 +1,261 @@
+//! `chunk-broker`: turns action chunks `A_t = [a_t .. a_{t+K-1}]` from the
+//! policy into one action per control step.
+//!
+//! Every observation (`state`, with `episode`/`step` metadata) is a control
+//! tick. The broker answers it with the next action of the current chunk, or,
+//! when `REPLAN_STEPS` actions of the chunk have been executed (openpi's
+//! LIBERO client uses 5) or the chunk is used up, sends `plan_request` for
+//! that step and answers with the first action of the chunk that comes back.
+//! With `ENSEMBLE` = `m` > 0, the action for a step is the weighted mean over
+//! every stored chunk that covers it, weights `exp(-m * age)` with age 0 for
+//! the oldest chunk (ACT's temporal ensembling).
+//!
+//! Actions are un-normalised with the dataset statistics (`STATS`: a
+//! LeRobot dataset dir or its `meta/stats.json`; `NORM`: `mean_std`,
+//! `quantile` or `identity`), clipped to `[ACTION_LOW, ACTION_HIGH]`, and a
+//! non-finite result is never sent: the last safe action is held instead.
+
+use anyhow::{bail, Context};
+use std::collections::VecDeque;
+use std::path::Path;
+use unimpa_datasets::{FeatureStats, NormMode, Normalizer};
+use unimpa_msg::meta::{carry_ids, get_int, get_str};
+use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec, TensorMsg};
+
+/// One received chunk: the step it starts at and its [K, D] actions (un-normalised).
+#[derive(Debug, Clone)]
+struct Chunk {
+    t0: i64,
+    actions: Vec<f32>,
+}
+
+pub struct ChunkBroker {
+    k: usize,
+    d: usize,
+    replan: usize,
+    ensemble: f32,
+    norm: Option<Normalizer>,
+    low: f32,
+    high: f32,
+    episode: Option<i64>,
+    chunks: VecDeque<Chunk>,
+    /// The tick waiting for a chunk: (episode, step, the tick's metadata).
+    pending: Option<(i64, i64, MetadataParameters)>,
+    last_safe: Vec<f32>,
+    pub sent: usize,
+    pub held: usize,
+}
+
+fn load_stats(path: &str, feature: &str) -> anyhow::Result<FeatureStats> {
+    let p = Path::new(path);
+    if p.is_dir() {
+        let ds = unimpa_datasets::LeRobotDataset::open(p)?;
+        return ds.stats.get(feature).cloned().with_context(|| format!("STATS={path}: no stats for feature '{feature}'"));
+    }
+    let all = unimpa_datasets::reader::read_stats_json(p)?;
+    all.get(feature).cloned().with_context(|| format!("STATS={path}: no entry '{feature}'"))
+}
+
+impl ChunkBroker {
+    fn action_for(&self, t: i64) -> Option<Vec<f32>> {
+        let covering: Vec<&Chunk> = self.chunks.iter().filter(|c| t >= c.t0 && ((t - c.t0) as usize) < self.k).collect();
+        let newest = *covering.last()?;
+        if self.ensemble <= 0.0 {
+            let i = (t - newest.t0) as usize;
+            return Some(newest.actions[i * self.d..(i + 1) * self.d].to_vec());
+        }
+        let mut acc = vec![0.0f32; self.d];
+        let mut wsum = 0.0f32;
+        for (age, c) in covering.iter().enumerate() {
+            let w = (-self.ensemble * age as f32).exp();
+            let i = (t - c.t0) as usize;
+            for (a, v) in acc.iter_mut().zip(&c.actions[i * self.d..(i + 1) * self.d]) {
+                *a += w * v;
+            }
+            wsum += w;
+        }
+        Some(acc.into_iter().map(|a| a / wsum).collect())
+    }
+
+    /// Clips to the limits; a non-finite action is replaced by the last safe one.
+    fn make_safe(&mut self, mut a: Vec<f32>) -> Vec<f32> {
+        if a.iter().any(|v| !v.is_finite()) {
+            tracing::error!("non-finite action {a:?}: holding the last safe action");
+            self.held += 1;
+            return self.last_safe.clone();
+        }
+        for v in &mut a {
+            *v = v.clamp(self.low, self.high);
+        }
+        self.last_safe = a.clone();
+        a
+    }
+
+    fn send_action(&mut self, a: Vec<f32>, tick: &MetadataParameters, out: &mut Outputs) -> anyhow::Result<()> {
+        let a = self.make_safe(a);
+        let mut meta = MetadataParameters::new();
+        carry_ids(tick, &mut meta);
+        out.tensor("action", &TensorMsg::from_vec(&[self.d], a)?, &meta)?;
+        self.sent += 1;
+        Ok(())
+    }
+
+    fn on_tick(&mut self, e: i64, t: i64, tick: &MetadataParameters, out: &mut Outputs) -> anyhow::Result<()> {
+        if self.episode != Some(e) {
+            self.episode = Some(e);
+            self.chunks.clear();
+            self.pending = None;
+            self.last_safe = vec![0.0; self.d];
+        }
+        let newest_ok = self.chunks.back().is_some_and(|c| t >= c.t0 && ((t - c.t0) as usize) < self.replan.min(self.k));
+        if newest_ok {
+            if let Some(a) = self.action_for(t) {
+                return self.send_action(a, tick, out);
+            }
+        }
+        if let Some((pe, pt, _)) = &self.pending {
+            tracing::warn!(episode = pe, step = pt, "tick {t} arrived while step {pt} still waits for a chunk");
+        }
+        let mut meta = MetadataParameters::new();
+        carry_ids(tick, &mut meta);
+        out.text("plan_request", &["plan"], &meta)?;
+        self.pending = Some((e, t, tick.clone()));
+        Ok(())
+    }
+
+    fn on_chunk(&mut self, t: &TensorMsg, params: &MetadataParameters, out: &mut Outputs) -> anyhow::Result<()> {
+        let (Some(e), Some(t0)) = (get_int(params, "action_chunk", "episode")?, get_int(params, "action_chunk", "step")?) else {
+            bail!("port 'action_chunk': missing metadata 'episode'/'step' (the observation step it was planned for)");
+        };
+        if self.episode != Some(e) {
+            tracing::warn!(episode = e, "chunk for an episode that is not running; dropped");
+            return Ok(());
+        }
+        let mut actions = t.values::<f32>()?.into_owned();
+        if let Some(n) = &self.norm {
+            n.unnormalize(&mut actions);
+        }
+        self.chunks.push_back(Chunk { t0, actions });
+        while self.chunks.len() > self.k.div_ceil(self.replan.max(1)) + 1 {
+            self.chunks.pop_front();
+        }
+        if let Some((pe, pt, tick)) = self.pending.take() {
+            if pe == e && pt >= t0 {
+                if let Some(a) = self.action_for(pt) {
+                    return self.send_action(a, &tick, out);
+                }
+            }
+            tracing::warn!(episode = pe, step = pt, chunk_step = t0, "chunk does not cover the waiting step; asking again");
+            let mut meta = MetadataParameters::new();
+            carry_ids(&tick, &mut meta);
+            out.text("plan_request", &["plan"], &meta)?;
+            self.pending = Some((pe, pt, tick));
+        }
+        Ok(())
+    }
+}
+
+fn env_num<T: std::str::FromStr>(env: &dyn Fn(&str) -> Option<String>, k: &str, default: T, what: &str) -> anyhow::Result<T> {
+    match env(k).filter(|v| !v.is_empty()) {
+        None => Ok(default),
+        Some(v) => v.trim().parse().map_err(|_| anyhow::anyhow!("env {k} = {v:?}: expected {what}")),
+    }
+}
+
+impl Operator for ChunkBroker {
+    fn schema() -> NodeSchema {
+        let (k, d) = (Dim::Sym("K".into()), Dim::Sym("D".into()));
+        NodeSchema::new("chunk-broker", "executes action chunks at the control rate; re-plans every REPLAN_STEPS")
+            .param("K", Some("CHUNK"), Some(10))
+            .param("D", Some("ACTION_DIM"), Some(4))
+            .param("SD", Some("STATE_DIM"), Some(4))
+            .input(
+                "action_chunk",
+                PortSpec::tensor(DType::Float32, &[k, d.clone()]).describe("normalised chunk, metadata episode/step"),
+            )
+            .input(
+                "state",
+                PortSpec::tensor(DType::Float32, &[Dim::Sym("SD".into())]).describe("one observation = one control tick"),
+            )
+            .input("episode", PortSpec::text().optional().describe("sim episode events (reset clears the chunks)"))
+            .output("action", PortSpec::tensor(DType::Float32, &[d]))
+            .output("plan_request", PortSpec::text().describe("ask the policy for a chunk at this episode/step"))
+    }
+
+    fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
+        let (k, d) = (b["K"], b["D"]);
+        let replan: usize = env_num(env, "REPLAN_STEPS", 5, "a positive integer")?;
+        if replan == 0 || replan > k {
+            bail!("env REPLAN_STEPS = {replan}: expected 1..={k} (the chunk length CHUNK)");
+        }
+        let ensemble: f32 = env_num(env, "ENSEMBLE", 0.0, "a number >= 0 (0 = off)")?;
+        if !(ensemble.is_finite() && ensemble >= 0.0) {
+            bail!("env ENSEMBLE = {ensemble}: expected a number >= 0 (0 = off)");
+        }
+        let low: f32 = env_num(env, "ACTION_LOW", -1.0, "a number")?;
+        let high: f32 = env_num(env, "ACTION_HIGH", 1.0, "a number")?;
+        if !(low.is_finite() && high.is_finite() && low < high) {
+            bail!("env ACTION_LOW/ACTION_HIGH = {low}/{high}: expected finite numbers with low < high");
+        }
+        let mode = match env("NORM").unwrap_or_default().as_str() {
+            "" | "identity" => NormMode::Identity,
+            "mean_std" => NormMode::MeanStd,
+            "quantile" => NormMode::Quantile,
+            other => bail!("env NORM = {other:?}: expected mean_std, quantile or identity"),
+        };
+        let norm = match (mode, env("STATS").filter(|s| !s.is_empty())) {
+            (NormMode::Identity, _) => None,
+            (_, None) => bail!("env STATS: NORM={mode:?} needs the dataset dir or stats.json to un-normalise with"),
+            (m, Some(path)) => {
+                let feature = env("ACTION_FEATURE").unwrap_or_else(|| "action".into());
+                let s = load_stats(&path, &feature)?;
+                let n = Normalizer::from_stats(&feature, &s, m)?;
+                if n.dim() != d {
+                    bail!("STATS={path}: '{feature}' has {} dims, ACTION_DIM is {d}", n.dim());
+                }
+                Some(n)
+            }
+        };
+        Ok(Self {
+            k,
+            d,
+            replan,
+            ensemble,
+            norm,
+            low,
+            high,
+            episode: None,
+            chunks: VecDeque::new(),
+            pending: None,
+            last_safe: vec![0.0; d],
+            sent: 0,
+            held: 0,
+        })
+    }
+
+    fn on_input(&mut self, input: Input<'_>, out: &mut Outputs) -> anyhow::Result<()> {
+        let p = input.params;
+        match (input.port, &input.payload) {
+            ("state", Payload::Tensor(_)) => {
+                let (Some(e), Some(t)) = (get_int(p, "state", "episode")?, get_int(p, "state", "step")?) else {
+                    bail!("port 'state': missing metadata 'episode'/'step' (each observation is a control tick)");
+                };
+                self.on_tick(e, t, p, out)
+            }
+            ("action_chunk", Payload::Tensor(t)) => self.on_chunk(t, p, out),
+            ("episode", Payload::Text(_)) => {
+                if get_str(p, "episode", "event")? == Some("reset") {
+                    self.chunks.clear();
+                    self.pending = None;
+                    self.episode = get_int(p, "episode", "episode")?;
+                    self.last_safe = vec![0.0; self.d];
+                }
+                Ok(())
+            }
+            (port, payload) => bail!("port '{port}': unexpected {} payload", payload.kind()),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests;
