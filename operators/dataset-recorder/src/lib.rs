@@ -291,6 +291,8 @@ impl Operator for Recorder {
                     }
                 }
             }
+            // Images are copied out of the message: holding dora's shared-memory
+            // samples for a whole episode would exhaust the sender's pool.
             ("image_main", Payload::Image(img)) => {
                 if let Some(p) = self.slot(params, "image_main")? {
                     p.main = Some((img.width, img.height, img.rgb().to_vec()));
