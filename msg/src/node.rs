@@ -325,6 +325,24 @@ pub fn decode_for(
     }
 }
 
+/// A config value from the environment, `default` when unset or empty.
+pub fn env_or(env: &dyn Fn(&str) -> Option<String>, key: &str, default: &str) -> String {
+    env(key).filter(|v| !v.is_empty()).unwrap_or_else(|| default.to_string())
+}
+
+/// A parsed config value; the error names the variable, its value and `what` was expected.
+pub fn env_parse<T: std::str::FromStr>(
+    env: &dyn Fn(&str) -> Option<String>,
+    key: &str,
+    default: T,
+    what: &str,
+) -> anyhow::Result<T> {
+    match env(key).filter(|v| !v.is_empty()) {
+        None => Ok(default),
+        Some(v) => v.trim().parse().map_err(|_| anyhow::anyhow!("env {key} = {v:?}: expected {what}")),
+    }
+}
+
 /// Installs the tracing subscriber used by every unimpa binary (stderr, `RUST_LOG`).
 pub fn init_tracing() {
     let filter =
@@ -359,7 +377,6 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
     let _guard = span.enter();
     let outs = disp.lifecycle(Stage::Start);
     send(&mut node, outs);
-    let mut open: usize = disp.schema.inputs.len();
     while let Some(event) = events.recv() {
         match event {
             Event::Input { id, metadata, data } => {
@@ -369,8 +386,7 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
             Event::InputClosed { id } => {
                 let outs = disp.lifecycle(Stage::Closed(id.as_str()));
                 send(&mut node, outs);
-                open = open.saturating_sub(1);
-                tracing::debug!(port = %id, remaining = open, "input closed");
+                tracing::debug!(port = %id, "input closed");
             }
             Event::Stop(_) => break,
             _ => {}

@@ -20,6 +20,7 @@ use std::collections::VecDeque;
 use std::path::Path;
 use unimpa_datasets::{FeatureStats, NormMode, Normalizer};
 use unimpa_msg::meta::{carry_ids, get_int, get_str};
+use unimpa_msg::node::env_parse;
 use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec, TensorMsg};
 
 /// One received chunk: the step it starts at and its [K, D] actions (un-normalised).
@@ -155,13 +156,6 @@ impl ChunkBroker {
     }
 }
 
-fn env_num<T: std::str::FromStr>(env: &dyn Fn(&str) -> Option<String>, k: &str, default: T, what: &str) -> anyhow::Result<T> {
-    match env(k).filter(|v| !v.is_empty()) {
-        None => Ok(default),
-        Some(v) => v.trim().parse().map_err(|_| anyhow::anyhow!("env {k} = {v:?}: expected {what}")),
-    }
-}
-
 impl Operator for ChunkBroker {
     fn schema() -> NodeSchema {
         let (k, d) = (Dim::Sym("K".into()), Dim::Sym("D".into()));
@@ -184,16 +178,16 @@ impl Operator for ChunkBroker {
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
         let (k, d) = (b["K"], b["D"]);
-        let replan: usize = env_num(env, "REPLAN_STEPS", 5, "a positive integer")?;
+        let replan: usize = env_parse(env, "REPLAN_STEPS", 5, "a positive integer")?;
         if replan == 0 || replan > k {
             bail!("env REPLAN_STEPS = {replan}: expected 1..={k} (the chunk length CHUNK)");
         }
-        let ensemble: f32 = env_num(env, "ENSEMBLE", 0.0, "a number >= 0 (0 = off)")?;
+        let ensemble: f32 = env_parse(env, "ENSEMBLE", 0.0, "a number >= 0 (0 = off)")?;
         if !(ensemble.is_finite() && ensemble >= 0.0) {
             bail!("env ENSEMBLE = {ensemble}: expected a number >= 0 (0 = off)");
         }
-        let low: f32 = env_num(env, "ACTION_LOW", -1.0, "a number")?;
-        let high: f32 = env_num(env, "ACTION_HIGH", 1.0, "a number")?;
+        let low: f32 = env_parse(env, "ACTION_LOW", -1.0, "a number")?;
+        let high: f32 = env_parse(env, "ACTION_HIGH", 1.0, "a number")?;
         if !(low.is_finite() && high.is_finite() && low < high) {
             bail!("env ACTION_LOW/ACTION_HIGH = {low}/{high}: expected finite numbers with low < high");
         }

@@ -18,6 +18,7 @@ use std::io::Write;
 use std::path::PathBuf;
 use unimpa_datasets::{DatasetWriter, Feature, Frame, FrameValue};
 use unimpa_msg::meta::{get_int, get_str};
+use unimpa_msg::node::{env_or, env_parse};
 use unimpa_msg::{Bindings, DType, Dim, Input, NodeSchema, Operator, Outputs, Payload, PortSpec};
 
 #[derive(Default)]
@@ -75,10 +76,6 @@ pub struct Recorder {
     log: std::fs::File,
     pub kept: usize,
     pub dropped: usize,
-}
-
-fn env_or(env: &dyn Fn(&str) -> Option<String>, k: &str, d: &str) -> String {
-    env(k).filter(|v| !v.is_empty()).unwrap_or_else(|| d.to_string())
 }
 
 impl Recorder {
@@ -216,7 +213,7 @@ impl Operator for Recorder {
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
         let out = PathBuf::from(env("OUT").filter(|v| !v.is_empty()).context("env OUT: expected the output dataset directory")?);
-        let fps: f64 = env_or(env, "FPS", "80").parse().context("env FPS: expected a number of frames per second")?;
+        let fps: f64 = env_parse(env, "FPS", 80.0, "a number of frames per second")?;
         let keep = env_or(env, "KEEP", "success");
         let keep_all = match keep.as_str() {
             "all" => true,
