@@ -1,0 +1,283 @@
+//! Model configuration: a serde `Config` per part, named presets
+//! (`tiny` for tests, `small` for the CPU demo, `paper` for the pi0.5 /
+//! PaliGemma-2B sizes) and YAML files that start from a preset and override
+//! single keys. Unknown keys are errors that name the key and the file.
+
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+fn default_rms_eps() -> f64 {
+    1e-6
+}
+
+/// One Gemma stack (backbone or an expert). HF `GemmaConfig` names in comments.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GemmaConfig {
+    /// hidden_size
+    pub width: usize,
+    /// num_hidden_layers
+    pub depth: usize,
+    /// intermediate_size
+    pub mlp_dim: usize,
+    /// num_attention_heads
+    pub num_heads: usize,
+    /// num_key_value_heads
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+    #[serde(default = "default_rms_eps")]
+    pub rms_eps: f64,
+}
+
+/// SigLIP-style vision tower (`vision_tower.vision_model.*`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    pub image_size: usize,
+    pub patch_size: usize,
+    pub width: usize,
+    pub depth: usize,
+    pub mlp_dim: usize,
+    pub num_heads: usize,
+    #[serde(default = "default_rms_eps")]
+    pub layer_norm_eps: f64,
+}
+
+impl VisionConfig {
+    pub fn tokens_per_image(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+}
+
+/// How the robot state enters the policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StateEncoding {
+    /// pi0.5: each normalised state dim is discretised into `state_bins`
+    /// tokens appended to the instruction in the prefix.
+    PrefixTokens,
+    /// pi0: one continuous token (`state_proj`) at the head of the action block.
+    SuffixToken,
+}
+
+/// How the flow time `rho` conditions the action expert.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TimeConditioning {
+    /// pi0.5: sin-cos embedding -> `time_mlp_in/out` -> adaptive RMSNorm in every layer.
+    AdaRms,
+    /// pi0: `action_time_mlp_in(concat(action, time))` -> swish -> `action_time_mlp_out`.
+    Mlp,
+}
+
+/// The pi0.5-style policy: vision tower + Gemma backbone (the VLM prefix)
+/// and a Gemma action expert that predicts the flow velocity.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// Name of the preset this config started from (informational).
+    #[serde(default)]
+    pub preset: String,
+    pub vision: VisionConfig,
+    pub backbone: GemmaConfig,
+    pub action_expert: GemmaConfig,
+    /// Camera views per observation (each adds `vision.tokens_per_image()` prefix tokens).
+    pub views: usize,
+    /// Embedding rows of the backbone (text ids, then `state_bins` state ids at the top).
+    pub vocab_size: usize,
+    /// Instruction tokens (padded / truncated).
+    pub max_text_tokens: usize,
+    pub state_dim: usize,
+    pub action_dim: usize,
+    /// K: actions per chunk.
+    pub chunk: usize,
+    pub state_encoding: StateEncoding,
+    #[serde(default = "default_state_bins")]
+    pub state_bins: usize,
+    pub time_conditioning: TimeConditioning,
+    /// Euler steps from rho = 1 to 0 at inference.
+    #[serde(default = "default_steps")]
+    pub denoise_steps: usize,
+    #[serde(default = "default_theta")]
+    pub rope_theta: f64,
+}
+
+fn default_state_bins() -> usize {
+    256
+}
+fn default_steps() -> usize {
+    10
+}
+fn default_theta() -> f64 {
+    10_000.0
+}
+
+pub const PRESETS: [&str; 3] = ["tiny", "small", "paper"];
+
+fn gemma(width: usize, depth: usize, mlp_dim: usize, num_heads: usize, num_kv_heads: usize, head_dim: usize) -> GemmaConfig {
+    GemmaConfig { width, depth, mlp_dim, num_heads, num_kv_heads, head_dim, rms_eps: 1e-6 }
+}
+
+fn vision(image_size: usize, patch_size: usize, width: usize, depth: usize, mlp_dim: usize, num_heads: usize) -> VisionConfig {
+    VisionConfig { image_size, patch_size, width, depth, mlp_dim, num_heads, layer_norm_eps: 1e-6 }
+}
+
+impl PolicyConfig {
+    /// Named preset; see the crate docs for why the small sizes are what they are.
+    pub fn preset(name: &str) -> anyhow::Result<Self> {
+        let base = |preset: &str, vision, backbone, action_expert, views, vocab_size, max_text_tokens, chunk| PolicyConfig {
+            preset: preset.into(),
+            vision,
+            backbone,
+            action_expert,
+            views,
+            vocab_size,
+            max_text_tokens,
+            state_dim: 4,
+            action_dim: 4,
+            chunk,
+            state_encoding: StateEncoding::SuffixToken,
+            state_bins: 256,
+            time_conditioning: TimeConditioning::AdaRms,
+            denoise_steps: 10,
+            rope_theta: 10_000.0,
+        };
+        Ok(match name {
+            "tiny" => {
+                base("tiny", vision(32, 16, 32, 1, 64, 2), gemma(32, 2, 64, 2, 1, 16), gemma(24, 2, 48, 2, 1, 16), 2, 512, 8, 4)
+            }
+            "small" => base(
+                "small",
+                vision(64, 16, 96, 2, 192, 4),
+                gemma(128, 4, 256, 4, 1, 32),
+                gemma(64, 4, 128, 4, 1, 32),
+                2,
+                1024,
+                12,
+                10,
+            ),
+            // PaliGemma-2B (SigLIP-So400m/14 at 224 + Gemma-2B) and the 311M
+            // action expert of pi0 / pi0.5; pi0.5 state-as-tokens and adaRMS time.
+            "paper" => PolicyConfig {
+                state_dim: 32,
+                action_dim: 32,
+                state_encoding: StateEncoding::PrefixTokens,
+                ..base(
+                    "paper",
+                    vision(224, 14, 1152, 27, 4304, 16),
+                    gemma(2048, 18, 16384, 8, 1, 256),
+                    gemma(1024, 18, 4096, 8, 1, 256),
+                    3,
+                    257_152,
+                    200,
+                    50,
+                )
+            },
+            other => anyhow::bail!("unknown model preset '{other}': expected one of {}", PRESETS.join(", ")),
+        })
+    }
+
+    /// Loads a YAML mapping: `preset: <name>` plus any overridden keys (nested
+    /// mappings merge key by key), or a complete config without `preset`.
+    pub fn from_yaml_value(v: serde_yaml::Value, origin: &str) -> anyhow::Result<Self> {
+        let merged = match v.get("preset").and_then(|p| p.as_str()) {
+            Some(name) => {
+                let base = serde_yaml::to_value(Self::preset(name).map_err(|e| anyhow::anyhow!("{origin}: key 'preset': {e}"))?)?;
+                merge(base, v)
+            }
+            None => v,
+        };
+        let cfg: Self = serde_yaml::from_value(merged).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        cfg.validate().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        Ok(cfg)
+    }
+
+    pub fn from_yaml_file(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        let v: serde_yaml::Value = serde_yaml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Self::from_yaml_value(v, &path.display().to_string())
+    }
+
+    /// Checks that the sizes fit together; each error names the key.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let (b, a) = (&self.backbone, &self.action_expert);
+        for (name, g) in [("backbone", b), ("action_expert", a)] {
+            if g.num_kv_heads == 0 || g.num_heads % g.num_kv_heads != 0 {
+                anyhow::bail!(
+                    "key '{name}.num_heads' ({}) must be a multiple of '{name}.num_kv_heads' ({})",
+                    g.num_heads,
+                    g.num_kv_heads
+                );
+            }
+            if g.head_dim % 2 != 0 {
+                anyhow::bail!("key '{name}.head_dim' = {}: expected an even number (RoPE rotates halves)", g.head_dim);
+            }
+        }
+        if (b.depth, b.num_heads, b.num_kv_heads, b.head_dim) != (a.depth, a.num_heads, a.num_kv_heads, a.head_dim) {
+            anyhow::bail!(
+                "keys 'action_expert.depth/num_heads/num_kv_heads/head_dim' must equal the backbone's ({} {} {} {}): the experts share one attention per layer",
+                b.depth, b.num_heads, b.num_kv_heads, b.head_dim
+            );
+        }
+        let v = &self.vision;
+        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+            anyhow::bail!(
+                "key 'vision.image_size' ({}) must be a multiple of 'vision.patch_size' ({})",
+                v.image_size,
+                v.patch_size
+            );
+        }
+        if v.width % v.num_heads != 0 {
+            anyhow::bail!("key 'vision.width' ({}) must be a multiple of 'vision.num_heads' ({})", v.width, v.num_heads);
+        }
+        if self.state_encoding == StateEncoding::PrefixTokens && self.state_bins >= self.vocab_size {
+            anyhow::bail!("key 'state_bins' ({}) must be below 'vocab_size' ({})", self.state_bins, self.vocab_size);
+        }
+        for (k, n) in
+            [("views", self.views), ("chunk", self.chunk), ("action_dim", self.action_dim), ("denoise_steps", self.denoise_steps)]
+        {
+            if n == 0 {
+                anyhow::bail!("key '{k}' = 0: expected >= 1");
+            }
+        }
+        Ok(())
+    }
+
+    /// Prefix length in tokens (images, instruction, state tokens).
+    pub fn prefix_len(&self) -> usize {
+        self.views * self.vision.tokens_per_image()
+            + self.max_text_tokens
+            + if self.state_encoding == StateEncoding::PrefixTokens { self.state_dim } else { 0 }
+    }
+
+    /// Action-block length (state token + K action tokens).
+    pub fn suffix_len(&self) -> usize {
+        self.chunk + usize::from(self.state_encoding == StateEncoding::SuffixToken)
+    }
+
+    /// Text ids available to the tokenizer (the top `state_bins` ids are state bins).
+    pub fn text_vocab(&self) -> usize {
+        match self.state_encoding {
+            StateEncoding::PrefixTokens => self.vocab_size - self.state_bins,
+            StateEncoding::SuffixToken => self.vocab_size,
+        }
+    }
+}
+
+/// Deep merge of YAML mappings: `over` wins, nested mappings merge key by key.
+pub fn merge(base: serde_yaml::Value, over: serde_yaml::Value) -> serde_yaml::Value {
+    use serde_yaml::Value;
+    match (base, over) {
+        (Value::Mapping(mut b), Value::Mapping(o)) => {
+            for (k, v) in o {
+                let merged = match b.remove(&k) {
+                    Some(old) => merge(old, v),
+                    None => v,
+                };
+                b.insert(k, merged);
+            }
+            Value::Mapping(b)
+        }
+        (_, o) => o,
+    }
+}

@@ -1,0 +1,235 @@
+//! Small layers written from primitive candle ops so that every one of them
+//! has a backward pass (candle's fused `LayerNorm` and `softmax_last_dim`
+//! kernels have none: gradients upstream of them silently vanish).
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+/// A linear layer whose weight keeps the checkpoint's `[out, in]` layout.
+pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    if bias {
+        candle_nn::linear(in_dim, out_dim, vb)
+    } else {
+        candle_nn::linear_no_bias(in_dim, out_dim, vb)
+    }
+}
+
+/// `x / sqrt(mean(x^2) + eps)` over the last dim.
+pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+    x.broadcast_div(&(ms + eps)?.sqrt()?)
+}
+
+/// Gemma's RMSNorm: the weight is stored zero-centred and applied as `(1 + w)`.
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { weight: vb.get_with_hints(dim, "weight", candle_nn::Init::Const(0.0))?, eps })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        rms_normalize(x, self.eps)?.broadcast_mul(&(self.weight.clone() + 1.0)?)
+    }
+}
+
+/// pi0.5's adaptive RMSNorm: a dense layer on the condition (the flow
+/// timestep embedding) gives per-channel `scale`, `shift` and a residual
+/// `gate`: `y = norm(x) * (1 + scale) + shift`, and the block adds `gate * f(y)`.
+#[derive(Debug, Clone)]
+pub struct AdaRmsNorm {
+    dense: Linear,
+    dim: usize,
+    eps: f64,
+}
+
+impl AdaRmsNorm {
+    pub fn new(dim: usize, cond_dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self { dense: linear(cond_dim, 3 * dim, true, vb.pp("dense"))?, dim, eps })
+    }
+
+    /// `x` [B, T, W], `cond` [B, C] -> (modulated norm [B, T, W], gate [B, 1, W]).
+    pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
+        let m = self.dense.forward(cond)?.unsqueeze(1)?; // [B, 1, 3W]
+        let scale = m.narrow(D::Minus1, 0, self.dim)?;
+        let shift = m.narrow(D::Minus1, self.dim, self.dim)?;
+        let gate = m.narrow(D::Minus1, 2 * self.dim, self.dim)?;
+        let y = rms_normalize(x, self.eps)?.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(&shift)?;
+        Ok((y, gate))
+    }
+}
+
+/// A norm that is either plain (backbone, pi0 action expert) or adaptive (pi0.5 action expert).
+#[derive(Debug, Clone)]
+pub enum Norm {
+    Rms(RmsNorm),
+    Ada(AdaRmsNorm),
+}
+
+impl Norm {
+    pub fn new(dim: usize, cond_dim: Option<usize>, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(match cond_dim {
+            Some(c) => Norm::Ada(AdaRmsNorm::new(dim, c, eps, vb)?),
+            None => Norm::Rms(RmsNorm::new(dim, eps, vb)?),
+        })
+    }
+
+    /// Returns the normalised input and, for the adaptive norm, the residual gate.
+    pub fn forward(&self, x: &Tensor, cond: Option<&Tensor>) -> Result<(Tensor, Option<Tensor>)> {
+        match (self, cond) {
+            (Norm::Rms(n), _) => Ok((n.forward(x)?, None)),
+            (Norm::Ada(n), Some(c)) => {
+                let (y, g) = n.forward(x, c)?;
+                Ok((y, Some(g)))
+            }
+            (Norm::Ada(_), None) => candle_core::bail!("adaptive RMSNorm needs a condition (the timestep embedding)"),
+        }
+    }
+}
+
+/// `x + gate * y` (plain residual without a gate).
+pub fn gated_residual(x: &Tensor, y: &Tensor, gate: Option<&Tensor>) -> Result<Tensor> {
+    match gate {
+        Some(g) => x + y.broadcast_mul(g)?,
+        None => x + y,
+    }
+}
+
+/// LayerNorm from primitive ops (SigLIP / ViT), with weight and bias.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", candle_nn::Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", candle_nn::Init::Const(0.0))?,
+            eps,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// tanh-approximate GELU from mul/tanh (cheaper backward than candle's `gelu`).
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    const C: f64 = 0.797_884_560_802_865_4; // sqrt(2/pi)
+    let inner = ((x.sqr()? * 0.044715)? + 1.0)?.mul(x)?.affine(C, 0.0)?;
+    (x * 0.5)?.mul(&(inner.tanh()? + 1.0)?)
+}
+
+/// Gemma's gated MLP: `down(gelu(gate(x)) * up(x))` (GeGLU).
+#[derive(Debug, Clone)]
+pub struct GeGlu {
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+}
+
+impl GeGlu {
+    pub fn new(width: usize, hidden: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            gate_proj: linear(width, hidden, false, vb.pp("gate_proj"))?,
+            up_proj: linear(width, hidden, false, vb.pp("up_proj"))?,
+            down_proj: linear(hidden, width, false, vb.pp("down_proj"))?,
+        })
+    }
+}
+
+impl Module for GeGlu {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let g = gelu_tanh(&self.gate_proj.forward(x)?)?;
+        self.down_proj.forward(&(g * self.up_proj.forward(x)?)?)
+    }
+}
+
+/// Rotary position embedding, Gemma layout (rotate halves, not interleaved pairs).
+#[derive(Debug, Clone)]
+pub struct Rope {
+    /// [max_pos, head_dim / 2]
+    cos: Tensor,
+    sin: Tensor,
+    pub head_dim: usize,
+}
+
+impl Rope {
+    pub fn new(head_dim: usize, max_pos: usize, theta: f64, dev: &candle_core::Device) -> Result<Self> {
+        let half = head_dim / 2;
+        let inv: Vec<f32> = (0..half).map(|i| 1.0 / theta.powf(2.0 * i as f64 / head_dim as f64) as f32).collect();
+        let mut cos = Vec::with_capacity(max_pos * half);
+        let mut sin = Vec::with_capacity(max_pos * half);
+        for p in 0..max_pos {
+            for f in &inv {
+                let a = p as f32 * f;
+                cos.push(a.cos());
+                sin.push(a.sin());
+            }
+        }
+        Ok(Self {
+            cos: Tensor::from_vec(cos, (max_pos, half), dev)?,
+            sin: Tensor::from_vec(sin, (max_pos, half), dev)?,
+            head_dim,
+        })
+    }
+
+    pub fn max_pos(&self) -> usize {
+        self.cos.dim(0).unwrap_or(0)
+    }
+
+    /// cos/sin tables for positions `pos` ([B, T] row-major): each [B, 1, T, head_dim].
+    pub fn tables(&self, pos: &[u32], b: usize, t: usize) -> Result<(Tensor, Tensor)> {
+        if let Some(&p) = pos.iter().max() {
+            if p as usize >= self.max_pos() {
+                candle_core::bail!("RoPE position {p} beyond the table ({} positions)", self.max_pos());
+            }
+        }
+        let idx = Tensor::from_slice(pos, pos.len(), self.cos.device())?;
+        let half = self.head_dim / 2;
+        let take = |tab: &Tensor| -> Result<Tensor> {
+            let x = tab.index_select(&idx, 0)?.reshape((b, 1, t, half))?;
+            Tensor::cat(&[&x, &x], D::Minus1)
+        };
+        Ok((take(&self.cos)?, take(&self.sin)?))
+    }
+
+    /// `x` [B, H, T, Dh] -> rotated.
+    pub fn apply(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+        let half = x.dim(D::Minus1)? / 2;
+        let x1 = x.narrow(D::Minus1, 0, half)?;
+        let x2 = x.narrow(D::Minus1, half, half)?;
+        let rot = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
+        x.broadcast_mul(cos)? + rot.broadcast_mul(sin)?
+    }
+}
+
+/// Sinusoidal embedding of the flow time `rho` in [0, 1] (openpi: periods 4e-3 .. 4).
+pub fn sincos_time_embedding(rho: &Tensor, dim: usize, min_period: f64, max_period: f64) -> Result<Tensor> {
+    let half = dim / 2;
+    let freqs: Vec<f32> = (0..half)
+        .map(|i| {
+            let frac = if half > 1 { i as f64 / (half - 1) as f64 } else { 0.0 };
+            let period = min_period * (max_period / min_period).powf(frac);
+            (2.0 * std::f64::consts::PI / period) as f32
+        })
+        .collect();
+    let f = Tensor::from_vec(freqs, (1, half), rho.device())?;
+    let a = rho.to_dtype(DType::F32)?.unsqueeze(1)?.broadcast_mul(&f)?; // [B, half]
+    Tensor::cat(&[a.sin()?, a.cos()?], D::Minus1)
+}

@@ -1,0 +1,238 @@
+//! The pi0.5-style policy (paper's "General" row and the skeleton UniMPA
+//! extends): `C_t = Enc_c(V_t, l)` (vision tower + Gemma backbone over image,
+//! instruction and, for pi0.5, state tokens) and an action expert that
+//! predicts the flow velocity `v_theta(x_rho, rho | C_t)` (Eq.
+//! action_velocity_prediction). Sign convention of the paper / openpi:
+//! `x_rho = rho * eps + (1 - rho) * A`, target `u = eps - A` (Eq.
+//! action_flow_loss); sampling integrates from `rho = 1` (noise) to 0 with
+//! `denoise_steps` Euler steps, reading the prefix K/V cache every step.
+//!
+//! Parameter names follow openpi's PyTorch pi0 / pi0.5 checkpoints
+//! (`paligemma_with_expert.paligemma.model.{vision_tower,multi_modal_projector,language_model}`,
+//! `paligemma_with_expert.gemma_expert.model`, `action_in_proj`,
+//! `action_out_proj`, `time_mlp_{in,out}` / `action_time_mlp_{in,out}`, `state_proj`).
+
+use crate::config::{PolicyConfig, StateEncoding, TimeConditioning};
+use crate::multistream::{KvCache, MultiStream, Stream, StreamTokens};
+use crate::nn::{linear, sincos_time_embedding};
+use crate::tokenizer::state_tokens;
+use crate::vision::VisionTower;
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Embedding, Linear, VarBuilder};
+
+/// Block index of the VLM prefix in the cumulative mask.
+pub const PREFIX_BLOCK: u32 = 0;
+/// Block index of the action tokens in the baseline (UniMPA puts world tokens between).
+pub const ACTION_BLOCK: u32 = 1;
+/// Stream index of the backbone / the action expert in [`MultiStream`].
+pub const BACKBONE: usize = 0;
+pub const ACTION_EXPERT: usize = 1;
+
+/// One batch of observations, already normalised.
+#[derive(Debug, Clone)]
+pub struct Observation {
+    /// [B, views, 3, S, S] in [-1, 1]
+    pub images: Tensor,
+    /// Instruction ids [B * max_text_tokens] and their validity.
+    pub text: Vec<u32>,
+    pub text_valid: Vec<bool>,
+    /// [B, state_dim], normalised
+    pub state: Tensor,
+}
+
+impl Observation {
+    pub fn batch(&self) -> Result<usize> {
+        self.images.dim(0)
+    }
+}
+
+#[derive(Debug, Clone)]
+enum TimeMlp {
+    Ada { mlp_in: Linear, mlp_out: Linear },
+    Concat { mlp_in: Linear, mlp_out: Linear },
+}
+
+#[derive(Debug, Clone)]
+pub struct Policy {
+    pub cfg: PolicyConfig,
+    vision: VisionTower,
+    projector: Linear,
+    embed_tokens: Embedding,
+    pub transformer: MultiStream,
+    action_in_proj: Linear,
+    action_out_proj: Linear,
+    time: TimeMlp,
+    state_proj: Option<Linear>,
+}
+
+impl Policy {
+    pub fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
+        cfg.validate().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let pg = vb.pp("paligemma_with_expert");
+        let m = pg.pp("paligemma.model");
+        let (wb, wa) = (cfg.backbone.width, cfg.action_expert.width);
+        let vision = VisionTower::new(&cfg.vision, m.pp("vision_tower.vision_model"))?;
+        let projector = linear(cfg.vision.width, wb, true, m.pp("multi_modal_projector.linear"))?;
+        let lm = m.pp("language_model");
+        let embed_tokens = Embedding::new(
+            lm.get_with_hints((cfg.vocab_size, wb), "embed_tokens.weight", candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            wb,
+        );
+        let ada = cfg.time_conditioning == TimeConditioning::AdaRms;
+        let backbone = Stream::new(&cfg.backbone, None, false, lm)?;
+        let expert = Stream::new(&cfg.action_expert, ada.then_some(wa), true, pg.pp("gemma_expert.model"))?;
+        let max_pos = cfg.prefix_len() + cfg.suffix_len() + 64;
+        let transformer = MultiStream::new(vec![backbone, expert], cfg.rope_theta, max_pos, vb.device())?;
+        let time = if ada {
+            TimeMlp::Ada {
+                mlp_in: linear(wa, wa, true, vb.pp("time_mlp_in"))?,
+                mlp_out: linear(wa, wa, true, vb.pp("time_mlp_out"))?,
+            }
+        } else {
+            TimeMlp::Concat {
+                mlp_in: linear(2 * wa, wa, true, vb.pp("action_time_mlp_in"))?,
+                mlp_out: linear(wa, wa, true, vb.pp("action_time_mlp_out"))?,
+            }
+        };
+        let state_proj = match cfg.state_encoding {
+            StateEncoding::SuffixToken => Some(linear(cfg.state_dim, wa, true, vb.pp("state_proj"))?),
+            StateEncoding::PrefixTokens => None,
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            vision,
+            projector,
+            embed_tokens,
+            transformer,
+            action_in_proj: linear(cfg.action_dim, wa, true, vb.pp("action_in_proj"))?,
+            action_out_proj: linear(wa, cfg.action_dim, true, vb.pp("action_out_proj"))?,
+            time,
+            state_proj,
+        })
+    }
+
+    /// Prefix tokens: image tokens of every view, instruction, (pi0.5) state tokens.
+    pub fn embed_prefix(&self, obs: &Observation) -> Result<StreamTokens> {
+        let c = &self.cfg;
+        let (b, v, ch, s, s2) = obs.images.dims5()?;
+        if v != c.views {
+            candle_core::bail!("observation has {v} views, the model expects {}", c.views);
+        }
+        let l = c.max_text_tokens;
+        if obs.text.len() != b * l || obs.text_valid.len() != b * l {
+            candle_core::bail!("instruction ids: expected {} ({b} x {l}), got {}", b * l, obs.text.len());
+        }
+        let wb = c.backbone.width;
+        let img = self.vision.forward(&obs.images.reshape((b * v, ch, s, s2))?)?;
+        let n = img.dim(1)?;
+        let img = self.projector.forward(&img)?.reshape((b, v * n, wb))?;
+        let dev = obs.images.device();
+        let emb_scale = (wb as f64).sqrt();
+        let mut ids = obs.text.clone();
+        let mut valid: Vec<bool> = Vec::with_capacity(b * c.prefix_len());
+        let mut per_row = l;
+        if c.state_encoding == StateEncoding::PrefixTokens {
+            let st = obs.state.to_vec2::<f32>()?;
+            let off = c.vocab_size - c.state_bins;
+            let mut merged = Vec::with_capacity(b * (l + c.state_dim));
+            for (r, row) in st.iter().enumerate() {
+                merged.extend_from_slice(&ids[r * l..(r + 1) * l]);
+                merged.extend(state_tokens(row, c.state_bins, off));
+            }
+            ids = merged;
+            per_row = l + c.state_dim;
+        }
+        let ids_t = Tensor::from_vec(ids, (b, per_row), dev)?;
+        let txt = (self.embed_tokens.forward(&ids_t)? * emb_scale)?;
+        for r in 0..b {
+            valid.extend(std::iter::repeat_n(true, v * n));
+            valid.extend_from_slice(&obs.text_valid[r * l..(r + 1) * l]);
+            valid.extend(std::iter::repeat_n(true, per_row - l));
+        }
+        let x = Tensor::cat(&[&img, &txt], 1)?;
+        let t = x.dim(1)?;
+        Ok(StreamTokens { stream: BACKBONE, x, blocks: vec![PREFIX_BLOCK; t], valid: Some(valid), cond: None })
+    }
+
+    /// Runs the backbone once: per-layer prefix K/V (the `vlm-prefix` operator's output).
+    pub fn prefix_cache(&self, obs: &Observation) -> Result<KvCache> {
+        Ok(self.transformer.forward(&[self.embed_prefix(obs)?], None)?.kv)
+    }
+
+    /// Action-block tokens for noisy actions `x` [B, K, D] at flow time `rho` [B].
+    pub fn embed_suffix(&self, state: &Tensor, x: &Tensor, rho: &Tensor) -> Result<StreamTokens> {
+        let c = &self.cfg;
+        let wa = c.action_expert.width;
+        let (b, k, _) = x.dims3()?;
+        let act = self.action_in_proj.forward(x)?;
+        let temb = sincos_time_embedding(rho, wa, 4e-3, 4.0)?;
+        let (mut tokens, cond) = match &self.time {
+            TimeMlp::Ada { mlp_in, mlp_out } => {
+                let cnd = mlp_out.forward(&mlp_in.forward(&temb)?.silu()?)?.silu()?;
+                (act, Some(cnd))
+            }
+            TimeMlp::Concat { mlp_in, mlp_out } => {
+                let t = temb.unsqueeze(1)?.broadcast_as((b, k, wa))?;
+                (mlp_out.forward(&mlp_in.forward(&Tensor::cat(&[&act, &t], 2)?)?.silu()?)?, None)
+            }
+        };
+        if let Some(sp) = &self.state_proj {
+            let st = sp.forward(state)?.unsqueeze(1)?;
+            tokens = Tensor::cat(&[&st, &tokens], 1)?;
+        }
+        let t = tokens.dim(1)?;
+        Ok(StreamTokens { stream: ACTION_EXPERT, x: tokens, blocks: vec![ACTION_BLOCK; t], valid: None, cond })
+    }
+
+    fn head(&self, hidden: Option<&Tensor>) -> Result<Tensor> {
+        let Some(h) = hidden else { candle_core::bail!("action expert produced no output") };
+        let t = h.dim(1)?;
+        let k = self.cfg.chunk;
+        self.action_out_proj.forward(&h.narrow(1, t - k, k)?)
+    }
+
+    /// Velocity from the cached prefix (only action tokens are computed).
+    pub fn velocity(&self, cache: &KvCache, state: &Tensor, x: &Tensor, rho: &Tensor) -> Result<Tensor> {
+        let out = self.transformer.forward(&[self.embed_suffix(state, x, rho)?], Some(cache))?;
+        self.head(out.hidden[0].as_ref())
+    }
+
+    /// Velocity from one joint forward of prefix and action block (training; parity reference).
+    pub fn velocity_full(&self, obs: &Observation, x: &Tensor, rho: &Tensor) -> Result<Tensor> {
+        let out = self.transformer.forward(&[self.embed_prefix(obs)?, self.embed_suffix(&obs.state, x, rho)?], None)?;
+        self.head(out.hidden[1].as_ref())
+    }
+
+    fn euler(&self, noise: &Tensor, mut velocity: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>) -> Result<Tensor> {
+        let n = self.cfg.denoise_steps;
+        let b = noise.dim(0)?;
+        let dt = 1.0 / n as f64;
+        let mut x = noise.clone();
+        for i in 0..n {
+            let rho = Tensor::full((1.0 - i as f64 * dt) as f32, b, noise.device())?;
+            let v = velocity(&x, &rho)?;
+            x = (x - (v * dt)?)?;
+        }
+        Ok(x)
+    }
+
+    /// A_t from noise by `denoise_steps` Euler steps, reading `cache` every step.
+    pub fn sample(&self, cache: &KvCache, state: &Tensor, noise: &Tensor) -> Result<Tensor> {
+        self.euler(noise, |x, rho| self.velocity(cache, state, x, rho))
+    }
+
+    /// The same integration recomputing the whole forward at every step (reference / benchmark).
+    pub fn sample_uncached(&self, obs: &Observation, noise: &Tensor) -> Result<Tensor> {
+        self.euler(noise, |x, rho| self.velocity_full(obs, x, rho))
+    }
+
+    /// Flow-matching loss (Eq. action_flow_loss): `|| v(x_rho, rho) - (eps - A) ||^2`, mean over
+    /// batch, chunk and action dims. `actions`, `noise` [B, K, D]; `rho` [B].
+    pub fn flow_loss(&self, obs: &Observation, actions: &Tensor, noise: &Tensor, rho: &Tensor) -> Result<Tensor> {
+        let r = rho.reshape((rho.dim(0)?, 1, 1))?;
+        let x = (noise.broadcast_mul(&r)? + actions.broadcast_mul(&(r.neg()? + 1.0)?)?)?;
+        let u = (noise - actions)?;
+        let v = self.velocity_full(obs, &x, rho)?;
+        (v - u)?.sqr()?.mean_all()
+    }
+}

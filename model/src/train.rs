@@ -1,0 +1,199 @@
+//! Training utilities: seeded init, AdamW with saved state, warm-up + cosine
+//! schedule, global-norm gradient clipping, and checkpoints as safetensors
+//! (weights + config + optimizer moments + step) that are refused with a
+//! message when truncated or mismatched.
+
+use crate::rng::Rng;
+use anyhow::{bail, Context};
+use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Variables of a VarMap, sorted by name (a stable order for init and the optimizer).
+pub fn sorted_vars(vm: &VarMap) -> Vec<(String, Var)> {
+    let data = vm.data().lock().map(|d| d.clone()).unwrap_or_default();
+    let mut v: Vec<(String, Var)> = data.into_iter().collect();
+    v.sort_by(|a, b| a.0.cmp(&b.0));
+    v
+}
+
+/// Seeded re-initialisation (candle's CPU init is not seedable): matrices
+/// uniform in +-1/sqrt(fan_in), embeddings N(0, 0.02), biases 0; other 1-D
+/// vectors (norm weights) keep their constant init.
+pub fn seeded_init(vm: &VarMap, seed: u64) -> candle_core::Result<()> {
+    let mut rng = Rng::new(seed);
+    for (name, var) in sorted_vars(vm) {
+        let shape = var.shape().clone();
+        let dims = shape.dims();
+        let n = shape.elem_count();
+        let vals: Option<Vec<f32>> = if dims.len() >= 2 {
+            if name.contains("embed_tokens") || name.contains("position_embedding") {
+                Some((0..n).map(|_| (rng.normal() * 0.02) as f32).collect())
+            } else {
+                let fan_in: usize = dims[1..].iter().product();
+                let b = 1.0 / (fan_in.max(1) as f64).sqrt();
+                Some((0..n).map(|_| ((rng.uniform() * 2.0 - 1.0) * b) as f32).collect())
+            }
+        } else if name.ends_with(".bias") || name.ends_with("_bias") {
+            Some(vec![0.0; n])
+        } else {
+            None
+        };
+        if let Some(v) = vals {
+            var.set(&Tensor::from_vec(v, shape, var.device())?)?;
+        }
+    }
+    Ok(())
+}
+
+pub fn param_count(vm: &VarMap) -> usize {
+    sorted_vars(vm).iter().map(|(_, v)| v.elem_count()).sum()
+}
+
+/// Linear warm-up to `peak`, then cosine decay to `peak * final_ratio` at `total`.
+pub fn lr_at(step: usize, peak: f64, warmup: usize, total: usize, final_ratio: f64) -> f64 {
+    if step < warmup {
+        return peak * (step + 1) as f64 / warmup as f64;
+    }
+    let span = total.saturating_sub(warmup).max(1);
+    let p = ((step - warmup) as f64 / span as f64).min(1.0);
+    let lo = peak * final_ratio;
+    lo + 0.5 * (peak - lo) * (1.0 + (std::f64::consts::PI * p).cos())
+}
+
+/// AdamW (decoupled weight decay, on matrices only) with its moments kept as
+/// tensors so they can be checkpointed.
+pub struct AdamW {
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    pub weight_decay: f64,
+    pub step: usize,
+    vars: Vec<(String, Var)>,
+    m: Vec<Tensor>,
+    v: Vec<Tensor>,
+}
+
+impl AdamW {
+    pub fn new(vm: &VarMap, beta1: f64, beta2: f64, eps: f64, weight_decay: f64) -> candle_core::Result<Self> {
+        let vars = sorted_vars(vm);
+        let m = vars.iter().map(|(_, v)| v.zeros_like()).collect::<candle_core::Result<Vec<_>>>()?;
+        let v2 = vars.iter().map(|(_, v)| v.zeros_like()).collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self { beta1, beta2, eps, weight_decay, step: 0, vars, m, v: v2 })
+    }
+
+    /// Global L2 norm of the gradients.
+    pub fn grad_norm(&self, grads: &GradStore) -> candle_core::Result<f64> {
+        let mut sq = 0f64;
+        for (_, var) in &self.vars {
+            if let Some(g) = grads.get(var.as_tensor()) {
+                sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+            }
+        }
+        Ok(sq.sqrt())
+    }
+
+    /// One update at learning rate `lr`; gradients are scaled so their global
+    /// norm is at most `clip` (if set). Returns the norm before clipping.
+    pub fn step(&mut self, grads: &GradStore, lr: f64, clip: Option<f64>) -> candle_core::Result<f64> {
+        let norm = self.grad_norm(grads)?;
+        if !norm.is_finite() {
+            candle_core::bail!("gradient norm is {norm}: refusing the update (check the learning rate and the data)");
+        }
+        let factor = match clip {
+            Some(c) if norm > c => c / norm,
+            _ => 1.0,
+        };
+        self.step += 1;
+        let t = self.step as i32;
+        let (b1, b2) = (self.beta1, self.beta2);
+        let c1 = 1.0 - b1.powi(t);
+        let c2 = 1.0 - b2.powi(t);
+        for (i, (_, var)) in self.vars.iter().enumerate() {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let g = (g * factor)?;
+            self.m[i] = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?;
+            self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
+            let upd = (&self.m[i] / c1)?.div(&((&self.v[i] / c2)?.sqrt()? + self.eps)?)?;
+            let decay = if var.rank() >= 2 { 1.0 - lr * self.weight_decay } else { 1.0 };
+            let theta = ((var.as_tensor() * decay)? - (upd * lr)?)?;
+            var.set(&theta)?;
+        }
+        Ok(norm)
+    }
+
+    pub fn state(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::with_capacity(2 * self.vars.len());
+        for (i, (name, _)) in self.vars.iter().enumerate() {
+            out.push((format!("m.{name}"), self.m[i].clone()));
+            out.push((format!("v.{name}"), self.v[i].clone()));
+        }
+        out
+    }
+
+    pub fn load_state(&mut self, map: &HashMap<String, Tensor>, step: usize) -> anyhow::Result<()> {
+        for (i, (name, var)) in self.vars.iter().enumerate() {
+            for (kind, slot) in [("m", &mut self.m[i]), ("v", &mut self.v[i])] {
+                let key = format!("{kind}.{name}");
+                let t = map.get(&key).with_context(|| format!("optimizer state has no '{key}'"))?;
+                if t.shape() != var.shape() {
+                    bail!("optimizer state '{key}': shape {:?}, variable has {:?}", t.shape(), var.shape());
+                }
+                *slot = t.to_dtype(DType::F32)?;
+            }
+        }
+        self.step = step;
+        Ok(())
+    }
+}
+
+/// Writes tensors + string metadata to `path` atomically (temp file, then rename).
+pub fn save_safetensors(path: &Path, tensors: &[(String, Tensor)], meta: HashMap<String, String>) -> anyhow::Result<()> {
+    let tmp = path.with_extension("safetensors.tmp");
+    let data: Vec<(String, Tensor)> =
+        tensors.iter().map(|(k, t)| Ok((k.clone(), t.contiguous()?))).collect::<candle_core::Result<_>>()?;
+    safetensors::serialize_to_file(data.iter().map(|(k, t)| (k.as_str(), t)), Some(meta), &tmp)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming {} -> {}", tmp.display(), path.display()))?;
+    Ok(())
+}
+
+/// Reads a safetensors file: tensors and metadata; a truncated or corrupt file is an error naming it.
+pub fn load_safetensors(path: &Path, dev: &Device) -> anyhow::Result<(HashMap<String, Tensor>, HashMap<String, String>)> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = safetensors::SafeTensors::deserialize(&bytes)
+        .map_err(|e| anyhow::anyhow!("{}: not a valid safetensors file (truncated or corrupt?): {e}", path.display()))?;
+    let meta = safetensors::SafeTensors::read_metadata(&bytes)
+        .map(|(_, m)| m.metadata().clone().unwrap_or_default())
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let mut out = HashMap::new();
+    for (name, view) in st.tensors() {
+        let t =
+            candle_core::safetensors::Load::load(&view, dev).with_context(|| format!("{}: tensor '{name}'", path.display()))?;
+        out.insert(name, t);
+    }
+    Ok((out, meta))
+}
+
+/// Copies loaded tensors into the VarMap's variables; every variable must be
+/// present with its shape (extra tensors are an error too: wrong checkpoint).
+pub fn assign_vars(vm: &VarMap, map: &HashMap<String, Tensor>, origin: &str) -> anyhow::Result<()> {
+    let vars = sorted_vars(vm);
+    for (name, var) in &vars {
+        let t = map.get(name).with_context(|| format!("{origin}: missing weight '{name}'"))?;
+        if t.shape() != var.shape() {
+            bail!("{origin}: weight '{name}' has shape {:?}, the model expects {:?}", t.shape().dims(), var.shape().dims());
+        }
+        var.set(&t.to_dtype(DType::F32)?)?;
+    }
+    if map.len() != vars.len() {
+        let known: std::collections::HashSet<&str> = vars.iter().map(|(n, _)| n.as_str()).collect();
+        let extra: Vec<&String> = map.keys().filter(|k| !known.contains(k.as_str())).take(3).collect();
+        bail!(
+            "{origin}: {} weights the model does not have (e.g. {extra:?}): a checkpoint of another config?",
+            map.len() - vars.len()
+        );
+    }
+    Ok(())
+}

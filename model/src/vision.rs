@@ -1,0 +1,103 @@
+//! SigLIP-style vision tower (PaliGemma's `vision_tower.vision_model`):
+//! non-overlapping patch embedding (stored as the checkpoint's conv weight
+//! `[width, 3, p, p]`, applied as one matmul over unfolded patches), learned
+//! position embedding, pre-norm encoder layers with biased attention and a
+//! tanh-GELU MLP, final `post_layernorm`.
+
+use crate::config::VisionConfig;
+use crate::nn::{gelu_tanh, linear, LayerNorm};
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Linear, VarBuilder};
+
+#[derive(Debug, Clone)]
+struct EncoderLayer {
+    layer_norm1: LayerNorm,
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    out_proj: Linear,
+    layer_norm2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+}
+
+#[derive(Debug, Clone)]
+pub struct VisionTower {
+    cfg: VisionConfig,
+    patch_weight: Tensor,
+    patch_bias: Tensor,
+    position_embedding: Tensor,
+    layers: Vec<EncoderLayer>,
+    post_layernorm: LayerNorm,
+}
+
+impl VisionTower {
+    /// `vb` at `vision_tower.vision_model`.
+    pub fn new(cfg: &VisionConfig, vb: VarBuilder) -> Result<Self> {
+        let (w, p) = (cfg.width, cfg.patch_size);
+        let emb = vb.pp("embeddings");
+        let fan_in = 3 * p * p;
+        let bound = 1.0 / (fan_in as f64).sqrt();
+        let patch_weight =
+            emb.get_with_hints((w, 3, p, p), "patch_embedding.weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
+        let patch_bias = emb.get_with_hints(w, "patch_embedding.bias", candle_nn::Init::Const(0.0))?;
+        let position_embedding = emb.get_with_hints(
+            (cfg.tokens_per_image(), w),
+            "position_embedding.weight",
+            candle_nn::Init::Randn { mean: 0.0, stdev: 0.02 },
+        )?;
+        let mut layers = Vec::with_capacity(cfg.depth);
+        for i in 0..cfg.depth {
+            let lv = vb.pp(format!("encoder.layers.{i}"));
+            let at = lv.pp("self_attn");
+            layers.push(EncoderLayer {
+                layer_norm1: LayerNorm::new(w, cfg.layer_norm_eps, lv.pp("layer_norm1"))?,
+                q_proj: linear(w, w, true, at.pp("q_proj"))?,
+                k_proj: linear(w, w, true, at.pp("k_proj"))?,
+                v_proj: linear(w, w, true, at.pp("v_proj"))?,
+                out_proj: linear(w, w, true, at.pp("out_proj"))?,
+                layer_norm2: LayerNorm::new(w, cfg.layer_norm_eps, lv.pp("layer_norm2"))?,
+                fc1: linear(w, cfg.mlp_dim, true, lv.pp("mlp.fc1"))?,
+                fc2: linear(cfg.mlp_dim, w, true, lv.pp("mlp.fc2"))?,
+            });
+        }
+        Ok(Self {
+            cfg: cfg.clone(),
+            patch_weight,
+            patch_bias,
+            position_embedding,
+            layers,
+            post_layernorm: LayerNorm::new(w, cfg.layer_norm_eps, vb.pp("post_layernorm"))?,
+        })
+    }
+
+    /// `pixels` [N, 3, S, S] in [-1, 1] -> tokens [N, (S/p)^2, width].
+    pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+        let (n, c, s, s2) = pixels.dims4()?;
+        let (sz, p, w) = (self.cfg.image_size, self.cfg.patch_size, self.cfg.width);
+        if c != 3 || s != sz || s2 != sz {
+            candle_core::bail!("vision tower: expected images [N, 3, {sz}, {sz}], got [{n}, {c}, {s}, {s2}]");
+        }
+        let g = sz / p;
+        // Unfold into patches ordered row-major over the grid, each (c, py, px) like the conv kernel.
+        let patches = pixels.reshape((n, 3, g, p, g, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n, g * g, 3 * p * p))?;
+        let wmat = self.patch_weight.reshape((w, 3 * p * p))?.t()?;
+        let mut x = patches.broadcast_matmul(&wmat)?.broadcast_add(&self.patch_bias)?.broadcast_add(&self.position_embedding)?;
+        let heads = self.cfg.num_heads;
+        let dh = w / heads;
+        let t = g * g;
+        let scale = 1.0 / (dh as f64).sqrt();
+        for l in &self.layers {
+            let y = l.layer_norm1.forward(&x)?;
+            let split =
+                |lin: &Linear| -> Result<Tensor> { lin.forward(&y)?.reshape((n, t, heads, dh))?.transpose(1, 2)?.contiguous() };
+            let (q, k, v) = (split(&l.q_proj)?, split(&l.k_proj)?, split(&l.v_proj)?);
+            let att = candle_nn::ops::softmax(&(q * scale)?.matmul(&k.t()?.contiguous()?)?, D::Minus1)?;
+            let o = att.matmul(&v)?.transpose(1, 2)?.reshape((n, t, w))?;
+            x = (x + l.out_proj.forward(&o)?)?;
+            let y = l.layer_norm2.forward(&x)?;
+            x = (x.clone() + l.fc2.forward(&gelu_tanh(&l.fc1.forward(&y)?)?)?)?;
+        }
+        self.post_layernorm.forward(&x)
+    }
+}

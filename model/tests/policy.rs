@@ -1,0 +1,284 @@
+//! Numerical checks of the baseline policy: cache parity, block-mask
+//! isolation, gradients of every variable, single-batch overfitting,
+//! parameter counts of the paper preset, config and checkpoint errors.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use unimpa_model::config::{PolicyConfig, StateEncoding, TimeConditioning};
+use unimpa_model::tokenizer::WordHashTokenizer;
+use unimpa_model::{train, Observation, Policy, Rng};
+
+fn build(cfg: &PolicyConfig, seed: u64) -> (VarMap, Policy) {
+    let vm = VarMap::new();
+    let p = Policy::new(cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu)).unwrap();
+    train::seeded_init(&vm, seed).unwrap();
+    (vm, p)
+}
+
+fn obs(cfg: &PolicyConfig, b: usize, seed: u64) -> Observation {
+    let mut r = Rng::new(seed);
+    let s = cfg.vision.image_size;
+    let n = b * cfg.views * 3 * s * s;
+    let images = Tensor::from_vec(
+        r.normals(n).into_iter().map(|v| v.clamp(-1.0, 1.0)).collect::<Vec<_>>(),
+        (b, cfg.views, 3, s, s),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let tok = WordHashTokenizer::new(cfg.text_vocab(), cfg.max_text_tokens);
+    let sentences = ["pick the puck and place it at the goal", "push", "open the drawer", "reach"];
+    let (mut text, mut valid) = (Vec::new(), Vec::new());
+    for i in 0..b {
+        let t = tok.encode(sentences[i % sentences.len()]);
+        text.extend(t.ids);
+        valid.extend(t.valid);
+    }
+    let state = Tensor::from_vec(
+        r.normals(b * cfg.state_dim).into_iter().map(|v| v * 0.5).collect::<Vec<_>>(),
+        (b, cfg.state_dim),
+        &Device::Cpu,
+    )
+    .unwrap();
+    Observation { images, text, text_valid: valid, state }
+}
+
+fn randn(shape: (usize, usize, usize), seed: u64) -> Tensor {
+    let mut r = Rng::new(seed);
+    Tensor::from_vec(r.normals(shape.0 * shape.1 * shape.2), shape, &Device::Cpu).unwrap()
+}
+
+fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+}
+
+fn variants() -> Vec<PolicyConfig> {
+    let base = PolicyConfig::preset("tiny").unwrap();
+    let mut v = vec![base.clone()];
+    let mut pi0 = base.clone();
+    pi0.time_conditioning = TimeConditioning::Mlp;
+    v.push(pi0);
+    let mut pi05 = base;
+    pi05.state_encoding = StateEncoding::PrefixTokens;
+    pi05.backbone.num_kv_heads = 2; // plain multi-head attention as well as multi-query
+    pi05.action_expert.num_kv_heads = 2;
+    v.push(pi05);
+    v
+}
+
+#[test]
+fn cached_sampling_equals_full_recompute() {
+    for cfg in variants() {
+        let (_vm, p) = build(&cfg, 1);
+        let o = obs(&cfg, 3, 2);
+        let noise = randn((3, cfg.chunk, cfg.action_dim), 3);
+        let cache = p.prefix_cache(&o).unwrap();
+        assert_eq!(cache.layers.len(), cfg.backbone.depth);
+        assert_eq!(cache.len(), cfg.prefix_len());
+        let a = p.sample(&cache, &o.state, &noise).unwrap();
+        let b = p.sample_uncached(&o, &noise).unwrap();
+        assert_eq!(a.dims(), &[3, cfg.chunk, cfg.action_dim]);
+        let d = max_abs_diff(&a, &b);
+        assert!(d <= 1e-5, "{:?}/{:?}: cached vs recomputed differ by {d}", cfg.time_conditioning, cfg.state_encoding);
+        // The cache was only read: sampling again from it gives the same chunk bit for bit.
+        let again = p.sample(&cache, &o.state, &noise).unwrap();
+        assert_eq!(max_abs_diff(&a, &again), 0.0);
+        assert_eq!(cache.len(), cfg.prefix_len());
+        // And the result depends on the noise (not a constant).
+        let other = p.sample(&cache, &o.state, &randn((3, cfg.chunk, cfg.action_dim), 4)).unwrap();
+        assert!(max_abs_diff(&a, &other) > 1e-3);
+    }
+}
+
+#[test]
+fn prefix_outputs_do_not_see_action_tokens() {
+    let cfg = PolicyConfig::preset("tiny").unwrap();
+    let (_vm, p) = build(&cfg, 5);
+    let o = obs(&cfg, 2, 6);
+    let pre = p.embed_prefix(&o).unwrap();
+    let rho = Tensor::new(&[0.3f32, 0.9], &Device::Cpu).unwrap();
+    let run = |seed| {
+        let suf = p.embed_suffix(&o.state, &randn((2, cfg.chunk, cfg.action_dim), seed), &rho).unwrap();
+        p.transformer.forward(&[pre.clone(), suf], None).unwrap()
+    };
+    let (a, b) = (run(10), run(11));
+    let t = cfg.prefix_len();
+    for l in 0..cfg.backbone.depth {
+        for (x, y) in [(&a.kv.layers[l].0, &b.kv.layers[l].0), (&a.kv.layers[l].1, &b.kv.layers[l].1)] {
+            let (xp, yp) = (x.narrow(2, 0, t).unwrap(), y.narrow(2, 0, t).unwrap());
+            let xv: Vec<f32> = xp.flatten_all().unwrap().to_vec1().unwrap();
+            let yv: Vec<f32> = yp.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(
+                xv.iter().zip(&yv).all(|(u, v)| u.to_bits() == v.to_bits()),
+                "layer {l}: prefix K/V changed with the actions"
+            );
+            // ... while the action tokens' K/V did change.
+            let xs = x.narrow(2, t, cfg.suffix_len()).unwrap();
+            let ys = y.narrow(2, t, cfg.suffix_len()).unwrap();
+            assert!(max_abs_diff(&xs, &ys) > 1e-4);
+        }
+    }
+    // Action outputs differ, prefix-only forward gives the same K/V as the joint one.
+    let alone = p.transformer.forward(&[pre], None).unwrap();
+    for l in 0..cfg.backbone.depth {
+        assert!(max_abs_diff(&alone.kv.layers[l].0, &a.kv.layers[l].0.narrow(2, 0, t).unwrap()) <= 1e-6);
+    }
+}
+
+#[test]
+fn padding_tokens_are_invisible() {
+    // Changing the embedding of a padded instruction slot must not change the prefix K/V of valid tokens.
+    let cfg = PolicyConfig::preset("tiny").unwrap();
+    let (_vm, p) = build(&cfg, 7);
+    let o = obs(&cfg, 2, 8); // row 1 is the one-word instruction "push"
+    let l = cfg.max_text_tokens;
+    let pad = o.text_valid[l..].iter().position(|v| !v).expect("a padded slot");
+    let mut o2 = o.clone();
+    o2.text[l + pad + 1] = 17;
+    let (a, b) = (p.prefix_cache(&o).unwrap(), p.prefix_cache(&o2).unwrap());
+    let img = cfg.views * cfg.vision.tokens_per_image();
+    let k = |c: &unimpa_model::KvCache| c.layers[1].0.narrow(0, 1, 1).unwrap().narrow(2, 0, img + pad).unwrap();
+    // (the padded slot's own K/V does change: the check is not vacuous)
+    let kp = |c: &unimpa_model::KvCache| c.layers[0].0.narrow(0, 1, 1).unwrap().narrow(2, img + pad + 1, 1).unwrap();
+    assert!(max_abs_diff(&kp(&a), &kp(&b)) > 1e-4);
+    assert!(max_abs_diff(&k(&a), &k(&b)) <= 1e-6);
+}
+
+#[test]
+fn every_variable_gets_a_finite_nonzero_gradient() {
+    for cfg in variants() {
+        let (vm, p) = build(&cfg, 9);
+        let o = obs(&cfg, 2, 10);
+        let actions = randn((2, cfg.chunk, cfg.action_dim), 11);
+        let noise = randn((2, cfg.chunk, cfg.action_dim), 12);
+        let rho = Tensor::new(&[0.25f32, 0.75], &Device::Cpu).unwrap();
+        let loss = p.flow_loss(&o, &actions, &noise, &rho).unwrap();
+        let grads = loss.backward().unwrap();
+        let vars = train::sorted_vars(&vm);
+        assert!(vars.len() > 30);
+        for (name, var) in vars {
+            let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient ({:?})", cfg.time_conditioning));
+            let v: Vec<f32> = g.flatten_all().unwrap().to_vec1().unwrap();
+            assert!(v.iter().all(|x| x.is_finite()), "{name}: non-finite gradient");
+            assert!(v.iter().any(|x| *x != 0.0), "{name}: zero gradient");
+        }
+    }
+}
+
+#[test]
+fn a_single_batch_overfits() {
+    let cfg = PolicyConfig::preset("tiny").unwrap();
+    let (vm, p) = build(&cfg, 13);
+    let o = obs(&cfg, 4, 14);
+    let actions = (randn((4, cfg.chunk, cfg.action_dim), 15) * 0.5).unwrap();
+    let noise = randn((4, cfg.chunk, cfg.action_dim), 16);
+    let rho = Tensor::new(&[0.1f32, 0.4, 0.6, 0.9], &Device::Cpu).unwrap();
+    let mut opt = train::AdamW::new(&vm, 0.9, 0.95, 1e-8, 0.0).unwrap();
+    let first = p.flow_loss(&o, &actions, &noise, &rho).unwrap().to_scalar::<f32>().unwrap();
+    let mut last = first;
+    for step in 0..400 {
+        let loss = p.flow_loss(&o, &actions, &noise, &rho).unwrap();
+        last = loss.to_scalar::<f32>().unwrap();
+        if last < first / 100.0 {
+            break;
+        }
+        let g = loss.backward().unwrap();
+        opt.step(&g, train::lr_at(step, 3e-3, 20, 400, 0.1), Some(1.0)).unwrap();
+    }
+    assert!(last < first / 100.0, "loss {first} -> {last}: did not fall by 100x");
+}
+
+#[test]
+fn paper_preset_sizes() {
+    let mut cfg = PolicyConfig::preset("paper").unwrap();
+    cfg.time_conditioning = TimeConditioning::Mlp; // pi0's expert: 311 M without adaRMS
+    let params = unimpa_model::policy_parameters(&cfg).unwrap();
+    let count = |prefix: &str| {
+        params.iter().filter(|(n, _)| n.starts_with(prefix)).map(|(_, s)| s.iter().product::<usize>()).sum::<usize>()
+    };
+    // Gemma-300M action expert: 18 x (q 1024x2048 + o 2048x1024 + k,v 1024x256 + 3 x 1024x4096 + 2 norms) + final norm.
+    assert_eq!(
+        count("paligemma_with_expert.gemma_expert."),
+        18 * (2 * 1024 * 2048 + 2 * 1024 * 256 + 3 * 1024 * 4096 + 2 * 1024) + 1024
+    );
+    // Gemma-2B embedding table.
+    assert_eq!(count("paligemma_with_expert.paligemma.model.language_model.embed_tokens"), 257_152 * 2048);
+    // SigLIP So400m/14 at 224: 256 patches, 27 layers of width 1152.
+    let shape = |n: &str| params.iter().find(|(k, _)| k == n).map(|(_, s)| s.clone()).unwrap();
+    assert_eq!(
+        shape("paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight"),
+        vec![1152, 3, 14, 14]
+    );
+    assert_eq!(
+        shape("paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.position_embedding.weight"),
+        vec![256, 1152]
+    );
+    assert_eq!(shape("paligemma_with_expert.paligemma.model.language_model.layers.0.self_attn.k_proj.weight"), vec![256, 2048]);
+    assert_eq!(shape("paligemma_with_expert.paligemma.model.language_model.layers.17.self_attn.v_proj.weight"), vec![256, 2048]);
+    assert!(params
+        .iter()
+        .any(|(k, _)| k == "paligemma_with_expert.paligemma.model.vision_tower.vision_model.encoder.layers.26.mlp.fc1.weight"));
+    let total: usize = params.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+    assert!((2_800_000_000..3_300_000_000).contains(&total), "total {total}");
+}
+
+#[test]
+fn yaml_config_overrides_a_preset_and_names_unknown_keys() {
+    let v: serde_yaml::Value =
+        serde_yaml::from_str("preset: tiny\nchunk: 6\nbackbone: {depth: 3}\naction_expert: {depth: 3}\n").unwrap();
+    let c = PolicyConfig::from_yaml_value(v, "test.yml").unwrap();
+    assert_eq!((c.chunk, c.backbone.depth, c.backbone.width), (6, 3, 32));
+    let bad: serde_yaml::Value = serde_yaml::from_str("preset: tiny\nbackbone: {widht: 3}\n").unwrap();
+    let e = PolicyConfig::from_yaml_value(bad, "test.yml").unwrap_err().to_string();
+    assert!(e.contains("test.yml") && e.contains("widht"), "{e}");
+    let bad: serde_yaml::Value = serde_yaml::from_str("preset: huge\n").unwrap();
+    let e = PolicyConfig::from_yaml_value(bad, "test.yml").unwrap_err().to_string();
+    assert!(e.contains("preset") && e.contains("tiny, small, paper"), "{e}");
+    let bad: serde_yaml::Value = serde_yaml::from_str("preset: tiny\naction_expert: {depth: 3}\n").unwrap();
+    let e = PolicyConfig::from_yaml_value(bad, "test.yml").unwrap_err().to_string();
+    assert!(e.contains("action_expert.depth"), "{e}");
+}
+
+#[test]
+fn checkpoints_round_trip_and_truncated_files_are_refused() {
+    let cfg = PolicyConfig::preset("tiny").unwrap();
+    let (vm, p) = build(&cfg, 20);
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("model.safetensors");
+    let tensors: Vec<(String, Tensor)> = train::sorted_vars(&vm).into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("step".to_string(), "7".to_string());
+    train::save_safetensors(&path, &tensors, meta).unwrap();
+    let (map, meta) = train::load_safetensors(&path, &Device::Cpu).unwrap();
+    assert_eq!(meta.get("step").map(String::as_str), Some("7"));
+    let (vm2, p2) = build(&cfg, 21);
+    train::assign_vars(&vm2, &map, "model.safetensors").unwrap();
+    let o = obs(&cfg, 1, 22);
+    let noise = randn((1, cfg.chunk, cfg.action_dim), 23);
+    let a = p.sample(&p.prefix_cache(&o).unwrap(), &o.state, &noise).unwrap();
+    let b = p2.sample(&p2.prefix_cache(&o).unwrap(), &o.state, &noise).unwrap();
+    assert_eq!(max_abs_diff(&a, &b), 0.0);
+    // Truncate: refused with the file name, no panic.
+    let bytes = std::fs::read(&path).unwrap();
+    std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
+    let e = train::load_safetensors(&path, &Device::Cpu).unwrap_err().to_string();
+    assert!(e.contains("model.safetensors") && e.contains("truncated"), "{e}");
+    // A checkpoint of another config is refused by name and shape.
+    let mut other = cfg.clone();
+    other.backbone.width = 48;
+    let (vm3, _) = build(&other, 1);
+    let e = train::assign_vars(&vm3, &map, "ckpt").unwrap_err().to_string();
+    assert!(e.contains("shape") || e.contains("missing"), "{e}");
+}
+
+#[test]
+fn tokenizer_is_deterministic_and_pads() {
+    let t = WordHashTokenizer::new(512, 6);
+    let a = t.encode("Pick the puck, place it!");
+    assert_eq!(a, t.encode("pick THE puck place it"));
+    assert_eq!(a.valid, vec![true, true, true, true, true, false]);
+    assert_eq!(a.ids[5], 0);
+    assert!(a.ids[..5].iter().all(|&i| (1..512).contains(&i)));
+    assert_ne!(a.ids[0], a.ids[2]);
+    let s = unimpa_model::tokenizer::state_tokens(&[-1.0, 0.0, 0.999, 5.0, f32::NAN], 256, 1000);
+    assert_eq!(s, vec![1000, 1128, 1255, 1255, 1128]);
+}
