@@ -203,7 +203,11 @@ fn data_generate_command_records_and_refuses_to_overwrite() {
 #[test]
 fn dora_validate_strict_types_accepts_every_shipped_graph() {
     require_dora();
-    let mut files: Vec<PathBuf> = std::fs::read_dir(root().join("graphs/data")).unwrap().map(|e| e.unwrap().path()).collect();
+    let mut files: Vec<PathBuf> = ["graphs/data", "graphs/deploy", "graphs/train"]
+        .iter()
+        .filter(|d| root().join(d).is_dir())
+        .flat_map(|d| std::fs::read_dir(root().join(d)).unwrap().map(|e| e.unwrap().path()))
+        .collect();
     files.push(root().join("tests/graphs/record-with-faults.yml"));
     for f in files.iter().filter(|p| p.extension().is_some_and(|x| x == "yml")) {
         let out = Command::new("dora").args(["validate", "--strict-types", "--offline"]).arg(f).output().unwrap();
@@ -215,4 +219,73 @@ fn dora_validate_strict_types_accepts_every_shipped_graph() {
             String::from_utf8_lossy(&out.stderr)
         );
     }
+}
+
+fn unimpa(args: &[&str], extra: &[&Path]) -> std::process::Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_unimpa")).args(args).args(extra).output().unwrap();
+    assert!(
+        out.status.success(),
+        "unimpa {args:?} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    out
+}
+
+/// The CI path of the baseline: record 2 demonstrations, train `tiny` (and
+/// check that a resumed run ends bit-identical to an uninterrupted one), then
+/// one closed-loop episode through the real deploy graph under dora.
+#[test]
+fn tiny_train_resume_and_one_closed_loop_episode() {
+    require_dora();
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let data = w.join("demo");
+    unimpa(
+        &["data", "generate", "--tasks", "reach", "--episodes-per-task", "2", "--image-size", "32", "--max-steps", "60", "--out"],
+        &[&data],
+    );
+    let cfg = root().join("configs/train/tiny.yml");
+    let (a, b) = (w.join("run-a"), w.join("run-b"));
+    let out = unimpa(&["train", "--steps", "20", "--config"], &[&cfg, Path::new("--data"), &data, Path::new("--out"), &a]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("steps 0..20") && stdout.contains("samples/s"), "{stdout}");
+    unimpa(&["train", "--steps", "20", "--until", "10", "--config"], &[&cfg, Path::new("--data"), &data, Path::new("--out"), &b]);
+    let out = unimpa(&["train", "--steps", "20", "--config"], &[&cfg, Path::new("--data"), &data, Path::new("--out"), &b]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("steps 10..20"));
+    let weights = |d: &Path| {
+        let (w, meta) =
+            unimpa_model::train::load_safetensors(&d.join("checkpoint/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+        assert_eq!(meta["step"], "20");
+        let mut v: Vec<(String, Vec<f32>)> =
+            w.into_iter().map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1().unwrap())).collect();
+        v.sort_by(|x, y| x.0.cmp(&y.0));
+        v
+    };
+    let (wa, wb) = (weights(&a), weights(&b));
+    assert!(wa.len() > 30);
+    for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
+        assert_eq!(na, nb);
+        assert!(
+            va.iter().zip(vb).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{na}: resumed run differs from the uninterrupted one"
+        );
+    }
+    let metrics = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap();
+    assert_eq!(metrics.lines().count(), 4, "metrics: one line per 5 steps, none duplicated by the resume");
+    assert!(b.join("loss.png").exists() && b.join("stats.json").exists());
+
+    let json = w.join("eval.json");
+    let graph = root().join("graphs/deploy/metaworld-baseline.yml");
+    let out = unimpa(
+        &["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "25", "--graph"],
+        &[&graph, Path::new("--checkpoint"), &a, Path::new("--json"), &json],
+    );
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(stdout.contains("| reach") && stdout.contains("average"), "{stdout}");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["tasks"]["reach"]["episodes"], 1);
+    let steps = v["episodes"][0]["steps"].as_u64().unwrap();
+    assert!(steps >= 1 && steps <= 25, "{v}");
+    assert!(v["average_success"].as_f64().unwrap() >= 0.0);
 }

@@ -1,7 +1,9 @@
 //! The `unimpa` command-line tool: graph checks, dataset generation and
-//! inspection (and, in later issues, training, evaluation and benchmarks).
+//! inspection, training, closed-loop evaluation and benchmarks.
 
 pub mod data;
 pub mod dora;
+pub mod eval;
 pub mod graph;
 pub mod operators;
+pub mod policy;

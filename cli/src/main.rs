@@ -1,7 +1,7 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
-use unimpa::{data, graph};
+use unimpa::{data, eval, graph, policy};
 
 #[derive(Parser)]
 #[command(name = "unimpa", version, about = "UniMPA robot policy as typed, zero-copy dora operators")]
@@ -21,6 +21,73 @@ enum Cmd {
     Data {
         #[command(subcommand)]
         cmd: DataCmd,
+    },
+    /// Train the policy on a LeRobot dataset (resumes when --out holds a checkpoint).
+    Train {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Override train.steps of the config (the length of the schedule).
+        #[arg(long)]
+        steps: Option<usize>,
+        /// Stop (with a checkpoint) at this step without changing the schedule; run again to resume.
+        #[arg(long)]
+        until: Option<usize>,
+    },
+    /// Run a deploy graph in closed loop under dora; print (and write) the success table.
+    Eval {
+        #[arg(long, default_value = "graphs/deploy/metaworld-baseline.yml")]
+        graph: PathBuf,
+        /// Run directory from `unimpa train` (config.yml + stats.json + checkpoint/).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        #[arg(long, default_value = data::DEFAULT_TASKS)]
+        tasks: String,
+        /// Episodes per task.
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        max_steps: Option<usize>,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Model presets.
+    Model {
+        #[command(subcommand)]
+        cmd: ModelCmd,
+    },
+    /// Benchmarks (tables printed to stdout).
+    Bench {
+        #[command(subcommand)]
+        cmd: BenchCmd,
+    },
+}
+
+#[derive(Subcommand)]
+enum ModelCmd {
+    /// Parameter counts of a preset (tiny, small, paper) or a model YAML, without allocating weights.
+    Info {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Also list every parameter name and shape (the checkpoint keys).
+        #[arg(long)]
+        keys: bool,
+    },
+}
+
+#[derive(Subcommand)]
+enum BenchCmd {
+    /// Cached 10-step sampling vs one uncached forward vs naive recompute.
+    Denoise {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value_t = 11)]
+        reps: usize,
     },
 }
 
@@ -104,6 +171,12 @@ fn main() -> anyhow::Result<()> {
         Cmd::Data { cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph } } => {
             data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph })
         }
+        Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json } => {
+            eval::eval(&eval::EvalArgs { graph, checkpoint, tasks, episodes, seed, max_steps, json }).map(|_| ())
+        }
+        Cmd::Train { config, data, out, steps, until } => policy::train(&config, &data, &out, steps, until),
+        Cmd::Model { cmd: ModelCmd::Info { preset, keys } } => policy::model_info(&preset, keys),
+        Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
         Cmd::Data { cmd: DataCmd::Info { dir, json } } => {
             let ds = unimpa_datasets::LeRobotDataset::open(&dir)?;
             if json {

@@ -4,5 +4,10 @@
 use unimpa_msg::{NodeSchema, Operator};
 
 pub fn schemas() -> Vec<NodeSchema> {
-    vec![dataset_recorder::Recorder::schema(), chunk_broker::ChunkBroker::schema()]
+    vec![
+        dataset_recorder::Recorder::schema(),
+        chunk_broker::ChunkBroker::schema(),
+        vlm_prefix::VlmPrefix::schema(),
+        flow_denoiser::FlowDenoiser::schema(),
+    ]
 }

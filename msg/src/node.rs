@@ -179,9 +179,16 @@ pub trait Operator: Sized {
     fn on_input_closed(&mut self, _port: &str, _out: &mut Outputs) -> anyhow::Result<()> {
         Ok(())
     }
-    /// Called once at the end (dora stop, or all inputs closed).
+    /// Called once at the end (dora stop, all inputs closed, or [`Operator::finished`]).
     fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
         Ok(())
+    }
+    /// True once the node has nothing more to do (say, the sim announced the
+    /// end of the run). The loop then stops and the node exits, which closes
+    /// its outputs: in a cyclic graph (sim -> policy -> sim) waiting for every
+    /// input to close would never end.
+    fn finished(&self) -> bool {
+        false
     }
 }
 
@@ -390,6 +397,10 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
             }
             Event::Stop(_) => break,
             _ => {}
+        }
+        if disp.op.finished() {
+            tracing::info!("operator finished: leaving the event loop");
+            break;
         }
     }
     let outs = disp.lifecycle(Stage::Stop);

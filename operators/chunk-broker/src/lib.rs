@@ -45,6 +45,8 @@ pub struct ChunkBroker {
     last_safe: Vec<f32>,
     pub sent: usize,
     pub held: usize,
+    /// The sim announced `end_of_run` (or its state stream closed).
+    done: bool,
 }
 
 fn load_stats(path: &str, feature: &str) -> anyhow::Result<FeatureStats> {
@@ -224,6 +226,7 @@ impl Operator for ChunkBroker {
             last_safe: vec![0.0; d],
             sent: 0,
             held: 0,
+            done: false,
         })
     }
 
@@ -238,6 +241,9 @@ impl Operator for ChunkBroker {
             }
             ("action_chunk", Payload::Tensor(t)) => self.on_chunk(t, p, out),
             ("episode", Payload::Text(_)) => {
+                if get_str(p, "episode", "event")? == Some("end_of_run") {
+                    self.done = true;
+                }
                 if get_str(p, "episode", "event")? == Some("reset") {
                     self.chunks.clear();
                     self.pending = None;
@@ -248,6 +254,17 @@ impl Operator for ChunkBroker {
             }
             (port, payload) => bail!("port '{port}': unexpected {} payload", payload.kind()),
         }
+    }
+
+    fn on_input_closed(&mut self, port: &str, _out: &mut Outputs) -> anyhow::Result<()> {
+        if port == "state" {
+            self.done = true;
+        }
+        Ok(())
+    }
+
+    fn finished(&self) -> bool {
+        self.done
     }
 }
 

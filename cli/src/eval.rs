@@ -1,0 +1,161 @@
+//! `unimpa eval`: runs a deploy graph under dora with a checkpoint and
+//! prints the success table per task (and writes it as JSON).
+
+use crate::{dora, graph};
+use anyhow::{bail, Context};
+use indicatif::{ProgressBar, ProgressStyle};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+pub struct EvalArgs {
+    pub graph: PathBuf,
+    pub checkpoint: PathBuf,
+    pub tasks: String,
+    pub episodes: usize,
+    pub seed: u64,
+    pub max_steps: Option<usize>,
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, Default, serde::Serialize)]
+pub struct TaskResult {
+    pub episodes: usize,
+    pub successes: usize,
+    pub success_rate: f64,
+    pub mean_steps: f64,
+}
+
+pub fn summarize(rows: &[serde_json::Value]) -> (BTreeMap<String, TaskResult>, f64) {
+    let mut per: BTreeMap<String, TaskResult> = BTreeMap::new();
+    for r in rows {
+        let task = r.get("task").and_then(|t| t.as_str()).unwrap_or("?").to_string();
+        let e = per.entry(task).or_default();
+        e.episodes += 1;
+        e.successes += usize::from(r.get("success").and_then(|s| s.as_bool()).unwrap_or(false));
+        e.mean_steps += r.get("steps").and_then(|s| s.as_f64()).unwrap_or(0.0);
+    }
+    for e in per.values_mut() {
+        e.success_rate = e.successes as f64 / e.episodes.max(1) as f64;
+        e.mean_steps /= e.episodes.max(1) as f64;
+    }
+    let avg = if per.is_empty() { 0.0 } else { per.values().map(|e| e.success_rate).sum::<f64>() / per.len() as f64 };
+    (per, avg)
+}
+
+fn read_rows(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
+}
+
+pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
+    let ckpt = a.checkpoint.canonicalize().with_context(|| format!("--checkpoint {}", a.checkpoint.display()))?;
+    let run_cfg = crate::policy::run_config(&ckpt)?;
+    let tasks: Vec<&str> = a.tasks.split(',').map(str::trim).filter(|t| !t.is_empty()).collect();
+    if tasks.is_empty() || a.episodes == 0 {
+        bail!("--tasks and --episodes: expected at least one task and one episode");
+    }
+    let reg = graph::Registry::builtin();
+    let diags = graph::check_file(&a.graph, &reg);
+    let errors: Vec<String> = diags.iter().filter(|d| d.level == graph::Level::Error).map(|d| d.to_string()).collect();
+    if !errors.is_empty() {
+        bail!("{} does not check:\n{}", a.graph.display(), errors.join("\n"));
+    }
+    let text = std::fs::read_to_string(&a.graph).with_context(|| a.graph.display().to_string())?;
+    let dir = a.graph.parent().map(Path::to_path_buf).unwrap_or_default();
+    let work = std::env::temp_dir().join(format!("unimpa-eval-{}", std::process::id()));
+    std::fs::create_dir_all(&work)?;
+    let results = work.join("results.jsonl");
+    let mut overrides: Vec<(String, String)> = vec![
+        ("TASKS".into(), tasks.join(",")),
+        ("EPISODES_PER_TASK".into(), a.episodes.to_string()),
+        ("SEED".into(), a.seed.to_string()),
+        ("RESULTS".into(), results.to_string_lossy().into()),
+        ("CHECKPOINT".into(), ckpt.to_string_lossy().into()),
+        ("STATS".into(), ckpt.join(unimpa_model::run::files::STATS).to_string_lossy().into()),
+    ];
+    // Shapes come from the checkpoint: the graph's CHUNK/ACTION_DIM/STATE_DIM follow it.
+    let m = &run_cfg.model;
+    overrides.push(("CHUNK".into(), m.chunk.to_string()));
+    overrides.push(("ACTION_DIM".into(), m.action_dim.to_string()));
+    overrides.push(("STATE_DIM".into(), m.state_dim.to_string()));
+    if let Some(r) = env_values(&text, "REPLAN_STEPS").into_iter().filter_map(|v| v.parse::<usize>().ok()).max() {
+        if r > m.chunk {
+            tracing::warn!("REPLAN_STEPS {r} > the checkpoint's chunk {}: re-planning every {} steps", m.chunk, m.chunk);
+            overrides.push(("REPLAN_STEPS".into(), m.chunk.to_string()));
+        }
+    }
+    if let Some(m) = a.max_steps {
+        overrides.push(("MAX_STEPS".into(), m.to_string()));
+    }
+    let derived = graph::derive_graph(&text, &dir, &dora::bin_dirs(), &overrides).map_err(|e| anyhow::anyhow!(e))?;
+    let gpath = work.join("eval.yml");
+    std::fs::write(&gpath, derived)?;
+    let log = work.join("dora.log");
+    tracing::info!(graph = %gpath.display(), log = %log.display(), checkpoint = %ckpt.display(), "starting closed-loop evaluation");
+    let total = tasks.len() * a.episodes;
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes {msg}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let t0 = Instant::now();
+    let mut child = dora::spawn_run(&gpath, &work, &log)?;
+    let status = loop {
+        if let Some(s) = child.try_wait()? {
+            break s;
+        }
+        let rows = read_rows(&results);
+        let ok = rows.iter().filter(|r| r.get("success").and_then(|s| s.as_bool()) == Some(true)).count();
+        bar.set_position(rows.len() as u64);
+        bar.set_message(format!("{ok} succeeded"));
+        std::thread::sleep(Duration::from_millis(250));
+    };
+    bar.finish_and_clear();
+    let rows = read_rows(&results);
+    if !status.success() || rows.len() < total {
+        bail!(
+            "dora run ended ({status}) after {} of {total} episodes; last lines of {}:\n{}",
+            rows.len(),
+            log.display(),
+            dora::tail(&log, 40)
+        );
+    }
+    let (per, avg) = summarize(&rows);
+    println!("| task                    | episodes | success | mean steps |");
+    println!("|-------------------------|---------:|--------:|-----------:|");
+    for (t, r) in &per {
+        println!("| {t:<23} | {:>8} | {:>6.0}% | {:>10.1} |", r.episodes, 100.0 * r.success_rate, r.mean_steps);
+    }
+    println!("| {:<23} | {:>8} | {:>6.1}% |            |", "average", rows.len(), 100.0 * avg);
+    let json = serde_json::json!({
+        "graph": a.graph.display().to_string(),
+        "checkpoint": ckpt.display().to_string(),
+        "seed": a.seed,
+        "episodes_per_task": a.episodes,
+        "tasks": per,
+        "average_success": avg,
+        "wall_s": t0.elapsed().as_secs_f64(),
+        "episodes": rows,
+    });
+    if let Some(p) = &a.json {
+        std::fs::write(p, serde_json::to_string_pretty(&json)?).with_context(|| p.display().to_string())?;
+        println!("wrote {}", p.display());
+    }
+    let _ = std::fs::remove_dir_all(&work);
+    Ok(json)
+}
+
+/// Every value of env key `key` in a graph file (as strings).
+fn env_values(text: &str, key: &str) -> Vec<String> {
+    let Ok(doc) = serde_yaml::from_str::<serde_yaml::Value>(text) else { return Vec::new() };
+    let nodes = doc.get("nodes").and_then(|n| n.as_sequence()).cloned().unwrap_or_default();
+    nodes
+        .iter()
+        .filter_map(|n| n.get("env")?.get(key).cloned())
+        .filter_map(|v| match v {
+            serde_yaml::Value::String(s) => Some(s),
+            serde_yaml::Value::Number(n) => Some(n.to_string()),
+            _ => None,
+        })
+        .collect()
+}

@@ -1,0 +1,172 @@
+//! `unimpa train`, `unimpa model info` and `unimpa bench denoise`.
+
+use anyhow::Context;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use std::path::Path;
+use std::time::Instant;
+use unimpa_model::run::TrainConfig;
+use unimpa_model::tokenizer::WordHashTokenizer;
+use unimpa_model::{train, Observation, Policy, PolicyConfig, Rng};
+
+/// `unimpa train --config <yml> --data <dir> --out <run>` (resumes when `<run>` has a checkpoint).
+pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until: Option<usize>) -> anyhow::Result<()> {
+    let mut cfg = TrainConfig::from_file(config)?;
+    if let Some(s) = steps {
+        cfg.train.steps = s;
+    }
+    let ds = unimpa_datasets::LeRobotDataset::open(data)?;
+    let mut t = policy_trainer::Trainer::new(cfg, &ds, out)?;
+    let start_step = t.step;
+    let t0 = Instant::now();
+    let metrics = t.run(until)?;
+    let secs = t0.elapsed().as_secs_f64();
+    let done = t.step - start_step;
+    let bs = t.cfg.train.batch_size;
+    let (first, last) = (metrics.first().map(|m| m.loss), metrics.last().map(|m| m.loss));
+    println!(
+        "trained {} ({} params) steps {start_step}..{} on {} frames: loss {} -> {}, {:.1} samples/s ({:.0} ms/step), run dir {}",
+        t.cfg.model.preset,
+        t.param_count(),
+        t.step,
+        ds.num_frames(),
+        first.map(|l| format!("{l:.4}")).unwrap_or("-".into()),
+        last.map(|l| format!("{l:.4}")).unwrap_or("-".into()),
+        (done * bs) as f64 / secs.max(1e-9),
+        1000.0 * secs / done.max(1) as f64,
+        out.display()
+    );
+    Ok(())
+}
+
+fn preset_or_file(preset: &str) -> anyhow::Result<PolicyConfig> {
+    let p = Path::new(preset);
+    if p.extension().is_some_and(|e| e == "yml" || e == "yaml") {
+        PolicyConfig::from_yaml_file(p)
+    } else {
+        PolicyConfig::preset(preset)
+    }
+}
+
+/// `unimpa model info --preset <name>`: parameter counts per part, without allocating weights.
+pub fn model_info(preset: &str, keys: bool) -> anyhow::Result<()> {
+    let cfg = preset_or_file(preset)?;
+    let params = unimpa_model::policy_parameters(&cfg)?;
+    let count =
+        |p: &str| params.iter().filter(|(n, _)| n.starts_with(p)).map(|(_, s)| s.iter().product::<usize>()).sum::<usize>();
+    let total: usize = params.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+    let m = "paligemma_with_expert.paligemma.model.";
+    println!("preset {} : {} parameters ({:.1} M)", cfg.preset, total, total as f64 / 1e6);
+    for (name, p) in [
+        ("vision tower", format!("{m}vision_tower")),
+        ("projector", format!("{m}multi_modal_projector")),
+        ("backbone (incl. embedding)", format!("{m}language_model")),
+        ("action expert", "paligemma_with_expert.gemma_expert".into()),
+    ] {
+        println!("  {name:<28} {:>14}", count(&p));
+    }
+    println!("  {:<28} {:>14}", "action/time/state heads", total - count("paligemma_with_expert"));
+    println!("prefix {} tokens, action block {} tokens", cfg.prefix_len(), cfg.suffix_len());
+    if keys {
+        for (n, s) in &params {
+            println!("{n} {s:?}");
+        }
+    }
+    Ok(())
+}
+
+fn random_obs(cfg: &PolicyConfig, rng: &mut Rng) -> anyhow::Result<Observation> {
+    let s = cfg.vision.image_size;
+    let n = cfg.views * 3 * s * s;
+    let images = Tensor::from_vec(
+        rng.normals(n).iter().map(|v| v.clamp(-1.0, 1.0)).collect::<Vec<_>>(),
+        (1, cfg.views, 3, s, s),
+        &Device::Cpu,
+    )?;
+    let t = WordHashTokenizer::new(cfg.text_vocab(), cfg.max_text_tokens).encode("pick up the puck and place it at the goal");
+    let state = Tensor::from_vec(rng.normals(cfg.state_dim), (1, cfg.state_dim), &Device::Cpu)?;
+    Ok(Observation { images, text: t.ids, text_valid: t.valid, state })
+}
+
+fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {
+    f()?; // warm-up
+    let mut v = Vec::with_capacity(reps);
+    for _ in 0..reps {
+        let t = Instant::now();
+        f()?;
+        v.push(t.elapsed().as_secs_f64() * 1e3);
+    }
+    v.sort_by(f64::total_cmp);
+    Ok(v[v.len() / 2])
+}
+
+/// `unimpa bench denoise --preset <p>`: one observation (batch 1), measured in one run:
+/// one uncached forward (prefix + action block), the cached 10-step sampler
+/// (prefix once + 10 action-block passes reading the cache), and the naive
+/// sampler that recomputes the whole forward at each step.
+pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
+    let cfg = preset_or_file(preset)?;
+    let params = unimpa_model::policy_parameters(&cfg)?;
+    let total: usize = params.iter().map(|(_, s)| s.iter().product::<usize>()).sum();
+    let bytes = total * 4;
+    let avail = mem_available().unwrap_or(0);
+    if avail > 0 && bytes as f64 > 0.7 * avail as f64 {
+        println!(
+            "preset {}: {total} parameters = {:.1} GB of f32, more than 70% of the {:.1} GB available: not run",
+            cfg.preset,
+            bytes as f64 / 1e9,
+            avail as f64 / 1e9
+        );
+        return Ok(());
+    }
+    eprintln!("building {} with random weights ({:.1} M parameters)...", cfg.preset, total as f64 / 1e6);
+    let vm = VarMap::new();
+    let p = Policy::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    train::seeded_init(&vm, 0)?;
+    let mut rng = Rng::new(1);
+    let obs = random_obs(&cfg, &mut rng)?;
+    let noise = Tensor::from_vec(rng.normals(cfg.chunk * cfg.action_dim), (1, cfg.chunk, cfg.action_dim), &Device::Cpu)?;
+    let rho = Tensor::new(&[0.5f32], &Device::Cpu)?;
+    let one = median_ms(|| Ok(drop(p.velocity_full(&obs, &noise, &rho)?)), reps)?;
+    let prefix = median_ms(|| Ok(drop(p.prefix_cache(&obs)?)), reps)?;
+    let cache = p.prefix_cache(&obs)?;
+    let step = median_ms(|| Ok(drop(p.velocity(&cache, &obs.state, &noise, &rho)?)), reps)?;
+    let cached = median_ms(
+        || {
+            let c = p.prefix_cache(&obs)?;
+            drop(p.sample(&c, &obs.state, &noise)?);
+            Ok(())
+        },
+        reps,
+    )?;
+    let naive = median_ms(|| Ok(drop(p.sample_uncached(&obs, &noise)?)), reps.min(3).max(1))?;
+    let d = p
+        .sample(&cache, &obs.state, &noise)?
+        .sub(&p.sample_uncached(&obs, &noise)?)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f32>()?;
+    let n = cfg.denoise_steps;
+    println!("bench denoise: preset {} ({:.2} M params), batch 1, prefix {} tokens, action block {} tokens, {n} Euler steps, {} threads", cfg.preset, total as f64 / 1e6, cfg.prefix_len(), cfg.suffix_len(), candle_core::utils::get_num_threads());
+    println!("| measurement                                  | median ms | ratio |");
+    println!("|----------------------------------------------|----------:|------:|");
+    println!("| one uncached forward (prefix + action block) | {one:>9.2} |  1.00 |");
+    println!("| prefix only (vlm-prefix)                     | {prefix:>9.2} | {:>5.2} |", prefix / one);
+    println!("| one cached action-block step                 | {step:>9.2} | {:>5.2} |", step / one);
+    println!("| cached sampling: prefix + {n:>2} cached steps    | {cached:>9.2} | {:>5.2} |", cached / one);
+    println!("| naive sampling: {n:>2} full forwards              | {naive:>9.2} | {:>5.2} |", naive / one);
+    println!("cached / one forward = {:.2}x (goal <= 1.5x); naive / cached = {:.2}x faster (goal >= 5x); max |cached - naive| = {d:.2e}", cached / one, naive / cached);
+    Ok(())
+}
+
+fn mem_available() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kb| kb * 1024)
+}
+
+/// Checks `--checkpoint` (a run directory with config.yml + checkpoint/ that loads) and returns its config.
+pub fn run_config(dir: &Path) -> anyhow::Result<TrainConfig> {
+    unimpa_model::run::load_run(dir, &Device::Cpu).map(|r| r.cfg).with_context(|| format!("checkpoint {}", dir.display()))
+}

@@ -1,0 +1,60 @@
+# Closed loop in Meta-World with the pi0.5-style baseline (paper's "General" row):
+#   sim -> vlm-prefix -> flow-denoiser -> chunk-broker -> sim
+#   dora run graphs/deploy/metaworld-baseline.yml          (after `cargo build --workspace`)
+#   unimpa eval --graph graphs/deploy/metaworld-baseline.yml --checkpoint checkpoints/small --episodes 10
+# The prefix K/V is computed once per plan and read by all 10 Euler steps.
+nodes:
+  - id: sim
+    path: ../../nodes/metaworld-sim/metaworld_sim.py
+    inputs:
+      action: broker/action
+    outputs: [image_corner4, image_gripper, state, obs_full, instruction, episode]
+    env:
+      TASKS: reach,push,pick-place,drawer-open,button-press-topdown
+      EPISODES_PER_TASK: 10
+      SEED: 1            # held-out initial conditions (the demonstrations use SEED 0)
+      MAX_STEPS: 200
+      IMAGE_SIZE: 128
+      STOP_ON_SUCCESS: 1
+      RESULTS: ""
+
+  - id: vlm-prefix
+    path: ../../target/debug/vlm-prefix
+    # Every input on dora's daemon path (backpressure): with the camera frames on the
+    # shared-memory path and the small messages on the daemon path, dora 1.1 was seen
+    # holding back a `state` message for minutes (see README, "dora facts").
+    inputs:
+      image_main: {source: sim/image_corner4, queue_size: 16, queue_policy: backpressure}
+      image_wrist: {source: sim/image_gripper, queue_size: 16, queue_policy: backpressure}
+      instruction: {source: sim/instruction, queue_size: 16, queue_policy: backpressure}
+      state: {source: sim/state, queue_size: 16, queue_policy: backpressure}
+      plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
+    outputs: [prefix]
+    # Per-layer K/V of the paper preset is ~18 MB: keep it on the shared-memory path.
+    shared_memory_pool_size: 128MB
+    env:
+      CHECKPOINT: ../../checkpoints/small
+      IMAGE_SIZE: 128
+
+  - id: flow-denoiser
+    path: ../../target/debug/flow-denoiser
+    inputs:
+      prefix: vlm-prefix/prefix
+    outputs: [action_chunk]
+    env:
+      CHECKPOINT: ../../checkpoints/small
+      CHUNK: 10
+      NOISE_SEED: 0
+
+  - id: broker
+    path: ../../target/debug/chunk-broker
+    inputs:
+      action_chunk: flow-denoiser/action_chunk
+      state: sim/state
+      episode: sim/episode
+    outputs: [action, plan_request]
+    env:
+      CHUNK: 10
+      REPLAN_STEPS: 5
+      NORM: mean_std
+      STATS: ../../checkpoints/small/stats.json

@@ -1,0 +1,76 @@
+//! Observation preprocessing shared by training and the `vlm-prefix`
+//! operator, so the policy sees the same pixels in both: RGB8 `[H, W, 3]`
+//! -> area-averaged to the model's `S x S` -> `[3, S, S]` in [-1, 1].
+
+/// Resizes an RGB8 image to `size x size` by area averaging (each output
+/// pixel is the mean of the input pixels its footprint covers; exact box
+/// filter for integer factors, e.g. 128 -> 64), then maps to [-1, 1] CHW.
+pub fn rgb8_to_pixels(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<f32>, String> {
+    if rgb.len() != width * height * 3 {
+        return Err(format!("image: {} bytes for {width}x{height} RGB (expected {})", rgb.len(), width * height * 3));
+    }
+    if width == 0 || height == 0 || size == 0 {
+        return Err(format!("image: empty size {width}x{height} -> {size}"));
+    }
+    let mut out = vec![0f32; 3 * size * size];
+    let (sx, sy) = (width as f64 / size as f64, height as f64 / size as f64);
+    for oy in 0..size {
+        let (y0, y1) = ((oy as f64 * sy).floor() as usize, (((oy + 1) as f64 * sy).ceil() as usize).min(height));
+        for ox in 0..size {
+            let (x0, x1) = ((ox as f64 * sx).floor() as usize, (((ox + 1) as f64 * sx).ceil() as usize).min(width));
+            let mut acc = [0f64; 3];
+            let mut n = 0f64;
+            for y in y0..y1.max(y0 + 1) {
+                for x in x0..x1.max(x0 + 1) {
+                    let i = (y * width + x) * 3;
+                    for c in 0..3 {
+                        acc[c] += f64::from(rgb[i + c]);
+                    }
+                    n += 1.0;
+                }
+            }
+            for c in 0..3 {
+                out[c * size * size + oy * size + ox] = (acc[c] / n / 127.5 - 1.0) as f32;
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// The same resize, kept as RGB8 (the trainer caches every frame this way: 4x smaller than f32).
+pub fn resize_rgb8(rgb: &[u8], width: usize, height: usize, size: usize) -> Result<Vec<u8>, String> {
+    let px = rgb8_to_pixels(rgb, width, height, size)?;
+    let mut out = vec![0u8; size * size * 3];
+    for c in 0..3 {
+        for i in 0..size * size {
+            out[i * 3 + c] = ((px[c * size * size + i] + 1.0) * 127.5).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn box_filter_and_range() {
+        // 2x2 -> 1x1 averages; values map 0 -> -1, 255 -> 1.
+        let img = [0u8, 0, 0, 255, 255, 255, 0, 0, 0, 255, 255, 255];
+        let p = rgb8_to_pixels(&img, 2, 2, 1).unwrap();
+        assert_eq!(p.len(), 3);
+        assert!(p.iter().all(|v| v.abs() < 1e-6));
+        let same = rgb8_to_pixels(&[255, 0, 128], 1, 1, 1).unwrap();
+        assert_eq!(same[0], 1.0);
+        assert_eq!(same[1], -1.0);
+        assert!((same[2] - (128.0 / 127.5 - 1.0)).abs() < 1e-6);
+        // Channel planes are laid out CHW.
+        let img: Vec<u8> = (0..4).flat_map(|i| [i * 10, 100, 200]).collect();
+        let p = rgb8_to_pixels(&img, 2, 2, 2).unwrap();
+        assert!((p[1] - (10.0 / 127.5 - 1.0)).abs() < 1e-6);
+        assert!((p[4] - (100.0 / 127.5 - 1.0)).abs() < 1e-6);
+        assert!(rgb8_to_pixels(&img, 3, 2, 2).unwrap_err().contains("expected 18"));
+        // Round trip through the cached u8 form changes nothing at the same size.
+        assert_eq!(resize_rgb8(&img, 2, 2, 2).unwrap(), img);
+    }
+}

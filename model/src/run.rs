@@ -1,0 +1,245 @@
+//! Training configuration (`unimpa train --config <yml>`): the model (a
+//! preset plus overrides), which dataset features feed it, and the
+//! optimiser. Unknown keys are errors that name the key and the file.
+
+use crate::PolicyConfig;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataConfig {
+    /// Image features, one per model view, in order.
+    #[serde(default = "default_views")]
+    pub views: Vec<String>,
+    #[serde(default = "default_state")]
+    pub state: String,
+    #[serde(default = "default_action")]
+    pub action: String,
+    /// `mean_std` or `quantile` (state and action), from the dataset's stats.
+    #[serde(default = "default_norm")]
+    pub norm: String,
+}
+
+fn default_views() -> Vec<String> {
+    vec!["observation.images.corner4".into(), "observation.images.gripper".into()]
+}
+fn default_state() -> String {
+    "observation.state".into()
+}
+fn default_action() -> String {
+    "action".into()
+}
+fn default_norm() -> String {
+    "mean_std".into()
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self { views: default_views(), state: default_state(), action: default_action(), norm: default_norm() }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    pub steps: usize,
+    pub batch_size: usize,
+    /// Peak learning rate (after warm-up).
+    pub lr: f64,
+    #[serde(default)]
+    pub warmup: usize,
+    /// The cosine decay ends at `lr * final_lr_ratio`.
+    #[serde(default = "default_final")]
+    pub final_lr_ratio: f64,
+    #[serde(default = "default_b1")]
+    pub beta1: f64,
+    #[serde(default = "default_b2")]
+    pub beta2: f64,
+    #[serde(default = "default_wd")]
+    pub weight_decay: f64,
+    /// Global gradient-norm clip (0 = off).
+    #[serde(default = "default_clip")]
+    pub grad_clip: f64,
+    #[serde(default)]
+    pub seed: u64,
+    #[serde(default = "default_log")]
+    pub log_every: usize,
+    #[serde(default = "default_ckpt")]
+    pub checkpoint_every: usize,
+}
+
+fn default_final() -> f64 {
+    0.1
+}
+fn default_b1() -> f64 {
+    0.9
+}
+fn default_b2() -> f64 {
+    0.95
+}
+fn default_wd() -> f64 {
+    1e-4
+}
+fn default_clip() -> f64 {
+    1.0
+}
+fn default_log() -> usize {
+    10
+}
+fn default_ckpt() -> usize {
+    500
+}
+
+/// The file as written: `model` is a preset name plus overrides.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct TrainFile {
+    model: serde_yaml::Value,
+    #[serde(default)]
+    data: DataConfig,
+    train: OptimConfig,
+}
+
+/// The resolved config, saved as `<run>/config.yml` (and in the checkpoint).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub model: PolicyConfig,
+    pub data: DataConfig,
+    pub train: OptimConfig,
+}
+
+impl TrainConfig {
+    pub fn from_yaml_str(text: &str, origin: &str) -> anyhow::Result<Self> {
+        let f: TrainFile = serde_yaml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        let model = PolicyConfig::from_yaml_value(f.model, &format!("{origin}: key 'model'"))?;
+        let c = TrainConfig { model, data: f.data, train: f.train };
+        c.validate().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        Ok(c)
+    }
+
+    pub fn from_file(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        Self::from_yaml_str(&text, &path.display().to_string())
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let t = &self.train;
+        if t.steps == 0 || t.batch_size == 0 {
+            anyhow::bail!("keys 'train.steps' and 'train.batch_size' must be >= 1");
+        }
+        if !(t.lr.is_finite() && t.lr > 0.0) {
+            anyhow::bail!("key 'train.lr' = {}: expected a positive number", t.lr);
+        }
+        if !(0.0..1.0).contains(&t.beta1) || !(0.0..1.0).contains(&t.beta2) {
+            anyhow::bail!("keys 'train.beta1/beta2' must be in [0, 1)");
+        }
+        if self.data.views.len() != self.model.views {
+            anyhow::bail!(
+                "key 'data.views' lists {} image features, 'model.views' is {}",
+                self.data.views.len(),
+                self.model.views
+            );
+        }
+        if !matches!(self.data.norm.as_str(), "mean_std" | "quantile") {
+            anyhow::bail!("key 'data.norm' = {:?}: expected mean_std or quantile", self.data.norm);
+        }
+        Ok(())
+    }
+}
+
+/// Files of a run directory (`unimpa train --out <dir>`).
+pub mod files {
+    /// The resolved training config.
+    pub const CONFIG: &str = "config.yml";
+    /// Dataset statistics (LeRobot `stats.json` format) used to normalise.
+    pub const STATS: &str = "stats.json";
+    pub const METRICS: &str = "metrics.jsonl";
+    pub const LOSS_PLOT: &str = "loss.png";
+    pub const CHECKPOINT_DIR: &str = "checkpoint";
+    pub const MODEL: &str = "checkpoint/model.safetensors";
+    pub const OPTIMIZER: &str = "checkpoint/optimizer.safetensors";
+    pub const STATE: &str = "checkpoint/state.json";
+}
+
+/// A trained policy loaded from a run directory, for inference.
+pub struct LoadedRun {
+    pub cfg: TrainConfig,
+    pub policy: crate::Policy,
+    pub step: usize,
+    pub dir: std::path::PathBuf,
+}
+
+/// Loads `<dir>/config.yml` and `<dir>/checkpoint/model.safetensors`; every
+/// problem (missing file, truncated weights, a checkpoint of another config)
+/// is an error naming the file.
+pub fn load_run(dir: &Path, dev: &candle_core::Device) -> anyhow::Result<LoadedRun> {
+    let cfg_path = dir.join(files::CONFIG);
+    if !cfg_path.exists() {
+        anyhow::bail!("{}: no trained run here (missing {}); train one with `unimpa train`", dir.display(), files::CONFIG);
+    }
+    let text = std::fs::read_to_string(&cfg_path).map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
+    let cfg: TrainConfig = serde_yaml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
+    cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
+    let mpath = dir.join(files::MODEL);
+    let (tensors, meta) = crate::train::load_safetensors(&mpath, dev)?;
+    let step = meta.get("step").and_then(|s| s.parse().ok()).unwrap_or(0);
+    let vm = candle_nn::VarMap::new();
+    let policy = crate::Policy::new(&cfg.model, candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, dev))?;
+    crate::train::assign_vars(&vm, &tensors, &mpath.display().to_string())?;
+    Ok(LoadedRun { cfg, policy, step, dir: dir.to_path_buf() })
+}
+
+/// Writes an untrained (seeded random) run directory: `config.yml`, the given
+/// `stats.json` text and `checkpoint/model.safetensors`. For tests and graph
+/// smoke runs; `unimpa train` writes the real thing.
+pub fn init_run(dir: &Path, cfg: &TrainConfig, seed: u64, stats_json: &str) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir.join(files::CHECKPOINT_DIR))?;
+    std::fs::write(dir.join(files::CONFIG), serde_yaml::to_string(cfg)?)?;
+    std::fs::write(dir.join(files::STATS), stats_json)?;
+    let vm = candle_nn::VarMap::new();
+    crate::Policy::new(&cfg.model, candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &candle_core::Device::Cpu))?;
+    crate::train::seeded_init(&vm, seed)?;
+    let w: Vec<(String, candle_core::Tensor)> =
+        crate::train::sorted_vars(&vm).into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+    let mut meta = std::collections::HashMap::new();
+    meta.insert("step".to_string(), "0".to_string());
+    crate::train::save_safetensors(&dir.join(files::MODEL), &w, meta)
+}
+
+/// A `stats.json` with mean 0 / std 1 (min -1, max 1) for the given features: for tests.
+pub fn unit_stats_json(features: &[(&str, usize)]) -> String {
+    let mut m = serde_json::Map::new();
+    for (name, d) in features {
+        let v = |x: f64| serde_json::Value::from(vec![x; *d]);
+        m.insert(
+            name.to_string(),
+            serde_json::json!({"mean": v(0.0), "std": v(1.0), "min": v(-1.0), "max": v(1.0), "count": [1],
+                "q01": v(-1.0), "q10": v(-0.8), "q50": v(0.0), "q90": v(0.8), "q99": v(1.0)}),
+        );
+    }
+    serde_json::Value::Object(m).to_string()
+}
+
+/// The tiny test config (preset `tiny`, default features, a short schedule).
+pub fn tiny_train_config() -> TrainConfig {
+    TrainConfig {
+        model: PolicyConfig::preset("tiny").unwrap_or_else(|e| panic!("{e}")),
+        data: DataConfig::default(),
+        train: OptimConfig {
+            steps: 10,
+            batch_size: 2,
+            lr: 1e-3,
+            warmup: 0,
+            final_lr_ratio: 0.1,
+            beta1: 0.9,
+            beta2: 0.95,
+            weight_decay: 0.0,
+            grad_clip: 1.0,
+            seed: 0,
+            log_every: 1,
+            checkpoint_every: 10,
+        },
+    }
+}

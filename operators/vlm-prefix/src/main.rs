@@ -1,0 +1,4 @@
+//! dora entry point of the `vlm-prefix` operator.
+fn main() -> anyhow::Result<()> {
+    unimpa_msg::run::<vlm_prefix::VlmPrefix>()
+}
