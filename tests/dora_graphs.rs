@@ -262,15 +262,31 @@ fn tiny_train_resume_and_one_closed_loop_episode() {
         v.sort_by(|x, y| x.0.cmp(&y.0));
         v
     };
-    let (wa, wb) = (weights(&a), weights(&b));
-    assert!(wa.len() > 30);
-    for ((na, va), (nb, vb)) in wa.iter().zip(&wb) {
-        assert_eq!(na, nb);
-        assert!(
-            va.iter().zip(vb).all(|(x, y)| x.to_bits() == y.to_bits()),
-            "{na}: resumed run differs from the uninterrupted one"
-        );
-    }
+    let same = |x: &Path, y: &Path, what: &str| {
+        let (wx, wy) = (weights(x), weights(y));
+        assert!(wx.len() > 30 && wx.len() == wy.len());
+        for ((nx, vx), (ny, vy)) in wx.iter().zip(&wy) {
+            assert_eq!(nx, ny);
+            assert!(vx.iter().zip(vy).all(|(p, q)| p.to_bits() == q.to_bits()), "{nx}: {what}");
+        }
+    };
+    same(&a, &b, "resumed run differs from the uninterrupted one");
+    // The training graph (dataset-loader -> policy-trainer under dora) gives the same weights.
+    let g = w.join("graph-run");
+    std::fs::create_dir_all(&g).unwrap();
+    let c = w.join("run-graph");
+    dora_run(
+        &root().join("graphs/train/baseline.yml"),
+        &g,
+        &[
+            ("CONFIG", cfg.display().to_string()),
+            ("DATA", data.display().to_string()),
+            ("OUT", c.display().to_string()),
+            ("STEPS", "20".into()),
+        ],
+        Duration::from_secs(120),
+    );
+    same(&a, &c, "the training graph differs from `unimpa train`");
     let metrics = std::fs::read_to_string(b.join("metrics.jsonl")).unwrap();
     assert_eq!(metrics.lines().count(), 4, "metrics: one line per 5 steps, none duplicated by the resume");
     assert!(b.join("loss.png").exists() && b.join("stats.json").exists());

@@ -9,5 +9,7 @@ pub fn schemas() -> Vec<NodeSchema> {
         chunk_broker::ChunkBroker::schema(),
         vlm_prefix::VlmPrefix::schema(),
         flow_denoiser::FlowDenoiser::schema(),
+        dataset_loader::DatasetLoader::schema(),
+        policy_trainer::node::TrainerNode::schema(),
     ]
 }

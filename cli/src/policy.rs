@@ -17,18 +17,18 @@ pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until
     }
     let ds = unimpa_datasets::LeRobotDataset::open(data)?;
     let mut t = policy_trainer::Trainer::new(cfg, &ds, out)?;
-    let start_step = t.step;
+    let start_step = t.learner.step;
     let t0 = Instant::now();
     let metrics = t.run(until)?;
     let secs = t0.elapsed().as_secs_f64();
-    let done = t.step - start_step;
-    let bs = t.cfg.train.batch_size;
+    let done = t.learner.step - start_step;
+    let bs = t.learner.cfg.train.batch_size;
     let (first, last) = (metrics.first().map(|m| m.loss), metrics.last().map(|m| m.loss));
     println!(
         "trained {} ({} params) steps {start_step}..{} on {} frames: loss {} -> {}, {:.1} samples/s ({:.0} ms/step), run dir {}",
-        t.cfg.model.preset,
-        t.param_count(),
-        t.step,
+        t.learner.cfg.model.preset,
+        t.learner.param_count(),
+        t.learner.step,
         ds.num_frames(),
         first.map(|l| format!("{l:.4}")).unwrap_or("-".into()),
         last.map(|l| format!("{l:.4}")).unwrap_or("-".into()),

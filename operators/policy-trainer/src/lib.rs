@@ -6,6 +6,13 @@
 //! resized to the model's resolution when the trainer starts (the PNG decode
 //! would otherwise dominate a CPU step), then batches are cut from memory.
 //!
+//! The work is split so the same code serves `unimpa train` (one process)
+//! and the training graph (`graphs/train/baseline.yml`: a `dataset-loader`
+//! node feeding this crate's `policy-trainer` node): [`BatchSource`] cuts raw
+//! batches from a dataset, [`Learner`] owns the model, optimiser and run
+//! directory and takes one [`RawBatch`] per step. Both orders of batches are
+//! the sampler's, so the graph and the command give the same weights.
+//!
 //! A run directory holds `config.yml` (resolved), `stats.json` (the
 //! dataset's, for the deploy nodes), `metrics.jsonl` (one line per
 //! `log_every` steps: step, loss, lr, grad_norm, samples_per_s, ...),
@@ -25,6 +32,8 @@ use unimpa_model::preprocess::resize_rgb8;
 use unimpa_model::run::{files, TrainConfig};
 use unimpa_model::tokenizer::WordHashTokenizer;
 use unimpa_model::{train, Observation, Policy, Rng};
+
+pub mod node;
 
 pub mod plot;
 
@@ -60,30 +69,16 @@ pub fn normalizer(
     Ok(Normalizer::from_stats(feature, s, norm_mode(mode)?)?)
 }
 
-pub struct Trainer<'a> {
-    pub cfg: TrainConfig,
-    ds: &'a LeRobotDataset,
-    sampler: BatchSampler<'a>,
-    /// Per view: every frame resized to S x S RGB8, frame-major.
-    frames: Vec<Vec<u8>>,
-    state_norm: Normalizer,
-    action_norm: Normalizer,
-    tokens: Vec<(Vec<u32>, Vec<bool>)>,
-    vm: VarMap,
-    pub policy: Policy,
-    opt: train::AdamW,
-    pub step: usize,
-    out: PathBuf,
-    dev: Device,
+/// Every frame of every view, resized once to the model's `S x S` RGB8.
+pub struct FrameCache {
+    pub size: usize,
+    /// Per view, frame-major `[frames, S, S, 3]`.
+    pub frames: Vec<Vec<u8>>,
 }
 
-impl<'a> Trainer<'a> {
-    /// Prepares a run in `out` (resuming if it holds a checkpoint).
-    pub fn new(cfg: TrainConfig, ds: &'a LeRobotDataset, out: &Path) -> anyhow::Result<Self> {
-        let dev = Device::Cpu;
-        let m = &cfg.model;
-        let d = &cfg.data;
-        for v in &d.views {
+impl FrameCache {
+    pub fn build(ds: &LeRobotDataset, views: &[String], size: usize) -> anyhow::Result<Self> {
+        for v in views {
             if !ds.image_features().contains(&v.as_str()) {
                 bail!(
                     "key 'data.views': '{v}' is not an image feature of {} (has: {})",
@@ -92,21 +87,51 @@ impl<'a> Trainer<'a> {
                 );
             }
         }
-        let origin = ds.root.join("meta/stats.json").display().to_string();
-        let state_norm = normalizer(&ds.stats, &d.state, &d.norm, &origin)?;
-        let action_norm = normalizer(&ds.stats, &d.action, &d.norm, &origin)?;
-        if state_norm.dim() != m.state_dim || action_norm.dim() != m.action_dim {
-            bail!(
-                "dataset {}: '{}' has {} dims and '{}' {}, the model expects state_dim {} / action_dim {}",
-                ds.root.display(),
-                d.state,
-                state_norm.dim(),
-                d.action,
-                action_norm.dim(),
-                m.state_dim,
-                m.action_dim
-            );
+        let t0 = Instant::now();
+        let mut frames = Vec::with_capacity(views.len());
+        for v in views {
+            let mut all = Vec::with_capacity(ds.num_frames() * size * size * 3);
+            for i in 0..ds.num_frames() {
+                let (w, h, rgb) = ds.image(v, i)?;
+                all.extend(resize_rgb8(&rgb, w, h, size).map_err(|e| anyhow::anyhow!("{v} frame {i}: {e}"))?);
+            }
+            frames.push(all);
         }
+        tracing::info!(
+            frames = ds.num_frames(),
+            views = views.len(),
+            secs = t0.elapsed().as_secs_f64(),
+            "decoded and resized every frame to {size}x{size}"
+        );
+        Ok(Self { size, frames })
+    }
+}
+
+/// One training batch before normalisation (what the `dataset-loader` node sends).
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawBatch {
+    pub batch: usize,
+    /// `[B, V, S, S, 3]` RGB8 at the model's resolution.
+    pub images: Vec<u8>,
+    /// `[B, SD]` raw state.
+    pub state: Vec<f32>,
+    /// `[B, K, D]` raw action chunks (padded with the episode's last action).
+    pub actions: Vec<f32>,
+    pub instructions: Vec<String>,
+}
+
+/// Batches from a dataset in the sampler's seeded order.
+pub struct BatchSource<'a> {
+    ds: &'a LeRobotDataset,
+    sampler: BatchSampler<'a>,
+    cache: FrameCache,
+    /// Batches handed out so far.
+    pub position: usize,
+}
+
+impl<'a> BatchSource<'a> {
+    pub fn new(cfg: &TrainConfig, ds: &'a LeRobotDataset) -> anyhow::Result<Self> {
+        let (m, d) = (&cfg.model, &cfg.data);
         let sampler = BatchSampler::new(
             ds,
             SamplerConfig {
@@ -122,50 +147,91 @@ impl<'a> Trainer<'a> {
                 load_images: false,
             },
         )?;
-        let tok = WordHashTokenizer::new(m.text_vocab(), m.max_text_tokens);
-        let tokens = ds.tasks.iter().map(|t| {
-            let e = tok.encode(t);
-            (e.ids, e.valid)
-        });
-        let tokens = tokens.collect();
-        let t0 = Instant::now();
-        let s = m.vision.image_size;
-        let mut frames = Vec::with_capacity(d.views.len());
-        for v in &d.views {
-            let mut all = Vec::with_capacity(ds.num_frames() * s * s * 3);
-            for i in 0..ds.num_frames() {
-                let (w, h, rgb) = ds.image(v, i)?;
-                all.extend(resize_rgb8(&rgb, w, h, s).map_err(|e| anyhow::anyhow!("{v} frame {i}: {e}"))?);
-            }
-            frames.push(all);
-        }
-        tracing::info!(
-            frames = ds.num_frames(),
-            views = d.views.len(),
-            secs = t0.elapsed().as_secs_f64(),
-            "decoded and resized every frame to {s}x{s}"
-        );
+        let cache = FrameCache::build(ds, &d.views, m.vision.image_size)?;
+        Ok(Self { ds, sampler, cache, position: 0 })
+    }
 
+    pub fn epoch(&self) -> usize {
+        self.sampler.epoch
+    }
+
+    /// Skips ahead so the next batch is number `n` (resume).
+    pub fn seek(&mut self, n: usize) -> anyhow::Result<()> {
+        if n < self.position {
+            bail!("batch source: cannot go back from batch {} to {n}", self.position);
+        }
+        while self.position < n {
+            self.sampler.next_batch()?;
+            self.position += 1;
+        }
+        Ok(())
+    }
+
+    pub fn next_batch(&mut self) -> anyhow::Result<RawBatch> {
+        let samples = self.sampler.next_batch()?;
+        let px = self.cache.size * self.cache.size * 3;
+        let mut b = RawBatch {
+            batch: samples.len(),
+            images: Vec::new(),
+            state: Vec::new(),
+            actions: Vec::new(),
+            instructions: Vec::new(),
+        };
+        for smp in &samples {
+            for view in &self.cache.frames {
+                b.images.extend_from_slice(&view[smp.index * px..(smp.index + 1) * px]);
+            }
+            b.state.extend_from_slice(&smp.state);
+            b.actions.extend_from_slice(&smp.action_chunk);
+            b.instructions.push(self.ds.task_of(smp.index).to_string());
+        }
+        self.position += 1;
+        Ok(b)
+    }
+}
+
+/// The model, optimiser and run directory: one [`RawBatch`] per step.
+pub struct Learner {
+    pub cfg: TrainConfig,
+    state_norm: Normalizer,
+    action_norm: Normalizer,
+    tok: WordHashTokenizer,
+    vm: VarMap,
+    pub policy: Policy,
+    opt: train::AdamW,
+    pub step: usize,
+    out: PathBuf,
+    dev: Device,
+}
+
+impl Learner {
+    /// Prepares (or resumes) the run in `out`; `stats_json` is the dataset's `meta/stats.json`.
+    pub fn new(cfg: TrainConfig, stats_json: &Path, out: &Path) -> anyhow::Result<Self> {
+        let dev = Device::Cpu;
+        let m = &cfg.model;
+        let d = &cfg.data;
+        let stats = unimpa_datasets::reader::read_stats_json(stats_json)?;
+        let origin = stats_json.display().to_string();
+        let state_norm = normalizer(&stats, &d.state, &d.norm, &origin)?;
+        let action_norm = normalizer(&stats, &d.action, &d.norm, &origin)?;
+        if state_norm.dim() != m.state_dim || action_norm.dim() != m.action_dim {
+            bail!(
+                "{origin}: '{}' has {} dims and '{}' {}, the model expects state_dim {} / action_dim {}",
+                d.state,
+                state_norm.dim(),
+                d.action,
+                action_norm.dim(),
+                m.state_dim,
+                m.action_dim
+            );
+        }
+        let tok = WordHashTokenizer::new(m.text_vocab(), m.max_text_tokens);
         let vm = VarMap::new();
         let policy = Policy::new(m, VarBuilder::from_varmap(&vm, DType::F32, &dev))?;
         train::seeded_init(&vm, cfg.train.seed)?;
         let opt = train::AdamW::new(&vm, cfg.train.beta1, cfg.train.beta2, 1e-8, cfg.train.weight_decay)?;
-        let mut me = Self {
-            cfg,
-            ds,
-            sampler,
-            frames,
-            state_norm,
-            action_norm,
-            tokens,
-            vm,
-            policy,
-            opt,
-            step: 0,
-            out: out.to_path_buf(),
-            dev,
-        };
-        me.prepare_dir()?;
+        let mut me = Self { cfg, state_norm, action_norm, tok, vm, policy, opt, step: 0, out: out.to_path_buf(), dev };
+        me.prepare_dir(stats_json)?;
         Ok(me)
     }
 
@@ -173,7 +239,11 @@ impl<'a> Trainer<'a> {
         train::param_count(&self.vm)
     }
 
-    fn prepare_dir(&mut self) -> anyhow::Result<()> {
+    pub fn out_dir(&self) -> &Path {
+        &self.out
+    }
+
+    fn prepare_dir(&mut self, stats_src: &Path) -> anyhow::Result<()> {
         std::fs::create_dir_all(self.out.join(files::CHECKPOINT_DIR))
             .with_context(|| format!("creating {}", self.out.display()))?;
         let cfg_path = self.out.join(files::CONFIG);
@@ -195,10 +265,6 @@ impl<'a> Trainer<'a> {
             let opath = self.out.join(files::OPTIMIZER);
             let (o, _) = train::load_safetensors(&opath, &self.dev)?;
             self.opt.load_state(&o, step).with_context(|| opath.display().to_string())?;
-            // Same data order as an uninterrupted run.
-            for _ in 0..step {
-                self.sampler.next_batch()?;
-            }
             self.step = step;
             // Keep only the metrics up to the checkpoint.
             let mpath = self.out.join(files::METRICS);
@@ -215,43 +281,52 @@ impl<'a> Trainer<'a> {
                 .with_context(|| format!("writing {}", cfg_path.display()))?;
             let _ = std::fs::remove_file(self.out.join(files::METRICS));
         }
-        let stats_src = self.ds.root.join("meta/stats.json");
-        std::fs::copy(&stats_src, self.out.join(files::STATS)).with_context(|| format!("copying {}", stats_src.display()))?;
+        std::fs::copy(stats_src, self.out.join(files::STATS)).with_context(|| format!("copying {}", stats_src.display()))?;
         Ok(())
     }
 
-    /// The next training batch: observation, normalised action chunks, noise, flow times.
-    fn batch(&mut self) -> anyhow::Result<(Observation, Tensor, Tensor, Tensor)> {
+    /// Normalised observation, actions, noise and flow times for one batch.
+    fn tensors(&self, raw: &RawBatch) -> anyhow::Result<(Observation, Tensor, Tensor, Tensor)> {
         let m = &self.cfg.model;
-        let samples = self.sampler.next_batch()?;
-        let b = samples.len();
+        let b = raw.batch;
         let s = m.vision.image_size;
         let px = s * s * 3;
-        let mut images = Vec::with_capacity(b * m.views * px);
-        let (mut text, mut text_valid) = (Vec::new(), Vec::new());
-        let mut state = Vec::with_capacity(b * m.state_dim);
-        let mut actions = Vec::with_capacity(b * m.chunk * m.action_dim);
-        for smp in &samples {
-            for view in &self.frames {
-                let f = &view[smp.index * px..(smp.index + 1) * px];
-                // HWC u8 -> CHW [-1, 1]
-                for c in 0..3 {
-                    images.extend((0..s * s).map(|i| f32::from(f[i * 3 + c]) / 127.5 - 1.0));
-                }
+        if raw.images.len() != b * m.views * px
+            || raw.state.len() != b * m.state_dim
+            || raw.actions.len() != b * m.chunk * m.action_dim
+            || raw.instructions.len() != b
+        {
+            bail!(
+                "batch of {b}: images {} (expected {}), state {} ({}), actions {} ({}), instructions {} ({b})",
+                raw.images.len(),
+                b * m.views * px,
+                raw.state.len(),
+                b * m.state_dim,
+                raw.actions.len(),
+                b * m.chunk * m.action_dim,
+                raw.instructions.len()
+            );
+        }
+        let mut images = Vec::with_capacity(b * m.views * 3 * s * s);
+        for f in raw.images.chunks(px) {
+            // HWC u8 -> CHW [-1, 1]
+            for c in 0..3 {
+                images.extend((0..s * s).map(|i| f32::from(f[i * 3 + c]) / 127.5 - 1.0));
             }
-            let ti = self.ds.task_index.get(smp.index).copied().unwrap_or(0).max(0) as usize;
-            let (ids, valid) =
-                self.tokens.get(ti).with_context(|| format!("frame {}: task_index {ti} has no task text", smp.index))?;
-            text.extend_from_slice(ids);
-            text_valid.extend_from_slice(valid);
-            let mut st = smp.state.clone();
-            self.state_norm.normalize(&mut st);
-            state.extend(st);
-            let mut a = smp.action_chunk.clone();
-            for row in a.chunks_mut(m.action_dim) {
-                self.action_norm.normalize(row);
-            }
-            actions.extend(a);
+        }
+        let (mut text, mut text_valid) = (Vec::with_capacity(b * m.max_text_tokens), Vec::with_capacity(b * m.max_text_tokens));
+        for ins in &raw.instructions {
+            let t = self.tok.encode(ins);
+            text.extend(t.ids);
+            text_valid.extend(t.valid);
+        }
+        let mut state = raw.state.clone();
+        for row in state.chunks_mut(m.state_dim) {
+            self.state_norm.normalize(row);
+        }
+        let mut actions = raw.actions.clone();
+        for row in actions.chunks_mut(m.action_dim) {
+            self.action_norm.normalize(row);
         }
         let mut rng = Rng::derive(self.cfg.train.seed, self.step as u64, 1);
         let noise = rng.normals(b * m.chunk * m.action_dim);
@@ -271,12 +346,12 @@ impl<'a> Trainer<'a> {
         ))
     }
 
-    /// One optimiser step; returns (loss, grad norm before clipping, lr).
-    pub fn train_step(&mut self) -> anyhow::Result<(f64, f64, f64)> {
+    /// One optimiser step on `raw`; returns (loss, grad norm before clipping, lr).
+    pub fn train_step(&mut self, raw: &RawBatch) -> anyhow::Result<(f64, f64, f64)> {
         let t = &self.cfg.train;
         let lr = train::lr_at(self.step, t.lr, t.warmup, t.steps, t.final_lr_ratio);
         let clip = (t.grad_clip > 0.0).then_some(t.grad_clip);
-        let (obs, actions, noise, rho) = self.batch()?;
+        let (obs, actions, noise, rho) = self.tensors(raw)?;
         let loss = self.policy.flow_loss(&obs, &actions, &noise, &rho)?;
         let lv = loss.to_scalar::<f32>()? as f64;
         if !lv.is_finite() {
@@ -288,7 +363,7 @@ impl<'a> Trainer<'a> {
         Ok((lv, gn, lr))
     }
 
-    pub fn save_checkpoint(&self) -> anyhow::Result<()> {
+    pub fn save_checkpoint(&self, epoch: usize) -> anyhow::Result<()> {
         let mut meta = HashMap::new();
         meta.insert("format".to_string(), "unimpa-policy".to_string());
         meta.insert("step".to_string(), self.step.to_string());
@@ -301,61 +376,119 @@ impl<'a> Trainer<'a> {
         // moments rather than the reverse; the model file's step is the one resumed from.
         train::save_safetensors(&self.out.join(files::OPTIMIZER), &self.opt.state(), ometa)?;
         train::save_safetensors(&self.out.join(files::MODEL), &weights, meta)?;
-        let state = serde_json::json!({"step": self.step, "epoch": self.sampler.epoch, "params": self.param_count()});
+        let state = serde_json::json!({"step": self.step, "epoch": epoch, "params": self.param_count()});
         std::fs::write(self.out.join(files::STATE), serde_json::to_string_pretty(&state)?)?;
         Ok(())
+    }
+
+    pub fn plot(&self) -> anyhow::Result<()> {
+        let text = std::fs::read_to_string(self.out.join(files::METRICS)).unwrap_or_default();
+        let pts: Vec<(f64, f64)> =
+            text.lines().filter_map(|l| serde_json::from_str::<Metrics>(l).ok()).map(|m| (m.step as f64, m.loss)).collect();
+        plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)
+    }
+}
+
+/// Running means between log lines, the metrics file, checkpoints and the plot.
+pub struct Logger {
+    file: std::fs::File,
+    start: Instant,
+    window: Instant,
+    acc: (f64, f64, usize),
+    pub lines: Vec<Metrics>,
+}
+
+impl Logger {
+    pub fn open(learner: &Learner) -> anyhow::Result<Self> {
+        let mpath = learner.out_dir().join(files::METRICS);
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&mpath)
+            .with_context(|| format!("opening {}", mpath.display()))?;
+        Ok(Self { file, start: Instant::now(), window: Instant::now(), acc: (0.0, 0.0, 0), lines: Vec::new() })
+    }
+
+    /// Records one step; at log / checkpoint / final steps writes the line, the checkpoint and the plot.
+    pub fn after_step(
+        &mut self,
+        l: &Learner,
+        loss: f64,
+        gn: f64,
+        lr: f64,
+        epoch: usize,
+        stop: usize,
+    ) -> anyhow::Result<Option<Metrics>> {
+        self.acc = (self.acc.0 + loss, self.acc.1 + gn, self.acc.2 + 1);
+        let t = &l.cfg.train;
+        let mut logged = None;
+        if l.step % t.log_every.max(1) == 0 || l.step == stop {
+            let n = self.acc.2.max(1);
+            let secs = self.window.elapsed().as_secs_f64().max(1e-9);
+            let m = Metrics {
+                step: l.step,
+                epoch,
+                loss: self.acc.0 / n as f64,
+                lr,
+                grad_norm: self.acc.1 / n as f64,
+                samples_per_s: (n * t.batch_size) as f64 / secs,
+                elapsed_s: self.start.elapsed().as_secs_f64(),
+            };
+            writeln!(self.file, "{}", serde_json::to_string(&m)?)?;
+            self.acc = (0.0, 0.0, 0);
+            self.window = Instant::now();
+            self.lines.push(m.clone());
+            logged = Some(m);
+        }
+        if l.step % t.checkpoint_every.max(1) == 0 || l.step == stop {
+            l.save_checkpoint(epoch)?;
+            l.plot()?;
+        }
+        Ok(logged)
+    }
+}
+
+/// In-process training (`unimpa train`): a [`BatchSource`] feeding a [`Learner`].
+pub struct Trainer<'a> {
+    pub source: BatchSource<'a>,
+    pub learner: Learner,
+    frames: usize,
+}
+
+impl<'a> Trainer<'a> {
+    pub fn new(cfg: TrainConfig, ds: &'a LeRobotDataset, out: &Path) -> anyhow::Result<Self> {
+        let learner = Learner::new(cfg.clone(), &ds.root.join("meta/stats.json"), out)?;
+        let mut source = BatchSource::new(&cfg, ds)?;
+        // Same data order as an uninterrupted run.
+        source.seek(learner.step)?;
+        Ok(Self { source, learner, frames: ds.num_frames() })
     }
 
     /// Trains to `train.steps` (or stops early at `until`, checkpointed, for a
     /// later resume), logging, checkpointing and plotting along the way.
     pub fn run(&mut self, until: Option<usize>) -> anyhow::Result<Vec<Metrics>> {
-        let total = self.cfg.train.steps;
+        let total = self.learner.cfg.train.steps;
         let stop = until.unwrap_or(total).min(total);
-        let log_every = self.cfg.train.log_every.max(1);
-        let ckpt_every = self.cfg.train.checkpoint_every.max(1);
-        let bs = self.cfg.train.batch_size;
-        let mpath = self.out.join(files::METRICS);
-        let mut mfile = std::fs::OpenOptions::new()
-            .create(true)
-            .append(true)
-            .open(&mpath)
-            .with_context(|| format!("opening {}", mpath.display()))?;
         let bar = indicatif::ProgressBar::new(total as u64);
         bar.set_style(
             indicatif::ProgressStyle::with_template("{spinner} train [{bar:30}] {pos}/{len} steps {msg} ({elapsed} / eta {eta})")
                 .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
-        bar.set_position(self.step as u64);
+        bar.set_position(self.learner.step as u64);
         tracing::info!(
-            params = self.param_count(),
-            frames = self.ds.num_frames(),
-            batch = bs,
+            params = self.learner.param_count(),
+            frames = self.frames,
+            batch = self.learner.cfg.train.batch_size,
             steps = total,
-            start = self.step,
+            start = self.learner.step,
             "training"
         );
-        let start = Instant::now();
-        let mut window = Instant::now();
-        let (mut acc, mut n, mut gacc) = (0f64, 0usize, 0f64);
-        let mut out = Vec::new();
-        while self.step < stop {
-            let (loss, gn, lr) = self.train_step()?;
-            acc += loss;
-            gacc += gn;
-            n += 1;
+        let mut log = Logger::open(&self.learner)?;
+        while self.learner.step < stop {
+            let raw = self.source.next_batch()?;
+            let (loss, gn, lr) = self.learner.train_step(&raw)?;
             bar.inc(1);
-            if self.step % log_every == 0 || self.step == stop {
-                let secs = window.elapsed().as_secs_f64().max(1e-9);
-                let m = Metrics {
-                    step: self.step,
-                    epoch: self.sampler.epoch,
-                    loss: acc / n as f64,
-                    lr,
-                    grad_norm: gacc / n as f64,
-                    samples_per_s: (n * bs) as f64 / secs,
-                    elapsed_s: start.elapsed().as_secs_f64(),
-                };
-                writeln!(mfile, "{}", serde_json::to_string(&m)?)?;
+            if let Some(m) = log.after_step(&self.learner, loss, gn, lr, self.source.epoch(), stop)? {
                 bar.set_message(format!("loss {:.4} lr {:.2e} {:.1} samples/s", m.loss, m.lr, m.samples_per_s));
                 if bar.is_hidden() {
                     tracing::info!(
@@ -367,23 +500,9 @@ impl<'a> Trainer<'a> {
                         "train"
                     );
                 }
-                out.push(m);
-                (acc, n, gacc) = (0.0, 0, 0.0);
-                window = Instant::now();
-            }
-            if self.step % ckpt_every == 0 || self.step == stop {
-                self.save_checkpoint()?;
-                self.plot()?;
             }
         }
         bar.finish();
-        Ok(out)
-    }
-
-    pub fn plot(&self) -> anyhow::Result<()> {
-        let text = std::fs::read_to_string(self.out.join(files::METRICS)).unwrap_or_default();
-        let pts: Vec<(f64, f64)> =
-            text.lines().filter_map(|l| serde_json::from_str::<Metrics>(l).ok()).map(|m| (m.step as f64, m.loss)).collect();
-        plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)
+        Ok(log.lines)
     }
 }

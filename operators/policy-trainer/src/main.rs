@@ -1,0 +1,4 @@
+//! dora entry point of the `policy-trainer` node (the training graph).
+fn main() -> anyhow::Result<()> {
+    unimpa_msg::run::<policy_trainer::node::TrainerNode>()
+}
