@@ -302,6 +302,6 @@ fn tiny_train_resume_and_one_closed_loop_episode() {
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert_eq!(v["tasks"]["reach"]["episodes"], 1);
     let steps = v["episodes"][0]["steps"].as_u64().unwrap();
-    assert!(steps >= 1 && steps <= 25, "{v}");
+    assert!((1..=25).contains(&steps), "{v}");
     assert!(v["average_success"].as_f64().unwrap() >= 0.0);
 }

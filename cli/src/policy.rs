@@ -127,10 +127,16 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
     let obs = random_obs(&cfg, &mut rng)?;
     let noise = Tensor::from_vec(rng.normals(cfg.chunk * cfg.action_dim), (1, cfg.chunk, cfg.action_dim), &Device::Cpu)?;
     let rho = Tensor::new(&[0.5f32], &Device::Cpu)?;
-    let one = median_ms(|| Ok(drop(p.velocity_full(&obs, &noise, &rho)?)), reps)?;
-    let prefix = median_ms(|| Ok(drop(p.prefix_cache(&obs)?)), reps)?;
+    // Big presets (paper: seconds per forward on 2 cores) are timed once, and
+    // the naive sampler is then n x one forward rather than run.
+    let probe = Instant::now();
+    p.velocity_full(&obs, &noise, &rho)?;
+    let slow = probe.elapsed().as_secs_f64() > 2.0;
+    let reps = if slow { 1 } else { reps };
+    let one = median_ms(|| p.velocity_full(&obs, &noise, &rho).map(drop).map_err(Into::into), reps)?;
+    let prefix = median_ms(|| p.prefix_cache(&obs).map(drop).map_err(Into::into), reps)?;
     let cache = p.prefix_cache(&obs)?;
-    let step = median_ms(|| Ok(drop(p.velocity(&cache, &obs.state, &noise, &rho)?)), reps)?;
+    let step = median_ms(|| p.velocity(&cache, &obs.state, &noise, &rho).map(drop).map_err(Into::into), reps)?;
     let cached = median_ms(
         || {
             let c = p.prefix_cache(&obs)?;
@@ -139,24 +145,41 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
         },
         reps,
     )?;
-    let naive = median_ms(|| Ok(drop(p.sample_uncached(&obs, &noise)?)), reps.min(3).max(1))?;
-    let d = p
-        .sample(&cache, &obs.state, &noise)?
-        .sub(&p.sample_uncached(&obs, &noise)?)?
-        .abs()?
-        .flatten_all()?
-        .max(0)?
-        .to_scalar::<f32>()?;
     let n = cfg.denoise_steps;
-    println!("bench denoise: preset {} ({:.2} M params), batch 1, prefix {} tokens, action block {} tokens, {n} Euler steps, {} threads", cfg.preset, total as f64 / 1e6, cfg.prefix_len(), cfg.suffix_len(), candle_core::utils::get_num_threads());
+    let (naive, naive_note, d) = if slow {
+        (one * n as f64, "(estimated: n x one forward)", f32::NAN)
+    } else {
+        let naive = median_ms(|| p.sample_uncached(&obs, &noise).map(drop).map_err(Into::into), reps.clamp(1, 3))?;
+        let d = p
+            .sample(&cache, &obs.state, &noise)?
+            .sub(&p.sample_uncached(&obs, &noise)?)?
+            .abs()?
+            .flatten_all()?
+            .max(0)?
+            .to_scalar::<f32>()?;
+        (naive, "", d)
+    };
+    println!(
+        "bench denoise: preset {} ({:.2} M params), batch 1, prefix {} tokens, action block {} tokens, {n} Euler steps, {} threads, {} rep(s)",
+        cfg.preset,
+        total as f64 / 1e6,
+        cfg.prefix_len(),
+        cfg.suffix_len(),
+        candle_core::utils::get_num_threads(),
+        reps
+    );
     println!("| measurement                                  | median ms | ratio |");
     println!("|----------------------------------------------|----------:|------:|");
     println!("| one uncached forward (prefix + action block) | {one:>9.2} |  1.00 |");
     println!("| prefix only (vlm-prefix)                     | {prefix:>9.2} | {:>5.2} |", prefix / one);
     println!("| one cached action-block step                 | {step:>9.2} | {:>5.2} |", step / one);
     println!("| cached sampling: prefix + {n:>2} cached steps    | {cached:>9.2} | {:>5.2} |", cached / one);
-    println!("| naive sampling: {n:>2} full forwards              | {naive:>9.2} | {:>5.2} |", naive / one);
-    println!("cached / one forward = {:.2}x (goal <= 1.5x); naive / cached = {:.2}x faster (goal >= 5x); max |cached - naive| = {d:.2e}", cached / one, naive / cached);
+    println!("| naive sampling: {n:>2} full forwards              | {naive:>9.2} | {:>5.2} | {naive_note}", naive / one);
+    println!(
+        "cached / one forward = {:.2}x (goal <= 1.5x); naive / cached = {:.2}x faster (goal >= 5x); max |cached - naive| = {d:.2e}",
+        cached / one,
+        naive / cached
+    );
     Ok(())
 }
 

@@ -220,14 +220,14 @@ impl PolicyConfig {
             );
         }
         let v = &self.vision;
-        if v.patch_size == 0 || v.image_size % v.patch_size != 0 {
+        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
             anyhow::bail!(
                 "key 'vision.image_size' ({}) must be a multiple of 'vision.patch_size' ({})",
                 v.image_size,
                 v.patch_size
             );
         }
-        if v.width % v.num_heads != 0 {
+        if !v.width.is_multiple_of(v.num_heads) {
             anyhow::bail!("key 'vision.width' ({}) must be a multiple of 'vision.num_heads' ({})", v.width, v.num_heads);
         }
         if self.state_encoding == StateEncoding::PrefixTokens && self.state_bins >= self.vocab_size {

@@ -7,9 +7,12 @@ use candle_core::{DType, Device, Result, Shape, Tensor};
 use candle_nn::var_builder::SimpleBackend;
 use std::sync::{Arc, Mutex};
 
+/// (parameter name, shape) pairs.
+pub type Shapes = Vec<(String, Vec<usize>)>;
+
 #[derive(Default, Clone)]
 pub struct ShapeRecorder {
-    pub seen: Arc<Mutex<Vec<(String, Vec<usize>)>>>,
+    pub seen: Arc<Mutex<Shapes>>,
 }
 
 impl SimpleBackend for ShapeRecorder {

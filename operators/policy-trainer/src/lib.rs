@@ -422,7 +422,7 @@ impl Logger {
         self.acc = (self.acc.0 + loss, self.acc.1 + gn, self.acc.2 + 1);
         let t = &l.cfg.train;
         let mut logged = None;
-        if l.step % t.log_every.max(1) == 0 || l.step == stop {
+        if l.step.is_multiple_of(t.log_every.max(1)) || l.step == stop {
             let n = self.acc.2.max(1);
             let secs = self.window.elapsed().as_secs_f64().max(1e-9);
             let m = Metrics {
@@ -440,7 +440,7 @@ impl Logger {
             self.lines.push(m.clone());
             logged = Some(m);
         }
-        if l.step % t.checkpoint_every.max(1) == 0 || l.step == stop {
+        if l.step.is_multiple_of(t.checkpoint_every.max(1)) || l.step == stop {
             l.save_checkpoint(epoch)?;
             l.plot()?;
         }
