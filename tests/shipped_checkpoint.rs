@@ -16,11 +16,8 @@ fn shipped_checkpoint_loads_and_matches_the_documented_config() {
     let documented = TrainConfig::from_file(&root().join("configs/train/small.yml")).unwrap();
     assert_eq!(run.cfg, documented, "checkpoints/small was not trained with configs/train/small.yml");
     assert_eq!(run.step, documented.train.steps);
-    let lines: Vec<policy_trainer::Metrics> = std::fs::read_to_string(dir.join(files::METRICS))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect();
+    let lines: Vec<policy_trainer::Metrics> =
+        std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.last().unwrap().step, run.step);
     let (first, last) = (lines[0].loss, lines.last().unwrap().loss);
     assert!(last < first / 5.0, "loss {first} -> {last}");

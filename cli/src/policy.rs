@@ -2,12 +2,12 @@
 
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_nn::VarBuilder;
 use std::path::Path;
 use std::time::Instant;
 use unimpa_model::run::TrainConfig;
 use unimpa_model::tokenizer::WordHashTokenizer;
-use unimpa_model::{train, Observation, Policy, PolicyConfig, Rng};
+use unimpa_model::{Observation, Policy, PolicyConfig, Rng};
 
 /// `unimpa train --config <yml> --data <dir> --out <run>` (resumes when `<run>` has a checkpoint).
 pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until: Option<usize>) -> anyhow::Result<()> {
@@ -120,9 +120,8 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
         return Ok(());
     }
     eprintln!("building {} with random weights ({:.1} M parameters)...", cfg.preset, total as f64 / 1e6);
-    let vm = VarMap::new();
-    let p = Policy::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
-    train::seeded_init(&vm, 0)?;
+    let vb = VarBuilder::from_backend(Box::new(unimpa_model::shapes::RandomWeights { seed: 0 }), DType::F32, Device::Cpu);
+    let p = Policy::new(&cfg, vb)?;
     let mut rng = Rng::new(1);
     let obs = random_obs(&cfg, &mut rng)?;
     let noise = Tensor::from_vec(rng.normals(cfg.chunk * cfg.action_dim), (1, cfg.chunk, cfg.action_dim), &Device::Cpu)?;

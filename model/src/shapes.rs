@@ -39,3 +39,32 @@ pub fn record<T>(build: impl FnOnce(candle_nn::VarBuilder) -> Result<T>) -> Resu
     v.sort();
     Ok(v)
 }
+
+/// A VarBuilder backend that creates each weight once, seeded by its name
+/// (uniform +-1/sqrt(fan_in) for matrices, the layer's constant init
+/// otherwise), with no Var and no second copy: how the benchmark builds the
+/// 13 GB `paper` preset within 24 GB.
+pub struct RandomWeights {
+    pub seed: u64,
+}
+
+impl SimpleBackend for RandomWeights {
+    fn get(&self, s: Shape, name: &str, h: candle_nn::Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+        let dims = s.dims().to_vec();
+        if let (candle_nn::Init::Const(c), true) = (h, dims.len() < 2) {
+            return Tensor::full(c as f32, s, dev)?.to_dtype(dtype);
+        }
+        let key = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+        let mut rng = crate::Rng::derive(self.seed, key, 0);
+        let fan_in: usize = dims.iter().skip(1).product::<usize>().max(1);
+        let b = 1.0 / (fan_in as f64).sqrt();
+        let v: Vec<f32> = (0..s.elem_count()).map(|_| ((rng.uniform() * 2.0 - 1.0) * b) as f32).collect();
+        Tensor::from_vec(v, s, dev)?.to_dtype(dtype)
+    }
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> Result<Tensor> {
+        candle_core::bail!("random weights: '{name}' requested without a shape")
+    }
+    fn contains_tensor(&self, _name: &str) -> bool {
+        true
+    }
+}
