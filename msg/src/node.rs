@@ -337,6 +337,14 @@ pub fn env_or(env: &dyn Fn(&str) -> Option<String>, key: &str, default: &str) ->
     env(key).filter(|v| !v.is_empty()).unwrap_or_else(|| default.to_string())
 }
 
+/// A required path from the environment; the error names the variable and `what` it should be.
+pub fn env_path(env: &dyn Fn(&str) -> Option<String>, key: &str, what: &str) -> anyhow::Result<std::path::PathBuf> {
+    match env(key).filter(|v| !v.is_empty()) {
+        Some(v) => Ok(std::path::PathBuf::from(v)),
+        None => anyhow::bail!("env {key}: expected {what}"),
+    }
+}
+
 /// A parsed config value; the error names the variable, its value and `what` was expected.
 pub fn env_parse<T: std::str::FromStr>(
     env: &dyn Fn(&str) -> Option<String>,

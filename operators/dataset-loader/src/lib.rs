@@ -15,7 +15,7 @@ use unimpa_datasets::LeRobotDataset;
 use unimpa_model::run::TrainConfig;
 use unimpa_msg::bundle::BundleBuilder;
 use unimpa_msg::meta::get_int;
-use unimpa_msg::node::env_or;
+use unimpa_msg::node::env_path;
 use unimpa_msg::{Bindings, DType, Input, MetadataParameters, NodeSchema, Operator, Outputs, Parameter, Payload, PortSpec};
 
 pub struct DatasetLoader {
@@ -36,18 +36,14 @@ impl Operator for DatasetLoader {
     }
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, _b: &Bindings) -> anyhow::Result<Self> {
-        let cfg_path = env_or(env, "CONFIG", "");
-        let data = env_or(env, "DATA", "");
-        if cfg_path.is_empty() || data.is_empty() {
-            bail!("env CONFIG and DATA: expected the training config YAML and the dataset dir");
-        }
-        let cfg = TrainConfig::from_file(std::path::Path::new(&cfg_path))?;
+        let cfg = TrainConfig::from_file(&env_path(env, "CONFIG", "the training config YAML")?)?;
+        let data = env_path(env, "DATA", "the LeRobot dataset dir")?;
         // The dataset lives as long as the node process; the batch source borrows it.
-        let ds: &'static LeRobotDataset = Box::leak(Box::new(LeRobotDataset::open(std::path::Path::new(&data))?));
+        let ds: &'static LeRobotDataset = Box::leak(Box::new(LeRobotDataset::open(&data)?));
         let m = &cfg.model;
         let shape = (m.views, m.vision.image_size, m.state_dim, m.chunk, m.action_dim);
         let source = BatchSource::new(&cfg, ds)?;
-        tracing::info!(data = %data, frames = ds.num_frames(), "dataset-loader ready");
+        tracing::info!(data = %data.display(), frames = ds.num_frames(), "dataset-loader ready");
         Ok(Self { source, shape, served: 0, closed: false })
     }
 

@@ -12,11 +12,10 @@
 
 use anyhow::bail;
 use candle_core::{Device, Tensor};
-use std::path::PathBuf;
 use unimpa_model::run::{load_run, LoadedRun};
 use unimpa_model::Rng;
 use unimpa_msg::meta::{carry_ids, get_int};
-use unimpa_msg::node::{env_or, env_parse};
+use unimpa_msg::node::{env_parse, env_path};
 use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec, TensorMsg};
 
 pub struct FlowDenoiser {
@@ -63,10 +62,7 @@ impl Operator for FlowDenoiser {
     }
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
-        let ckpt = PathBuf::from(env_or(env, "CHECKPOINT", ""));
-        if ckpt.as_os_str().is_empty() {
-            bail!("env CHECKPOINT: expected a run directory from `unimpa train` (config.yml + checkpoint/)");
-        }
+        let ckpt = env_path(env, "CHECKPOINT", "a run directory from `unimpa train` (config.yml + checkpoint/)")?;
         let seed: u64 = env_parse(env, "NOISE_SEED", 0, "a non-negative integer")?;
         let me = Self::new(&ckpt, seed)?;
         let m = &me.run.cfg.model;

@@ -9,11 +9,10 @@
 
 use crate::{Learner, Logger, RawBatch};
 use anyhow::{bail, Context};
-use std::path::PathBuf;
 use unimpa_model::run::TrainConfig;
 use unimpa_msg::bundle::Bundle;
 use unimpa_msg::meta::{get_int, get_strings};
-use unimpa_msg::node::{env_or, env_parse};
+use unimpa_msg::node::{env_parse, env_path};
 use unimpa_msg::{Bindings, DType, Input, MetadataParameters, NodeSchema, Operator, Outputs, Parameter, Payload, PortSpec};
 
 /// Decodes a `batch` bundle (see `dataset-loader`).
@@ -77,16 +76,9 @@ impl Operator for TrainerNode {
     }
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, _b: &Bindings) -> anyhow::Result<Self> {
-        let need = |k: &str, what: &str| -> anyhow::Result<PathBuf> {
-            let v = env_or(env, k, "");
-            if v.is_empty() {
-                bail!("env {k}: expected {what}");
-            }
-            Ok(PathBuf::from(v))
-        };
-        let mut cfg = TrainConfig::from_file(&need("CONFIG", "the training config YAML")?)?;
-        let data = need("DATA", "the LeRobot dataset dir (its meta/stats.json normalises)")?;
-        let out = need("OUT", "the run directory")?;
+        let mut cfg = TrainConfig::from_file(&env_path(env, "CONFIG", "the training config YAML")?)?;
+        let data = env_path(env, "DATA", "the LeRobot dataset dir (its meta/stats.json normalises)")?;
+        let out = env_path(env, "OUT", "the run directory")?;
         if let Some(s) = env("STEPS").filter(|s| !s.is_empty()) {
             cfg.train.steps = s.parse().map_err(|_| anyhow::anyhow!("env STEPS = {s:?}: expected a positive integer"))?;
         }

@@ -13,7 +13,6 @@
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::path::PathBuf;
 use unimpa_datasets::Normalizer;
 use unimpa_model::multistream::KvCache;
 use unimpa_model::policy::PREFIX_BLOCK;
@@ -23,7 +22,7 @@ use unimpa_model::tokenizer::WordHashTokenizer;
 use unimpa_model::{Observation, PolicyConfig};
 use unimpa_msg::bundle::{Bundle, BundleBuilder};
 use unimpa_msg::meta::{carry_ids, get_int};
-use unimpa_msg::node::env_or;
+use unimpa_msg::node::env_path;
 use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec};
 
 /// Camera ports in model-view order.
@@ -238,10 +237,7 @@ impl Operator for VlmPrefix {
     }
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
-        let ckpt = PathBuf::from(env_or(env, "CHECKPOINT", ""));
-        if ckpt.as_os_str().is_empty() {
-            bail!("env CHECKPOINT: expected a run directory from `unimpa train` (config.yml + checkpoint/)");
-        }
+        let ckpt = env_path(env, "CHECKPOINT", "a run directory from `unimpa train` (config.yml + checkpoint/)")?;
         let me = Self::new(&ckpt)?;
         let m = me.config();
         if b["SD"] != m.state_dim {
