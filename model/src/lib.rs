@@ -37,6 +37,8 @@ pub mod shapes;
 pub mod tokenizer;
 pub mod train;
 pub mod vision;
+pub mod vjepa;
+pub mod vjepa_ckpt;
 
 pub use config::{GemmaConfig, PolicyConfig, StateEncoding, TimeConditioning, VisionConfig};
 pub use multistream::{KvCache, MultiStream, Stream, StreamTokens};
