@@ -60,6 +60,16 @@ fn dora_run(graph: &Path, work: &Path, overrides: &[(&str, String)], limit: Dura
     assert!(status.success(), "dora run failed: {status}\n{}", &log[log.len().saturating_sub(4000)..]);
 }
 
+/// The reject log (`UNIMPA_REJECT_LOG`) as text and its error messages.
+fn read_rejects(path: &Path) -> (String, Vec<String>) {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let errors = text
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["error"].as_str().unwrap().to_string())
+        .collect();
+    (text, errors)
+}
+
 #[derive(Default, Debug)]
 struct Sent {
     state: Option<Vec<f32>>,
@@ -106,11 +116,7 @@ fn recorded_dataset_is_frame_exact_despite_injected_faults() {
     );
 
     // Every malformed action was dropped with its own error, 4 per episode.
-    let rejects = std::fs::read_to_string(w.join("rejects.jsonl")).unwrap();
-    let errors: Vec<String> = rejects
-        .lines()
-        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap()["error"].as_str().unwrap().to_string())
-        .collect();
+    let (rejects, errors) = read_rejects(&w.join("rejects.jsonl"));
     assert_eq!(errors.len(), 8, "{rejects}");
     for expected in [
         "port 'action': expected f32 [4], got f32 [7]",
@@ -304,4 +310,36 @@ fn tiny_train_resume_and_one_closed_loop_episode() {
     let steps = v["episodes"][0]["steps"].as_u64().unwrap();
     assert!((1..=25).contains(&steps), "{v}");
     assert!(v["average_success"].as_f64().unwrap() >= 0.0);
+}
+
+#[test]
+fn vjepa_encoder_drops_malformed_images_in_a_running_graph() {
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    dora_run(
+        &root().join("tests/graphs/vjepa-faults.yml"),
+        w,
+        &[
+            ("MODEL", root().join("tests/fixtures/vjepa2/tiny_a_seed1").display().to_string()),
+            ("DUMP", w.join("features.jsonl").display().to_string()),
+            ("UNIMPA_REJECT_LOG", w.join("rejects.jsonl").display().to_string()),
+        ],
+        Duration::from_secs(120),
+    );
+    let (rejects, errors) = read_rejects(&w.join("rejects.jsonl"));
+    assert_eq!(errors.len(), 3, "three faults are decode errors:\n{rejects}");
+    assert!(errors.iter().any(|e| e.contains("empty image")), "{rejects}");
+    assert!(errors.iter().any(|e| e.contains("expected a UInt8 array")), "{rejects}");
+    assert!(errors.iter().any(|e| e.contains("41")), "wrong width: {rejects}");
+    // The fourth (no step metadata) fails in the operator and is logged; every good step still comes out.
+    let log = std::fs::read_to_string(w.join("dora.log")).unwrap_or_default();
+    let lines: Vec<serde_json::Value> =
+        std::fs::read_to_string(w.join("features.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.len(), 3, "one features message per complete step: {lines:?}\n{}", &log[log.len().saturating_sub(3000)..]);
+    for (t, l) in lines.iter().enumerate() {
+        assert_eq!(l["step"], t as i64);
+        assert_eq!(l["shape"], serde_json::json!([2, 4, 64]));
+        assert_eq!(l["n"], 2 * 4 * 64);
+        assert_eq!(l["finite"], true);
+    }
 }

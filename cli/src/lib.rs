@@ -7,3 +7,4 @@ pub mod eval;
 pub mod graph;
 pub mod operators;
 pub mod policy;
+pub mod vjepa;

@@ -1,7 +1,7 @@
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
-use unimpa::{data, eval, graph, policy};
+use unimpa::{data, eval, graph, policy, vjepa};
 
 #[derive(Parser)]
 #[command(name = "unimpa", version, about = "UniMPA robot policy as typed, zero-copy dora operators")]
@@ -22,20 +22,19 @@ enum Cmd {
         #[command(subcommand)]
         cmd: DataCmd,
     },
-    /// Train the policy on a LeRobot dataset (resumes when --out holds a checkpoint).
+    /// Train the policy on a LeRobot dataset (resumes when --out holds a checkpoint);
+    /// `unimpa train vjepa ...` pretrains the V-JEPA 2 encoder instead.
+    #[command(args_conflicts_with_subcommands = true)]
     Train {
-        #[arg(long)]
-        config: PathBuf,
-        #[arg(long)]
-        data: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-        /// Override train.steps of the config (the length of the schedule).
-        #[arg(long)]
-        steps: Option<usize>,
-        /// Stop (with a checkpoint) at this step without changing the schedule; run again to resume.
-        #[arg(long)]
-        until: Option<usize>,
+        #[command(subcommand)]
+        what: Option<TrainCmd>,
+        #[command(flatten)]
+        args: TrainArgs,
+    },
+    /// V-JEPA 2 encoder: encode images, probe features, cache features of a dataset.
+    Vjepa {
+        #[command(subcommand)]
+        cmd: VjepaCmd,
     },
     /// Run a deploy graph in closed loop under dora; print (and write) the success table.
     Eval {
@@ -68,6 +67,99 @@ enum Cmd {
     },
 }
 
+#[derive(clap::Args)]
+struct TrainArgs {
+    #[arg(long)]
+    config: Option<PathBuf>,
+    #[arg(long)]
+    data: Option<PathBuf>,
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Override train.steps of the config (the length of the schedule).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Stop (with a checkpoint) at this step without changing the schedule; run again to resume.
+    #[arg(long)]
+    until: Option<usize>,
+}
+
+impl TrainArgs {
+    fn paths(&self) -> anyhow::Result<(&PathBuf, &PathBuf, &PathBuf)> {
+        match (&self.config, &self.data, &self.out) {
+            (Some(c), Some(d), Some(o)) => Ok((c, d, o)),
+            _ => anyhow::bail!("train: --config, --data and --out are required"),
+        }
+    }
+}
+
+#[derive(Subcommand)]
+enum TrainCmd {
+    /// V-JEPA self-supervised pretraining of the encoder (configs/train/vjepa-small.yml).
+    Vjepa {
+        #[command(flatten)]
+        args: TrainArgs,
+    },
+}
+
+/// A V-JEPA 2 checkpoint.
+#[derive(clap::Args)]
+struct ModelArgs {
+    /// HF-format directory (config.json + model.safetensors) or a .safetensors file.
+    #[arg(long)]
+    model: PathBuf,
+    /// config.json or preset, for a bare .safetensors file.
+    #[arg(long)]
+    config: Option<String>,
+}
+
+#[derive(Subcommand)]
+enum VjepaCmd {
+    /// Linear state probe of frozen features: this encoder vs a random one.
+    Probe {
+        #[command(flatten)]
+        m: ModelArgs,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "observation.images.corner4")]
+        view: String,
+        #[arg(long, default_value = "observation.state")]
+        state: String,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Encode images or a preprocessed clip; writes last_hidden_state and pooled.
+    Encode {
+        #[command(flatten)]
+        m: ModelArgs,
+        /// PNG images, preprocessed like HF's VJEPA2VideoProcessor (each a 1-frame clip).
+        #[arg(long, num_args = 1..)]
+        image: Vec<PathBuf>,
+        /// A safetensors file with `pixel_values_videos` [B, T, C, H, W].
+        #[arg(long)]
+        pixels: Option<PathBuf>,
+        /// N_v of the pooled output.
+        #[arg(long, default_value_t = 16)]
+        tokens: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Encode every frame of a dataset once into <dataset>/features/vjepa-<id>/ (resumable).
+    Cache {
+        #[command(flatten)]
+        m: ModelArgs,
+        #[arg(long)]
+        data: PathBuf,
+        /// Image features to encode (default: all of the dataset's).
+        #[arg(long, value_delimiter = ',')]
+        views: Vec<String>,
+        #[arg(long, default_value_t = 16)]
+        tokens: usize,
+        /// Frames per forward.
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+    },
+}
+
 #[derive(Subcommand)]
 enum ModelCmd {
     /// Parameter counts of a preset (tiny, small, paper) or a model YAML, without allocating weights.
@@ -82,6 +174,13 @@ enum ModelCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// V-JEPA 2 encoder throughput (images/s per view) at batch 1 and 8.
+    Encode {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value_t = 11)]
+        reps: usize,
+    },
     /// Cached 10-step sampling vs one uncached forward vs naive recompute.
     Denoise {
         #[arg(long, default_value = "small")]
@@ -174,7 +273,24 @@ fn main() -> anyhow::Result<()> {
         Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json } => {
             eval::eval(&eval::EvalArgs { graph, checkpoint, tasks, episodes, seed, max_steps, json }).map(|_| ())
         }
-        Cmd::Train { config, data, out, steps, until } => policy::train(&config, &data, &out, steps, until),
+        Cmd::Train { what: None, args } => {
+            let (c, d, o) = args.paths()?;
+            policy::train(c, d, o, args.steps, args.until)
+        }
+        Cmd::Train { what: Some(TrainCmd::Vjepa { args }), .. } => {
+            let (c, d, o) = args.paths()?;
+            vjepa::train(c, d, o, args.steps, args.until)
+        }
+        Cmd::Vjepa { cmd: VjepaCmd::Encode { m, image, pixels, tokens, out } } => {
+            vjepa::encode(&m.model, m.config.as_deref(), &image, pixels.as_deref(), tokens, &out)
+        }
+        Cmd::Vjepa { cmd: VjepaCmd::Cache { m, data, views, tokens, batch } } => {
+            vjepa::cache(&m.model, m.config.as_deref(), &data, &views, tokens, batch)
+        }
+        Cmd::Bench { cmd: BenchCmd::Encode { preset, reps } } => vjepa::bench_encode(&preset, reps),
+        Cmd::Vjepa { cmd: VjepaCmd::Probe { m, data, view, state, json } } => {
+            vjepa::probe(&m.model, m.config.as_deref(), &data, &view, &state, json.as_deref())
+        }
         Cmd::Model { cmd: ModelCmd::Info { preset, keys } } => policy::model_info(&preset, keys),
         Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
         Cmd::Data { cmd: DataCmd::Info { dir, json } } => {

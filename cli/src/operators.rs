@@ -11,5 +11,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         flow_denoiser::FlowDenoiser::schema(),
         dataset_loader::DatasetLoader::schema(),
         policy_trainer::node::TrainerNode::schema(),
+        vjepa_encoder::VJepaEncoderNode::schema(),
     ]
 }

@@ -88,7 +88,7 @@ fn random_obs(cfg: &PolicyConfig, rng: &mut Rng) -> anyhow::Result<Observation> 
     Ok(Observation { images, text: t.ids, text_valid: t.valid, state })
 }
 
-fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {
+pub(crate) fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {
     f()?; // warm-up
     let mut v = Vec::with_capacity(reps);
     for _ in 0..reps {
@@ -182,7 +182,7 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn mem_available() -> Option<u64> {
+pub(crate) fn mem_available() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = s.lines().find(|l| l.starts_with("MemAvailable:"))?;
     line.split_whitespace().nth(1)?.parse::<u64>().ok().map(|kb| kb * 1024)

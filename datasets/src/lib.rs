@@ -12,6 +12,7 @@ pub mod normalize;
 pub mod reader;
 pub mod sampler;
 pub mod stats;
+pub mod synthetic;
 pub mod writer;
 
 pub use info::{Feature, Info};

@@ -347,6 +347,19 @@ impl LeRobotDataset {
         self.features.iter().filter(|(_, f)| f.dtype == "image").map(|(n, _)| n.as_str()).collect()
     }
 
+    /// Checks that every name in `views` is an image feature; the error names
+    /// the config `key` that listed them, the dataset and what it has.
+    pub fn require_image_features(&self, views: &[String], key: &str) -> std::result::Result<(), String> {
+        match views.iter().find(|v| !self.image_features().contains(&v.as_str())) {
+            None => Ok(()),
+            Some(v) => Err(format!(
+                "{key}: '{v}' is not an image feature of {} (has: {})",
+                self.root.display(),
+                self.image_features().join(", ")
+            )),
+        }
+    }
+
     pub fn task_of(&self, i: usize) -> &str {
         self.task_index.get(i).and_then(|&t| self.tasks.get(t as usize)).map(|s| s.as_str()).unwrap_or("")
     }

@@ -27,6 +27,7 @@
 //! `tiny` is the same structure at test size.
 
 pub mod config;
+pub mod jepa;
 pub mod multistream;
 pub mod nn;
 pub mod policy;

@@ -378,6 +378,9 @@ fn send(node: &mut DoraNode, outs: Vec<(String, Outgoing)>) {
     }
 }
 
+/// How long a node stays up after its last event before dropping its dora node.
+const EXIT_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
+
 /// Runs `Op` as a dora node: `--schema` prints its schema; otherwise the event loop.
 pub fn run<Op: Operator>() -> anyhow::Result<()> {
     if std::env::args().any(|a| a == "--schema") {
@@ -392,6 +395,7 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
     let _guard = span.enter();
     let outs = disp.lifecycle(Stage::Start);
     send(&mut node, outs);
+    let mut last_event = std::time::Instant::now();
     while let Some(event) = events.recv() {
         match event {
             Event::Input { id, metadata, data } => {
@@ -406,13 +410,22 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
             Event::Stop(_) => break,
             _ => {}
         }
+        last_event = std::time::Instant::now();
         if disp.op.finished() {
             tracing::info!("operator finished: leaving the event loop");
             break;
         }
     }
     let outs = disp.lifecycle(Stage::Stop);
+    if !outs.is_empty() {
+        last_event = std::time::Instant::now();
+    }
     send(&mut node, outs);
+    // dora 1.1 can lose samples published on its direct zenoh path in the
+    // moments before `DoraNode` is dropped (tests/graphs/vjepa-faults.yml lost
+    // 2 of its 3 last messages without this): linger briefly after the last
+    // event, since every output is sent in response to one.
+    std::thread::sleep(EXIT_LINGER.saturating_sub(last_event.elapsed()));
     let c = &disp.counters;
     tracing::info!(accepted = ?c.accepted, rejected = ?c.rejected, failed = ?c.failed, "node finished");
     Ok(())

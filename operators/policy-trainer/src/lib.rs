@@ -78,15 +78,7 @@ pub struct FrameCache {
 
 impl FrameCache {
     pub fn build(ds: &LeRobotDataset, views: &[String], size: usize) -> anyhow::Result<Self> {
-        for v in views {
-            if !ds.image_features().contains(&v.as_str()) {
-                bail!(
-                    "key 'data.views': '{v}' is not an image feature of {} (has: {})",
-                    ds.root.display(),
-                    ds.image_features().join(", ")
-                );
-            }
-        }
+        ds.require_image_features(views, "key 'data.views'").map_err(anyhow::Error::msg)?;
         let t0 = Instant::now();
         let mut frames = Vec::with_capacity(views.len());
         for v in views {
