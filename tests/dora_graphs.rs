@@ -343,3 +343,49 @@ fn vjepa_encoder_drops_malformed_images_in_a_running_graph() {
         assert_eq!(l["finite"], true);
     }
 }
+
+#[test]
+fn vjepa_pretraining_graph_equals_the_cli_run() {
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let data = w.join("ds");
+    unimpa_datasets::synthetic::moving_square(&data, 5, 8, 32).unwrap();
+    let cfg = w.join("vjepa-tiny.yml");
+    std::fs::write(
+        &cfg,
+        "model: {preset: tiny}\n\
+         data: {views: [observation.images.main, observation.images.wrist], max_gap: 2}\n\
+         train: {steps: 8, batch: 4, warmup: 2, log_every: 2, save_every: 4}\n",
+    )
+    .unwrap();
+    dora_run(
+        &root().join("graphs/train/vjepa.yml"),
+        w,
+        &[
+            ("CONFIG", cfg.display().to_string()),
+            ("DATA", data.display().to_string()),
+            ("OUT", w.join("graph-run").display().to_string()),
+        ],
+        Duration::from_secs(120),
+    );
+    let cli = w.join("cli-run");
+    let out = unimpa(
+        &[
+            "train",
+            "vjepa",
+            "--config",
+            &cfg.display().to_string(),
+            "--data",
+            &data.display().to_string(),
+            "--out",
+            &cli.display().to_string(),
+        ],
+        &[],
+    );
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let a = std::fs::read(w.join("graph-run/model/model.safetensors")).unwrap();
+    let b = std::fs::read(cli.join("model/model.safetensors")).unwrap();
+    assert!(a == b, "the graph and the CLI trained different weights");
+    let lines = std::fs::read_to_string(w.join("graph-run/metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 4);
+}

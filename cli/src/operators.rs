@@ -12,5 +12,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         dataset_loader::DatasetLoader::schema(),
         policy_trainer::node::TrainerNode::schema(),
         vjepa_encoder::VJepaEncoderNode::schema(),
+        vjepa_pretrainer::node::schema(),
     ]
 }

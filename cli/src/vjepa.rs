@@ -19,7 +19,7 @@ pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until
     let (enc, pred) = p.param_count();
     let start = p.step;
     let t0 = Instant::now();
-    let m = p.run(&frames, until, |_| {})?;
+    let m = p.run(&frames, until, |_| true)?;
     let secs = t0.elapsed().as_secs_f64();
     println!(
         "V-JEPA pretraining: encoder {enc} + predictor {pred} params, steps {start}..{} on {} frames x {} views: loss {} -> {}, {:.1} clips/s; encoder in {}",

@@ -421,10 +421,12 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
         last_event = std::time::Instant::now();
     }
     send(&mut node, outs);
-    // dora 1.1 can lose samples published on its direct zenoh path in the
-    // moments before `DoraNode` is dropped (tests/graphs/vjepa-faults.yml lost
-    // 2 of its 3 last messages without this): linger briefly after the last
-    // event, since every output is sent in response to one.
+    // dora 1.1 can lose messages a node sent just before it exits: a sink
+    // behind an encoder that exited right after its last three outputs got 1
+    // of 3 in three runs; with this linger it got 2, 3 and 3. It narrows the
+    // window, it does not close it: graphs that need every last message keep
+    // the producer alive until the consumer answers (the closed loop and
+    // tests/graphs/vjepa-faults.yml do).
     std::thread::sleep(EXIT_LINGER.saturating_sub(last_event.elapsed()));
     let c = &disp.counters;
     tracing::info!(accepted = ?c.accepted, rejected = ?c.rejected, failed = ?c.failed, "node finished");

@@ -1,11 +1,15 @@
 # Integration test graph: camera views with injected malformed images ->
-# vjepa-encoder (the HF parity fixture model) -> a sink that dumps features.
+# vjepa-encoder (the HF parity fixture model) -> back to the source, which
+# dumps the features it gets.
 nodes:
   - id: source
     path: ../nodes/image_faults.py
     inputs:
       tick: dora/timer/millis/200
+      features: {source: encoder/features, queue_size: 100}
     outputs: [image_main, image_wrist]
+    env:
+      DUMP: features.jsonl
 
   - id: encoder
     path: ../../target/debug/vjepa-encoder
@@ -19,10 +23,3 @@ nodes:
       TOKENS: 4
       FEATURE_DIM: 64
       UNIMPA_REJECT_LOG: rejects.jsonl
-
-  - id: sink
-    path: ../nodes/feature_sink.py
-    inputs:
-      features: {source: encoder/features, queue_size: 100, queue_policy: backpressure}
-    env:
-      DUMP: features.jsonl

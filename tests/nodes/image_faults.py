@@ -1,16 +1,24 @@
 """Test node: sends camera views for 3 steps of episode 0 to a
 `vjepa-encoder`, with malformed images mixed into step 1 (each a different
-fault). The encoder must drop each with its own error and still send one
-`features` message per complete step. Driven by one timer tick; exits after.
+fault), then waits for the encoder's `features` and writes one JSON line per
+message (episode, step, shape metadata, element count, all finite) to env
+DUMP. The encoder must drop each fault with its own error and still answer
+every complete step. Started by one timer tick; exits after 3 answers (or
+30 s), so the encoder never races its own exit.
 """
 
 from __future__ import annotations
+
+import json
+import os
+import time
 
 import numpy as np
 import pyarrow as pa
 from dora import Node
 
 SIZE = 40
+STEPS = 3
 
 
 def good(step: int, view: int) -> tuple[pa.Array, dict]:
@@ -30,21 +38,44 @@ def faults(step: int) -> list[tuple[str, pa.Array, dict]]:
     ]
 
 
+def send_all(node: Node) -> None:
+    for step in range(STEPS):
+        if step == 1:
+            for _name, arr, meta in faults(step):
+                node.send_output("image_main", arr, meta)
+        for view, port in enumerate(["image_main", "image_wrist"]):
+            arr, meta = good(step, view)
+            node.send_output(port, arr, meta)
+
+
 def main() -> None:
     node = Node()
-    for event in node:
-        if event["type"] == "STOP":
-            break
-        if event["type"] != "INPUT":
-            continue
-        for step in range(3):
-            if step == 1:
-                for _name, arr, meta in faults(step):
-                    node.send_output("image_main", arr, meta)
-            for view, port in enumerate(["image_main", "image_wrist"]):
-                arr, meta = good(step, view)
-                node.send_output(port, arr, meta)
-        break
+    sent, answers, deadline = False, 0, time.time() + 30
+    with open(os.environ["DUMP"], "w", encoding="utf-8") as out:
+        while answers < STEPS and time.time() < deadline:
+            event = node.next(timeout=1.0)
+            if event is None:
+                continue
+            if event["type"] == "STOP":
+                break
+            if event["type"] != "INPUT":
+                continue
+            if event["id"] == "tick" and not sent:
+                send_all(node)
+                sent = True
+            elif event["id"] == "features":
+                meta = event.get("metadata") or {}
+                vals = event["value"].to_numpy(zero_copy_only=False)
+                line = {
+                    "episode": meta.get("episode"),
+                    "step": meta.get("step"),
+                    "shape": meta.get("shape"),
+                    "n": int(vals.size),
+                    "finite": bool(np.isfinite(vals).all()),
+                }
+                out.write(json.dumps(line) + "\n")
+                out.flush()
+                answers += 1
 
 
 if __name__ == "__main__":

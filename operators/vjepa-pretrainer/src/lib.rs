@@ -16,6 +16,7 @@
 //! that `vjepa_ckpt::load` and every other tool read — and `checkpoint/`
 //! (online weights, optimizer moments, step) from which a rerun resumes.
 
+pub mod node;
 pub mod probe;
 
 use anyhow::{bail, Context};
@@ -390,12 +391,13 @@ impl Pretrainer {
     }
 
     /// Trains up to `until` (default: `train.steps`), logging, checkpointing
-    /// every `save_every` steps and at the end. `on_log` sees every line.
+    /// every `save_every` steps and at the end. `on_log` sees every line and
+    /// returns whether to go on (`false` stops early, with a checkpoint).
     pub fn run(
         &mut self,
         frames: &ClipFrames,
         until: Option<usize>,
-        mut on_log: impl FnMut(&PretrainMetrics),
+        mut on_log: impl FnMut(&PretrainMetrics) -> bool,
     ) -> anyhow::Result<Vec<PretrainMetrics>> {
         let t = self.cfg.train.clone();
         let stop = until.unwrap_or(t.steps).min(t.steps);
@@ -429,9 +431,13 @@ impl Pretrainer {
                 writeln!(log, "{}", serde_json::to_string(&m)?)?;
                 bar.set_message(format!("loss {:.4} std {:.3} {:.0} clips/s", m.loss, m.target_std, m.samples_per_s));
                 tracing::debug!(step = m.step, loss = m.loss, "vjepa");
-                on_log(&m);
+                let go_on = on_log(&m);
                 out.push(m);
                 (acc, n, t0) = (0.0, 0, Instant::now());
+                if !go_on {
+                    tracing::info!(step = self.step, "V-JEPA pretraining stopped early");
+                    break;
+                }
             }
             if self.step % t.save_every == 0 && self.step < stop {
                 self.save()?;

@@ -34,7 +34,7 @@ fn loss_falls_and_resume_is_bit_identical() {
 
     let a = tmp.path().join("a");
     let mut p = Pretrainer::new(cfg.clone(), &a).unwrap();
-    let m = p.run(&frames, None, |_| {}).unwrap();
+    let m = p.run(&frames, None, |_| true).unwrap();
     assert_eq!(m.len(), 6);
     let (first, last) = (m[0].loss, m[m.len() - 1].loss);
     assert!(last < 0.85 * first, "JEPA loss {first} -> {last}");
@@ -42,11 +42,11 @@ fn loss_falls_and_resume_is_bit_identical() {
 
     let b = tmp.path().join("b");
     let mut p1 = Pretrainer::new(cfg.clone(), &b).unwrap();
-    p1.run(&frames, Some(12), |_| {}).unwrap();
+    p1.run(&frames, Some(12), |_| true).unwrap();
     drop(p1);
     let mut p2 = Pretrainer::new(cfg.clone(), &b).unwrap();
     assert_eq!(p2.step, 12);
-    p2.run(&frames, None, |_| {}).unwrap();
+    p2.run(&frames, None, |_| true).unwrap();
     let wa = std::fs::read(a.join(files::MODEL_DIR).join("model.safetensors")).unwrap();
     let wb = std::fs::read(b.join(files::MODEL_DIR).join("model.safetensors")).unwrap();
     assert!(wa == wb, "resumed run differs from the uninterrupted one");
