@@ -26,3 +26,41 @@ fn shipped_checkpoint_loads_and_matches_the_documented_config() {
     let size = std::fs::metadata(dir.join(files::MODEL)).unwrap().len();
     assert!(size < 20 * 1024 * 1024, "{size} bytes");
 }
+
+/// The committed `checkpoints/vjepa-small`: the HF-format encoder loads, it
+/// was pretrained by `configs/train/vjepa-small.yml` to the last step, the
+/// loss fell, and its probe beats the random encoder's.
+#[test]
+fn shipped_vjepa_encoder_loads_and_matches_the_documented_config() {
+    let dir = root().join("checkpoints/vjepa-small");
+    let documented = vjepa_pretrainer::PretrainConfig::load(&root().join("configs/train/vjepa-small.yml")).unwrap();
+    let used = vjepa_pretrainer::PretrainConfig::load(&dir.join(vjepa_pretrainer::files::CONFIG)).unwrap();
+    assert_eq!(used, documented, "checkpoints/vjepa-small was not pretrained with configs/train/vjepa-small.yml");
+    let model = dir.join(vjepa_pretrainer::files::MODEL_DIR);
+    let m = unimpa_model::vjepa_ckpt::load(&model, None, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(m.cfg, documented.encoder_config().unwrap());
+    assert!(m.unused.is_empty() && m.predictor.is_some());
+    let cj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(model.join("config.json")).unwrap()).unwrap();
+    assert_eq!(cj["unimpa_pretrain_step"], documented.train.steps);
+    let lines: Vec<vjepa_pretrainer::PretrainMetrics> = std::fs::read_to_string(dir.join(vjepa_pretrainer::files::METRICS))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.last().unwrap().step, documented.train.steps);
+    let (first, last) = (lines[0].loss, lines.last().unwrap().loss);
+    assert!(last < first / 2.0, "loss {first} -> {last}");
+    assert!(lines.iter().all(|m| m.target_std > 0.3 && m.clip_std > 0.05), "the target features collapsed at some step");
+    // probe.json is `unimpa vjepa probe --json` on the default dataset.
+    let probe: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("probe.json")).unwrap()).unwrap();
+    let r2 = |who: &str, p: &str| probe[who][p]["r2"].as_f64().unwrap();
+    for p in ["ridge_1x1", "ridge_2x2", "knn5"] {
+        assert!(r2("trained", p).is_finite() && r2("random", p).is_finite(), "{p}");
+    }
+    // The linear probes of the main camera beat the random encoder (the
+    // nearest-neighbour probe does not: README, "V-JEPA 2 encoder").
+    for p in ["ridge_1x1", "ridge_2x2"] {
+        assert!(r2("trained", p) > r2("random", p), "{p}: pretrained {} vs random {}", r2("trained", p), r2("random", p));
+    }
+    assert!(dir.join(vjepa_pretrainer::files::LOSS_PLOT).exists());
+}

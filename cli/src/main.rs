@@ -114,6 +114,14 @@ struct ModelArgs {
 
 #[derive(Subcommand)]
 enum VjepaCmd {
+    /// Parameter counts of a preset (vitl, vith, vitg, paper, small, tiny) or config.json, no weights allocated.
+    Info {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Also list every parameter name and shape (HF checkpoint keys).
+        #[arg(long)]
+        keys: bool,
+    },
     /// Linear state probe of frozen features: this encoder vs a random one.
     Probe {
         #[command(flatten)]
@@ -288,6 +296,7 @@ fn main() -> anyhow::Result<()> {
             vjepa::cache(&m.model, m.config.as_deref(), &data, &views, tokens, batch)
         }
         Cmd::Bench { cmd: BenchCmd::Encode { preset, reps } } => vjepa::bench_encode(&preset, reps),
+        Cmd::Vjepa { cmd: VjepaCmd::Info { preset, keys } } => vjepa::info(&preset, keys),
         Cmd::Vjepa { cmd: VjepaCmd::Probe { m, data, view, state, json } } => {
             vjepa::probe(&m.model, m.config.as_deref(), &data, &view, &state, json.as_deref())
         }

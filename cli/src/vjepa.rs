@@ -36,7 +36,9 @@ pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until
 
 /// `unimpa vjepa probe --model <dir> --data <dir>`: the state probe of a
 /// trained encoder next to the same probe on a randomly initialised encoder
-/// of the same config.
+/// of the same config (the pretraining's own starting point, seed 0): ridge
+/// regression on one mean token and on a 2 x 2 grid of mean tokens, and a
+/// 5-nearest-neighbour (cosine) retrieval probe on the mean token.
 pub fn probe(
     model: &Path,
     config: Option<&str>,
@@ -49,27 +51,18 @@ pub fn probe(
     let loaded = vjepa_ckpt::load(model, config, &dev)?;
     let ds = unimpa_datasets::LeRobotDataset::open(data)?;
     let frames = ClipFrames::build(&ds, &[view.to_string()], loaded.cfg.crop_size)?;
-    let trained = probe::state_probe(&loaded.encoder, &frames, &ds, 0, state)?;
     let vm = candle_nn::VarMap::new();
     let random = unimpa_model::vjepa::VJepaEncoder::new(
         &loaded.cfg,
         candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, &dev).pp("encoder"),
     )?;
     unimpa_model::train::seeded_init(&vm, 0)?;
-    let rand = probe::state_probe(&random, &frames, &ds, 0, state)?;
-    println!("state probe ({state} from {view}, ridge on 2x2-pooled features, test R^2 over held-out episodes):");
-    println!("  {:<28} {:>8}  per dim", "encoder", "R^2");
+    println!("state probe ({state} from {view}; test R^2 over held-out episodes):");
+    println!("  {:<34} {:>10} {:>10} {:>10}", "encoder", "ridge 1x1", "ridge 2x2", "5-NN cos");
+    let trained = probe::probe_set(&loaded.encoder, &frames, &ds, 0, state)?;
+    let rand = probe::probe_set(&random, &frames, &ds, 0, state)?;
     for (name, r) in [(model.display().to_string(), &trained), ("random init (same config)".to_string(), &rand)] {
-        let per: Vec<String> = r.r2_per_dim.iter().map(|v| format!("{v:.3}")).collect();
-        println!(
-            "  {:<28} {:>8.3}  [{}]  (lambda {}, {} train / {} test frames)",
-            name,
-            r.r2,
-            per.join(", "),
-            r.lambda,
-            r.train_frames,
-            r.test_frames
-        );
+        println!("  {:<34} {:>10.3} {:>10.3} {:>10.3}", name, r.ridge_1x1.r2, r.ridge_2x2.r2, r.knn5.r2);
     }
     if let Some(p) = json {
         let j = serde_json::json!({"model": model.display().to_string(), "view": view, "state": state, "trained": trained, "random": rand});
@@ -187,6 +180,10 @@ pub fn bench_encode(preset: &str, reps: usize) -> anyhow::Result<()> {
     println!("  {:>6} {:>12} {:>14} {:>10}", "batch", "ms/forward", "images/s/view", "vs batch 1");
     let mut base = None;
     for b in [1usize, 8] {
+        if b > 1 && base.is_some_and(|ips: f64| ips < 0.1) {
+            println!("  {b:>6}   not run: batch 1 took over 10 s per image");
+            continue;
+        }
         let mut rng = unimpa_model::Rng::new(b as u64);
         let x = Tensor::from_vec(rng.normals(b * 3 * s * s), (b, 1, 3, s, s), &Device::Cpu)?;
         let slow = {
@@ -198,6 +195,35 @@ pub fn bench_encode(preset: &str, reps: usize) -> anyhow::Result<()> {
         let ips = b as f64 * 1000.0 / ms;
         let ratio = ips / *base.get_or_insert(ips);
         println!("  {b:>6} {ms:>12.2} {ips:>14.1} {ratio:>9.2}x");
+    }
+    Ok(())
+}
+
+/// `unimpa vjepa info --preset <name>`: parameter counts without allocating weights.
+pub fn info(preset: &str, keys: bool) -> anyhow::Result<()> {
+    let cfg = vjepa_ckpt::config_from(preset)?;
+    let all = unimpa_model::shapes::record(|vb| unimpa_model::vjepa::VJepaModel::new(&cfg, vb))?;
+    let count = |p: &str| all.iter().filter(|(k, _)| k.starts_with(p)).map(|(_, s)| s.iter().product::<usize>()).sum::<usize>();
+    println!(
+        "V-JEPA 2 {preset}: hidden {} x {} layers, {} heads, MLP {}, {}x{} crop, {}x{}x{} tubelets; predictor {} x {}",
+        cfg.hidden_size,
+        cfg.num_hidden_layers,
+        cfg.num_attention_heads,
+        unimpa_model::vjepa::VJepaConfig::mlp_width(cfg.hidden_size, cfg.mlp_ratio),
+        cfg.crop_size,
+        cfg.crop_size,
+        cfg.tubelet_size,
+        cfg.patch_size,
+        cfg.patch_size,
+        cfg.pred_hidden_size,
+        cfg.pred_num_hidden_layers
+    );
+    println!("  encoder   {:>14} parameters", count("encoder."));
+    println!("  predictor {:>14} parameters", count("predictor."));
+    if keys {
+        for (k, s) in &all {
+            println!("  {k} {s:?}");
+        }
     }
     Ok(())
 }

@@ -8,7 +8,7 @@ data:
   views: [observation.images.corner4, observation.images.gripper]
   max_gap: 4               # clip = frames t and t+gap, gap in 0..=4 (0: a still image)
 train:
-  steps: 2000
+  steps: 1500
   batch: 32
   lr: 5.0e-4
   warmup: 100
@@ -17,6 +17,10 @@ train:
   clip_grad: 1.0
   ema: [0.996, 1.0]
   min_context: 4
+  # VJ-VCR's variance term (0 = the plain V-JEPA loss): on 3131 frames the plain
+  # loss let every image of a view map to nearly the same features (see README)
+  variance_weight: 1.0
+  variance_target: 0.5
   seed: 0
   log_every: 10
   save_every: 250

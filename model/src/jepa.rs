@@ -135,6 +135,12 @@ pub fn plain_layer_norm(x: &Tensor, eps: f64) -> Result<Tensor> {
 /// The JEPA loss of one batch of clips `[B, T, C, H, W]`: mean over mask
 /// families of the L1 distance between predicted and target features on the
 /// masked tokens. Gradients flow into `encoder` and `predictor` only.
+/// `variance = Some((weight, gamma, groups))` adds VJ-VCR's variance term:
+/// a hinge `max(0, gamma - std)` on the per-channel std of each clip's mean
+/// context feature across the clips of one group (camera view: between-view
+/// differences alone would satisfy it), averaged over groups. It keeps a
+/// small-data JEPA from mapping every image of a view to the same features;
+/// `None` is the plain V-JEPA loss.
 /// Returns the loss and the (detached, normalised) targets `[B, N, D]`.
 pub fn jepa_loss(
     encoder: &VJepaEncoder,
@@ -142,6 +148,7 @@ pub fn jepa_loss(
     target_encoder: &VJepaEncoder,
     pixels: &Tensor,
     masks: &[MaskedIds],
+    variance: Option<(f64, f64, &[usize])>,
 ) -> Result<(Tensor, Tensor)> {
     let targets = plain_layer_norm(&target_encoder.forward(pixels)?, 1e-6)?.detach();
     let (tokens, _) = encoder.embed(pixels)?;
@@ -150,7 +157,11 @@ pub fn jepa_loss(
         let ctx = encoder.forward_tokens(&gather_tokens(&tokens, &m.context)?, &m.context)?;
         let pred = predictor.forward(&ctx, &m.context, &m.target, fam)?;
         let want = gather_tokens(&targets, &m.target)?;
-        let l = (pred - want)?.abs()?.mean_all()?;
+        let mut l = (pred - want)?.abs()?.mean_all()?;
+        if let Some((w, gamma, groups)) = variance {
+            let z = plain_layer_norm(&ctx, 1e-6)?.mean(1)?;
+            l = (l + (grouped_variance_hinge(&z, gamma, groups)? * w)?)?;
+        }
         total = Some(match total {
             Some(t) => (t + l)?,
             None => l,
@@ -162,6 +173,33 @@ pub fn jepa_loss(
     }
 }
 
+/// `mean_c max(0, gamma - sqrt(var_b(z[:, c]) + 1e-4))` for `z` `[B, D]` (VICReg's variance term).
+pub fn variance_hinge(z: &Tensor, gamma: f64) -> Result<Tensor> {
+    let mean = z.mean_keepdim(0)?;
+    let std = (z.broadcast_sub(&mean)?.sqr()?.mean(0)? + 1e-4)?.sqrt()?;
+    (std.neg()? + gamma)?.relu()?.mean_all()
+}
+
+/// [`variance_hinge`] within each group of rows (groups of one row are
+/// skipped), averaged over groups.
+pub fn grouped_variance_hinge(z: &Tensor, gamma: f64, groups: &[usize]) -> Result<Tensor> {
+    if groups.len() != z.dim(0)? {
+        candle_core::bail!("variance term: {} group labels for {} rows", groups.len(), z.dim(0)?);
+    }
+    let mut terms = Vec::new();
+    for g in 0..=groups.iter().copied().max().unwrap_or(0) {
+        let rows: Vec<u32> = groups.iter().enumerate().filter(|(_, &x)| x == g).map(|(i, _)| i as u32).collect();
+        if rows.len() >= 2 {
+            let idx = Tensor::from_vec(rows.clone(), rows.len(), z.device())?;
+            terms.push(variance_hinge(&z.index_select(&idx, 0)?, gamma)?);
+        }
+    }
+    match terms.len() {
+        0 => Tensor::zeros((), z.dtype(), z.device()),
+        n => Tensor::stack(&terms, 0)?.sum_all()? / n as f64,
+    }
+}
+
 /// Mean over channels of the standard deviation over all tokens of `x`
 /// `[B, N, D]`: 1 for healthy normalised features, 0 when they collapse.
 pub fn token_std(x: &Tensor) -> Result<f32> {
@@ -169,6 +207,31 @@ pub fn token_std(x: &Tensor) -> Result<f32> {
     let flat = x.reshape(((), d))?;
     let mean = flat.mean_keepdim(0)?;
     flat.broadcast_sub(&mean)?.sqr()?.mean(0)?.sqrt()?.mean_all()?.to_scalar::<f32>()
+}
+
+/// Collapse monitor across images: the per-channel standard deviation, over
+/// the clips of one `group` (camera view), of each clip's mean token of `x`
+/// `[B, N, D]`, averaged over channels and groups. It falls towards 0 when
+/// the encoder maps different images of a view to the same features, even
+/// while [`token_std`] stays high (features that only encode position).
+pub fn clip_std(x: &Tensor, groups: &[usize]) -> Result<f32> {
+    let m = x.mean(1)?.to_vec2::<f32>()?;
+    let d = m.first().map_or(0, Vec::len);
+    let (mut acc, mut n) = (0f64, 0usize);
+    let max_g = groups.iter().copied().max().unwrap_or(0);
+    for g in 0..=max_g {
+        let rows: Vec<&Vec<f32>> = m.iter().zip(groups).filter(|(_, &gi)| gi == g).map(|(r, _)| r).collect();
+        if rows.len() < 2 {
+            continue;
+        }
+        for c in 0..d {
+            let mean = rows.iter().map(|r| f64::from(r[c])).sum::<f64>() / rows.len() as f64;
+            let var = rows.iter().map(|r| (f64::from(r[c]) - mean).powi(2)).sum::<f64>() / rows.len() as f64;
+            acc += var.sqrt();
+        }
+        n += d;
+    }
+    Ok(if n == 0 { 0.0 } else { (acc / n as f64) as f32 })
 }
 
 /// `target <- m * target + (1 - m) * online` for every pair of same-named variables.

@@ -559,7 +559,8 @@ pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 /// The eval transform of `VJEPA2VideoProcessor` for one RGB8 frame (HWC):
 /// resize the shortest edge to `int(crop * 256 / 224)` (bilinear, with
 /// antialiasing when shrinking, as PIL / torchvision `antialias=True`),
-/// centre crop `crop x crop`, scale to [0, 1], ImageNet-normalise.
+/// round to uint8 (as HF, which resizes the uint8 frame), centre crop
+/// `crop x crop`, scale to [0, 1], ImageNet-normalise.
 /// Returns CHW f32.
 pub fn preprocess_rgb8(rgb: &[u8], w: usize, h: usize, crop: usize) -> anyhow::Result<Vec<f32>> {
     if w == 0 || h == 0 || rgb.len() != w * h * 3 {
@@ -579,7 +580,9 @@ pub fn preprocess_rgb8(rgb: &[u8], w: usize, h: usize, crop: usize) -> anyhow::R
         for x in 0..crop {
             let s = ((top + y) * nw + left + x) * 3;
             for c in 0..3 {
-                out[c * crop * crop + y * crop + x] = (resized[s + c] / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
+                // HF resizes the uint8 frame and gets uint8 back: round as it does.
+                let v = resized[s + c].round().clamp(0.0, 255.0);
+                out[c * crop * crop + y * crop + x] = (v / 255.0 - IMAGENET_MEAN[c]) / IMAGENET_STD[c];
             }
         }
     }

@@ -74,7 +74,7 @@ fn every_trainable_parameter_gets_a_gradient_and_the_target_none() {
     let j = build();
     let mut rng = Rng::new(3);
     let (x, masks) = batch(&mut rng, 3);
-    let (loss, targets) = jepa_loss(&j.enc, &j.pred, &j.target, &x, &masks).unwrap();
+    let (loss, targets) = jepa_loss(&j.enc, &j.pred, &j.target, &x, &masks, None).unwrap();
     assert_eq!(targets.dims(), &[3, 16, 48]);
     let g = loss.backward().unwrap();
     for (name, v) in sorted_vars(&j.online) {
@@ -112,10 +112,39 @@ fn jepa_loss_falls_on_a_fixed_batch() {
     let (x, masks) = batch(&mut rng, 4);
     let mut losses = Vec::new();
     for _ in 0..60 {
-        let (loss, _) = jepa_loss(&j.enc, &j.pred, &j.target, &x, &masks).unwrap();
+        let (loss, _) = jepa_loss(&j.enc, &j.pred, &j.target, &x, &masks, None).unwrap();
         losses.push(loss.to_scalar::<f32>().unwrap());
         opt.step(&loss.backward().unwrap(), 3e-3, Some(1.0)).unwrap();
         ema_update(&target, &enc_vars, 0.99).unwrap();
     }
     assert!(losses[59] < 0.7 * losses[0], "{losses:?}");
+}
+
+#[test]
+fn variance_hinge_penalises_only_collapsed_channels() {
+    use unimpa_model::jepa::variance_hinge;
+    let dev = Device::Cpu;
+    // Every channel spread with std ~1: no penalty at gamma 0.5.
+    let z = Tensor::randn(0f32, 1.0, (256, 8), &dev).unwrap();
+    assert_eq!(variance_hinge(&z, 0.5).unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    // Identical rows: std 0, penalty gamma - sqrt(1e-4) = 0.49.
+    let c = Tensor::ones((16, 8), DType::F32, &dev).unwrap();
+    let v = variance_hinge(&c, 0.5).unwrap().to_scalar::<f32>().unwrap();
+    assert!((v - 0.49).abs() < 1e-4, "{v}");
+    // Per group: two groups that differ from each other but not inside are still collapsed.
+    use unimpa_model::jepa::grouped_variance_hinge;
+    let two = Tensor::cat(&[&c, &(c.clone() * 5.0).unwrap()], 0).unwrap();
+    let mixed = variance_hinge(&two, 0.5).unwrap().to_scalar::<f32>().unwrap();
+    let grouped = grouped_variance_hinge(&two, 0.5, &[[0usize; 16], [1usize; 16]].concat()).unwrap().to_scalar::<f32>().unwrap();
+    assert!(mixed < 0.01 && (grouped - 0.49).abs() < 1e-4, "{mixed} {grouped}");
+    // The plain loss plus the term still trains every parameter.
+    let j = build();
+    let mut rng = Rng::new(9);
+    let (x, masks) = batch(&mut rng, 4);
+    let (plain, _) = jepa_loss(&j.enc, &j.pred, &j.target, &x, &masks, None).unwrap();
+    let (reg, _) = jepa_loss(&j.enc, &j.pred, &j.target, &x, &masks, Some((1.0, 10.0, &[0, 0, 1, 1]))).unwrap();
+    let (p, r) = (plain.to_scalar::<f32>().unwrap(), reg.to_scalar::<f32>().unwrap());
+    assert!(r > p + 5.0, "a target std of 10 must cost about 10 - std: {p} -> {r}");
+    let g = reg.backward().unwrap();
+    assert!(sorted_vars(&j.online).iter().all(|(_, v)| g.get(v.as_tensor()).is_some()));
 }

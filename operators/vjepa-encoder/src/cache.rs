@@ -270,4 +270,13 @@ impl FeatureCache {
         let n = self.per_frame();
         self.data.get(i * n..(i + 1) * n)
     }
+
+    /// Features `[N_v, d_f]` of view `v` (index into `meta.views`) of frame `i`.
+    pub fn view(&self, i: usize, v: usize) -> Option<&[f32]> {
+        let n = self.meta.tokens * self.meta.dim;
+        if v >= self.meta.views.len() {
+            return None;
+        }
+        self.frame(i).map(|f| &f[v * n..(v + 1) * n])
+    }
 }

@@ -30,6 +30,8 @@ fn cache_holds_the_encoder_features_resumes_and_refuses_damage() {
     let diff = want.iter().zip(got).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(diff < 1e-5, "cached features differ from the encoder by {diff}");
     assert!(c.frame(15).is_none());
+    assert_eq!(c.view(7, 1).unwrap(), &got[4 * 64..]);
+    assert!(c.view(7, 2).is_none());
     assert!(FeatureCache::open_for(&root, None).is_ok());
 
     // Resume: drop the last episode's index line and file; a rerun redoes only it.

@@ -28,7 +28,7 @@ use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use unimpa_datasets::LeRobotDataset;
-use unimpa_model::jepa::{ema_update, jepa_loss, sample_masks, token_std, MaskSpec};
+use unimpa_model::jepa::{clip_std, ema_update, jepa_loss, sample_masks, token_std, MaskSpec};
 use unimpa_model::train::{load_safetensors, lr_at, save_safetensors, seeded_init, sorted_vars, AdamW};
 use unimpa_model::vjepa::{preprocess_rgb8, VJepaConfig, VJepaEncoder, VJepaPredictor};
 use unimpa_model::Rng;
@@ -61,6 +61,13 @@ pub struct PretrainOptim {
     /// EMA momentum of the target encoder, linearly from `.0` to `.1`.
     pub ema: (f64, f64),
     pub min_context: usize,
+    /// Weight of the VJ-VCR variance term (0: the plain V-JEPA loss) and its
+    /// target std ([`unimpa_model::jepa::jepa_loss`]).
+    pub variance_weight: f64,
+    pub variance_target: f64,
+    /// Compute the variance term within each camera view (true) or over the
+    /// whole mixed-view batch (false, the shipped `small` encoder).
+    pub variance_per_view: bool,
     pub seed: u64,
     pub log_every: usize,
     pub save_every: usize,
@@ -78,6 +85,9 @@ impl Default for PretrainOptim {
             clip_grad: 1.0,
             ema: (0.996, 1.0),
             min_context: 4,
+            variance_weight: 0.0,
+            variance_target: 0.5,
+            variance_per_view: false,
             seed: 0,
             log_every: 10,
             save_every: 250,
@@ -183,10 +193,17 @@ impl ClipFrames {
         &self.pixels[view][i * s..(i + 1) * s]
     }
 
-    /// A batch of `b` random two-frame clips `[B, 2, 3, S, S]`.
-    pub fn sample_clips(&self, rng: &mut Rng, b: usize, max_gap: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    /// A batch of `b` random two-frame clips `[B, 2, 3, S, S]` and each clip's view.
+    pub fn sample_clips(
+        &self,
+        rng: &mut Rng,
+        b: usize,
+        max_gap: usize,
+        dev: &Device,
+    ) -> candle_core::Result<(Tensor, Vec<usize>)> {
         let s = 3 * self.crop * self.crop;
         let mut buf = Vec::with_capacity(b * 2 * s);
+        let mut views = Vec::with_capacity(b);
         for _ in 0..b {
             let i = (rng.uniform() * self.frames() as f64) as usize % self.frames();
             let v = (rng.uniform() * self.views.len() as f64) as usize % self.views.len();
@@ -194,8 +211,9 @@ impl ClipFrames {
             let j = (i + gap).min(self.episode[i].1.saturating_sub(1)).max(i);
             buf.extend_from_slice(self.frame(v, i));
             buf.extend_from_slice(self.frame(v, j));
+            views.push(v);
         }
-        Tensor::from_vec(buf, (b, 2, 3, self.crop, self.crop), dev)
+        Ok((Tensor::from_vec(buf, (b, 2, 3, self.crop, self.crop), dev)?, views))
     }
 }
 
@@ -207,8 +225,11 @@ pub struct PretrainMetrics {
     pub loss: f64,
     pub lr: f64,
     pub ema: f64,
-    /// Per-channel std of the normalised target features over all tokens (0 = collapse).
+    /// Per-channel std of the normalised target features over all tokens.
     pub target_std: f64,
+    /// Per-channel std, across the batch's clips of one view, of each clip's
+    /// mean target token ([`clip_std`]): 0 = every image of a view looks the same.
+    pub clip_std: f64,
     pub samples_per_s: f64,
 }
 
@@ -323,14 +344,17 @@ impl Pretrainer {
         a + (b - a) * (step as f64 / self.cfg.train.steps.max(1) as f64).min(1.0)
     }
 
-    /// One optimisation step on a fresh batch; returns (loss, lr, ema, target std).
-    pub fn train_step(&mut self, frames: &ClipFrames) -> anyhow::Result<(f64, f64, f64, f64)> {
+    /// One optimisation step on a fresh batch; returns (loss, lr, ema, target std, clip std).
+    pub fn train_step(&mut self, frames: &ClipFrames) -> anyhow::Result<(f64, f64, f64, f64, f64)> {
         let t = self.cfg.train.clone();
         let mut rng = Rng::derive(t.seed, self.step as u64, 1);
-        let pixels = frames.sample_clips(&mut rng, t.batch, self.cfg.data.max_gap, &self.dev)?;
+        let (pixels, views) = frames.sample_clips(&mut rng, t.batch, self.cfg.data.max_gap, &self.dev)?;
         let grid = unimpa_model::vjepa::clip_grid(&self.vcfg, 2, frames.crop, frames.crop);
         let masks: Vec<_> = self.cfg.masks.iter().map(|m| sample_masks(&mut rng, t.batch, grid, m, t.min_context)).collect();
-        let (loss, targets) = jepa_loss(&self.encoder, &self.predictor, &self.target, &pixels, &masks)?;
+        let one_group = vec![0usize; views.len()];
+        let groups = if t.variance_per_view { views.as_slice() } else { one_group.as_slice() };
+        let var = (t.variance_weight > 0.0).then_some((t.variance_weight, t.variance_target, groups));
+        let (loss, targets) = jepa_loss(&self.encoder, &self.predictor, &self.target, &pixels, &masks, var)?;
         let lv = loss.to_scalar::<f32>()? as f64;
         if !lv.is_finite() {
             bail!("step {}: the JEPA loss is not finite ({lv})", self.step);
@@ -341,7 +365,7 @@ impl Pretrainer {
         let m = self.ema_at(self.step);
         ema_update(&self.target_vars, &self.online_enc, m)?;
         self.step += 1;
-        Ok((lv, lr, m, token_std(&targets)? as f64))
+        Ok((lv, lr, m, token_std(&targets)? as f64, clip_std(&targets, &views)? as f64))
     }
 
     /// Writes `model/` (HF directory) and `checkpoint/` atomically per file.
@@ -415,7 +439,7 @@ impl Pretrainer {
         let mut out = Vec::new();
         let (mut acc, mut n, mut t0) = (0.0, 0usize, Instant::now());
         while self.step < stop {
-            let (l, lr, ema, std) = self.train_step(frames)?;
+            let (l, lr, ema, std, cstd) = self.train_step(frames)?;
             acc += l;
             n += 1;
             bar.inc(1);
@@ -426,10 +450,11 @@ impl Pretrainer {
                     lr,
                     ema,
                     target_std: std,
+                    clip_std: cstd,
                     samples_per_s: (n * t.batch) as f64 / t0.elapsed().as_secs_f64().max(1e-9),
                 };
                 writeln!(log, "{}", serde_json::to_string(&m)?)?;
-                bar.set_message(format!("loss {:.4} std {:.3} {:.0} clips/s", m.loss, m.target_std, m.samples_per_s));
+                bar.set_message(format!("loss {:.4} clip std {:.3} {:.0} clips/s", m.loss, m.clip_std, m.samples_per_s));
                 tracing::debug!(step = m.step, loss = m.loss, "vjepa");
                 let go_on = on_log(&m);
                 out.push(m);

@@ -1,7 +1,8 @@
 //! Linear probe of frozen features: does an encoder's latent space carry the
 //! robot state? Each frame (one view, as a still clip) is encoded, pooled to
-//! a 2 x 2 grid of mean tokens (4 D features: coarse layout kept), the
-//! features are z-scored on the training episodes, and ridge regression
+//! a `cells x cells` grid of mean tokens (`cells = 1`: one mean token, so
+//! position must be in the channels, not in which token holds it; `2`: a
+//! coarse layout kept), the features are z-scored on the training episodes, and ridge regression
 //! (nalgebra, Cholesky) maps them to the state. Episodes are split by index:
 //! `% 5 == 4` test, `% 5 == 3` validation (picks the ridge strength), the
 //! rest train. The score is the test R^2 averaged over state dimensions.
@@ -14,11 +15,12 @@ use serde::Serialize;
 use unimpa_datasets::LeRobotDataset;
 use unimpa_model::vjepa::{clip_grid, pool_tokens, VJepaEncoder};
 
-/// Pooled features `[frames, 4 * D]` of view `view` (images as 1-frame clips).
+/// Pooled features `[frames, cells^2 * D]` of view `view` (images as 1-frame clips).
 pub fn frame_features(
     encoder: &VJepaEncoder,
     frames: &ClipFrames,
     view: usize,
+    cells: usize,
     batch: usize,
 ) -> anyhow::Result<(usize, Vec<f32>)> {
     let s = frames.crop;
@@ -34,7 +36,7 @@ pub fn frame_features(
         }
         let px = Tensor::from_vec(buf, (n, 1, 3, s, s), &Device::Cpu)?;
         let h = encoder.forward(&px)?;
-        let p = pool_tokens(&h, grid, 4)?.flatten_from(1)?;
+        let p = pool_tokens(&h, grid, cells * cells)?.flatten_from(1)?;
         dim = p.dim(1)?;
         out.extend(p.flatten_all()?.to_vec1::<f32>()?);
         i += n;
@@ -124,6 +126,49 @@ pub fn ridge_probe(feats: &[f32], dim: usize, state: &[f32], sd: usize, split: &
     })
 }
 
+/// Retrieval probe, the way the memory bank uses visual features (Eq.
+/// visual_key: mean-pooled, l2-normalised keys): each test frame's state is
+/// predicted as the mean state of its `k` most cosine-similar training
+/// frames (train + validation episodes). Returns the test R^2 over dims.
+pub fn knn_probe(feats: &[f32], dim: usize, state: &[f32], sd: usize, split: &[u8], k: usize) -> anyhow::Result<ProbeResult> {
+    let n = split.len();
+    let unit: Vec<Vec<f32>> = (0..n)
+        .map(|i| {
+            let v = &feats[i * dim..(i + 1) * dim];
+            let norm = v.iter().map(|x| x * x).sum::<f32>().sqrt().max(1e-12);
+            v.iter().map(|x| x / norm).collect()
+        })
+        .collect();
+    let bank: Vec<usize> = (0..n).filter(|&i| split[i] != 2).collect();
+    let test: Vec<usize> = (0..n).filter(|&i| split[i] == 2).collect();
+    if bank.len() < k || test.is_empty() {
+        anyhow::bail!("knn probe: {} bank frames, {} test frames (k = {k})", bank.len(), test.len());
+    }
+    let mut pred = DMatrix::<f64>::zeros(test.len(), sd);
+    let mut ys = DMatrix::<f64>::zeros(test.len(), sd);
+    for (r, &i) in test.iter().enumerate() {
+        let mut sims: Vec<(f32, usize)> =
+            bank.iter().map(|&j| (unit[i].iter().zip(&unit[j]).map(|(a, b)| a * b).sum::<f32>(), j)).collect();
+        sims.select_nth_unstable_by(k - 1, |a, b| b.0.total_cmp(&a.0));
+        for &(_, j) in &sims[..k] {
+            for c in 0..sd {
+                pred[(r, c)] += f64::from(state[j * sd + c]) / k as f64;
+            }
+        }
+        for c in 0..sd {
+            ys[(r, c)] = f64::from(state[i * sd + c]);
+        }
+    }
+    let per = r2(&pred, &ys);
+    Ok(ProbeResult {
+        r2: per.iter().sum::<f64>() / sd as f64,
+        r2_per_dim: per,
+        lambda: 0.0,
+        train_frames: bank.len(),
+        test_frames: test.len(),
+    })
+}
+
 /// The split of every frame: 0 train, 1 validation, 2 test (by episode index).
 pub fn episode_split(ds: &LeRobotDataset) -> Vec<u8> {
     let mut s = vec![0u8; ds.num_frames()];
@@ -140,15 +185,43 @@ pub fn episode_split(ds: &LeRobotDataset) -> Vec<u8> {
     s
 }
 
+/// The probes of one encoder: `ridge_1x1`, `ridge_2x2` and `knn5` (cosine on the mean token).
+#[derive(Debug, Clone, Serialize)]
+pub struct ProbeSet {
+    pub ridge_1x1: ProbeResult,
+    pub ridge_2x2: ProbeResult,
+    pub knn5: ProbeResult,
+}
+
+/// Every probe of `encoder` on view `view` of `frames` against `state_feature`.
+pub fn probe_set(
+    encoder: &VJepaEncoder,
+    frames: &ClipFrames,
+    ds: &LeRobotDataset,
+    view: usize,
+    state_feature: &str,
+) -> anyhow::Result<ProbeSet> {
+    let (sd, state) = ds.column(state_feature).with_context(|| format!("probe: no feature '{state_feature}'"))?;
+    let split = episode_split(ds);
+    let (d1, f1) = frame_features(encoder, frames, view, 1, 64)?;
+    let (d2, f2) = frame_features(encoder, frames, view, 2, 64)?;
+    Ok(ProbeSet {
+        ridge_1x1: ridge_probe(&f1, d1, state, sd, &split)?,
+        ridge_2x2: ridge_probe(&f2, d2, state, sd, &split)?,
+        knn5: knn_probe(&f1, d1, state, sd, &split, 5)?,
+    })
+}
+
 /// Probe `encoder` on view `view` of `frames` against `state_feature`.
 pub fn state_probe(
     encoder: &VJepaEncoder,
     frames: &ClipFrames,
     ds: &LeRobotDataset,
     view: usize,
+    cells: usize,
     state_feature: &str,
 ) -> anyhow::Result<ProbeResult> {
     let (sd, state) = ds.column(state_feature).with_context(|| format!("probe: no feature '{state_feature}'"))?;
-    let (dim, feats) = frame_features(encoder, frames, view, 64)?;
+    let (dim, feats) = frame_features(encoder, frames, view, cells, 64)?;
     ridge_probe(&feats, dim, state, sd, &episode_split(ds))
 }

@@ -72,8 +72,9 @@ fn loss_falls_and_resume_is_bit_identical() {
     assert_eq!(d, 0.0);
     assert!(a.join(files::LOSS_PLOT).exists());
     // The probe runs end to end on the trained encoder (values checked below on known data).
-    let r = state_probe(&loaded.encoder, &ClipFrames::build(&ds, &cfg.data.views[..1], 32).unwrap(), &ds, 0, "observation.state")
-        .unwrap();
+    let r =
+        state_probe(&loaded.encoder, &ClipFrames::build(&ds, &cfg.data.views[..1], 32).unwrap(), &ds, 0, 2, "observation.state")
+            .unwrap();
     assert!(r.r2.is_finite() && r.test_frames == 20, "{r:?}");
 }
 
