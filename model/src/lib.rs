@@ -28,6 +28,7 @@
 
 pub mod config;
 pub mod jepa;
+pub mod mamba;
 pub mod multistream;
 pub mod nn;
 pub mod policy;
@@ -49,4 +50,13 @@ pub use rng::Rng;
 /// Parameter names and shapes of a policy config, without allocating weights.
 pub fn policy_parameters(cfg: &PolicyConfig) -> candle_core::Result<Vec<(String, Vec<usize>)>> {
     shapes::record(|vb| Policy::new(cfg, vb))
+}
+
+/// `max |a - b|` over all elements (shapes must match), as f64: the
+/// comparison every parity test makes.
+pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> candle_core::Result<f64> {
+    if a.dims() != b.dims() {
+        candle_core::bail!("max_abs_diff: shapes {:?} and {:?}", a.dims(), b.dims());
+    }
+    (a - b)?.abs()?.flatten_all()?.max(0)?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()
 }

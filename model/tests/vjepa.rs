@@ -18,8 +18,7 @@ fn io(dir: &str) -> HashMap<String, Tensor> {
 }
 
 fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    (a - b).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f32>().unwrap()
+    unimpa_model::max_abs_diff(a, b).unwrap() as f32
 }
 
 fn ids(t: &Tensor) -> Vec<Vec<u32>> {

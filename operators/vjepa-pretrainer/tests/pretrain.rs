@@ -59,16 +59,7 @@ fn loss_falls_and_resume_is_bit_identical() {
     let loaded = unimpa_model::vjepa_ckpt::load(&a.join(files::MODEL_DIR), None, &Device::Cpu).unwrap();
     assert!(loaded.predictor.is_some());
     let x = Tensor::randn(0f32, 1.0, (2, 1, 3, 32, 32), &Device::Cpu).unwrap();
-    let d = (loaded.encoder.forward(&x).unwrap() - p.target.forward(&x).unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let d = unimpa_model::max_abs_diff(&loaded.encoder.forward(&x).unwrap(), &p.target.forward(&x).unwrap()).unwrap();
     assert_eq!(d, 0.0);
     assert!(a.join(files::LOSS_PLOT).exists());
     // The probe runs end to end on the trained encoder (values checked below on known data).
