@@ -33,6 +33,7 @@ pub mod multistream;
 pub mod nn;
 pub mod policy;
 pub mod preprocess;
+pub mod retrieval;
 pub mod rng;
 pub mod run;
 pub mod shapes;

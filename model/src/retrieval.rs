@@ -1,0 +1,170 @@
+//! Memory-bank retrieval (paper Eqs. key_similarity, soft_retrieval,
+//! coarse_episode_retrieval, fine_episode_retrieval).
+//!
+//! Keys are l2-normalised and stored row-major in one contiguous buffer,
+//! grouped by episode (entries of an episode are contiguous, in time order).
+//! Similarities of a query against the whole bank are one matrix-vector
+//! product ([`KeyIndex::similarities`]); the coarse stage takes the episode
+//! holding the best entry (Eq. coarse_episode_retrieval: `argmax_e max_s
+//! sim`); the fine stage is a softmax over that episode's entries at
+//! temperature `tau` (Eq. fine_episode_retrieval), optionally limited to a
+//! window:
+//!
+//! - [`Window::Causal`]`(n)`: the `n` entries of the episode ending at the
+//!   best-matching entry — its causal history (paper: at most 32);
+//! - [`Window::Local`]`(n)`: the entries within `n` steps of the best match.
+//!
+//! Variants for the ablations: [`Mode::Global`] (soft retrieval over the
+//! whole bank, "w/o temporal indexing") and [`Mode::Nearest`] (copy the best
+//! entry). Similarities within [`TIE`] of each other count as ties, and ties
+//! go to the lowest entry index, so results are deterministic (and do not
+//! hinge on the last bit of a float).
+
+/// Similarities closer than this are ties.
+pub const TIE: f32 = 1e-6;
+
+/// Which entries the fine stage weighs.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Window {
+    /// Every entry of the selected episode.
+    Episode,
+    /// Up to `n` entries of the episode ending at the best match.
+    Causal(usize),
+    /// Entries within `n` time steps of the best match.
+    Local(usize),
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Mode {
+    /// Coarse episode selection, then soft retrieval in the window.
+    CoarseToFine { tau: f32, window: Window },
+    /// Soft retrieval over the whole bank.
+    Global { tau: f32 },
+    /// The single most similar entry.
+    Nearest,
+}
+
+/// l2-normalised keys with their episode ranges.
+#[derive(Debug, Clone, Default)]
+pub struct KeyIndex {
+    dim: usize,
+    keys: Vec<f32>,
+    /// `(episode id, first entry, end entry)` in insertion order.
+    episodes: Vec<(u64, usize, usize)>,
+    /// Entry -> position in `episodes`.
+    episode_of: Vec<u32>,
+}
+
+fn normalise(v: &mut [f32]) {
+    let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if n > 0.0 {
+        v.iter_mut().for_each(|x| *x /= n);
+    }
+}
+
+impl KeyIndex {
+    pub fn new(dim: usize) -> Self {
+        Self { dim, ..Default::default() }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    pub fn len(&self) -> usize {
+        self.episode_of.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.episode_of.is_empty()
+    }
+
+    pub fn episodes(&self) -> &[(u64, usize, usize)] {
+        &self.episodes
+    }
+
+    /// Appends one episode's keys (`n x dim`, time order); they are l2-normalised.
+    pub fn push_episode(&mut self, episode: u64, keys: &[f32]) -> Result<(), String> {
+        if self.dim == 0 || keys.is_empty() || keys.len() % self.dim != 0 {
+            return Err(format!("episode {episode}: {} key values are not a non-empty multiple of dim {}", keys.len(), self.dim));
+        }
+        if let Some(bad) = keys.iter().find(|v| !v.is_finite()) {
+            return Err(format!("episode {episode}: non-finite key value {bad}"));
+        }
+        let start = self.len();
+        let n = keys.len() / self.dim;
+        let pos = self.episodes.len() as u32;
+        for row in keys.chunks_exact(self.dim) {
+            let mut r = row.to_vec();
+            normalise(&mut r);
+            self.keys.extend_from_slice(&r);
+        }
+        self.episode_of.extend(std::iter::repeat_n(pos, n));
+        self.episodes.push((episode, start, start + n));
+        Ok(())
+    }
+
+    /// `k_j . q / |q|` for every entry (cosine similarity).
+    pub fn similarities(&self, q: &[f32]) -> Vec<f32> {
+        let mut qn = q.to_vec();
+        normalise(&mut qn);
+        self.keys.chunks_exact(self.dim).map(|k| k.iter().zip(&qn).map(|(a, b)| a * b).sum()).collect()
+    }
+
+    /// The best entry (lowest index among ties).
+    fn best(sims: &[f32]) -> Option<usize> {
+        let mut best: Option<(usize, f32)> = None;
+        for (i, &s) in sims.iter().enumerate() {
+            if best.is_none_or(|(_, b)| s > b + TIE) {
+                best = Some((i, s));
+            }
+        }
+        best.map(|(i, _)| i)
+    }
+
+    /// Retrieval weights `(entry, weight)` (summing to 1) for query `q`.
+    pub fn retrieve(&self, q: &[f32], mode: Mode) -> Result<Vec<(usize, f32)>, String> {
+        if q.len() != self.dim {
+            return Err(format!("query has {} values, keys have {}", q.len(), self.dim));
+        }
+        if self.is_empty() {
+            return Err("retrieval from an empty bank".into());
+        }
+        let sims = self.similarities(q);
+        let best = Self::best(&sims).ok_or("no entries")?;
+        let range = match mode {
+            Mode::Nearest => return Ok(vec![(best, 1.0)]),
+            Mode::Global { tau } => return Ok(softmax_over(&sims, 0..sims.len(), tau)),
+            Mode::CoarseToFine { tau, window } => {
+                // Coarse: the episode holding the best entry is argmax_e max_s sim.
+                let (_, start, end) = self.episodes[self.episode_of[best] as usize];
+                let r = match window {
+                    Window::Episode => start..end,
+                    Window::Causal(n) => (best + 1).saturating_sub(n.max(1)).max(start)..best + 1,
+                    Window::Local(n) => best.saturating_sub(n).max(start)..(best + n + 1).min(end),
+                };
+                (r, tau)
+            }
+        };
+        Ok(softmax_over(&sims, range.0, range.1))
+    }
+
+    /// `sum_j w_j u_j` for values `u` (`len x vdim`, entry order).
+    pub fn pool_values(weights: &[(usize, f32)], values: &[f32], vdim: usize) -> Vec<f32> {
+        let mut out = vec![0f32; vdim];
+        for &(j, w) in weights {
+            for (o, v) in out.iter_mut().zip(&values[j * vdim..(j + 1) * vdim]) {
+                *o += w * v;
+            }
+        }
+        out
+    }
+}
+
+/// Softmax of `sims[range] / tau` (max-subtracted), as `(entry, weight)`.
+fn softmax_over(sims: &[f32], range: std::ops::Range<usize>, tau: f32) -> Vec<(usize, f32)> {
+    let m = sims[range.clone()].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let e: Vec<(usize, f32)> = range.map(|j| (j, ((sims[j] - m) / tau).exp())).collect();
+    let z: f32 = e.iter().map(|(_, v)| v).sum();
+    e.into_iter().map(|(j, v)| (j, v / z)).collect()
+}

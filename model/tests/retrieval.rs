@@ -1,0 +1,114 @@
+//! Coarse-to-fine retrieval equals a straightforward reference on random
+//! banks, ties and single-entry episodes included.
+
+use proptest::prelude::*;
+use unimpa_model::retrieval::{KeyIndex, Mode, Window};
+
+/// The paper's equations written out entry by entry, in f64.
+fn reference(eps: &[Vec<Vec<f32>>], q: &[f32], mode: Mode) -> Vec<(usize, f64)> {
+    let norm = |v: &[f32]| -> Vec<f64> {
+        let n = v.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+        v.iter().map(|x| if n > 0.0 { f64::from(*x) / n } else { 0.0 }).collect()
+    };
+    let qn = norm(q);
+    let mut entries = Vec::new(); // (global index, episode, t, sim)
+    for (e, ep) in eps.iter().enumerate() {
+        for (t, k) in ep.iter().enumerate() {
+            let s: f64 = norm(k).iter().zip(&qn).map(|(a, b)| a * b).sum();
+            entries.push((entries.len(), e, t, s));
+        }
+    }
+    // Best entry: the first with the maximum similarity.
+    let mut best = 0;
+    for i in 0..entries.len() {
+        if entries[i].3 > entries[best].3 + 1e-6 {
+            best = i;
+        }
+    }
+    let soft = |cands: Vec<usize>, tau: f64| -> Vec<(usize, f64)> {
+        let z: f64 = cands.iter().map(|&j| (entries[j].3 / tau).exp()).sum();
+        cands.iter().map(|&j| (j, (entries[j].3 / tau).exp() / z)).collect()
+    };
+    match mode {
+        Mode::Nearest => vec![(best, 1.0)],
+        Mode::Global { tau } => soft((0..entries.len()).collect(), f64::from(tau)),
+        Mode::CoarseToFine { tau, window } => {
+            // argmax_e max_s sim: the earliest episode among ties.
+            let mut e_star = 0;
+            let mut e_best = f64::NEG_INFINITY;
+            for e in 0..eps.len() {
+                let m = entries.iter().filter(|x| x.1 == e).map(|x| x.3).fold(f64::NEG_INFINITY, f64::max);
+                if m > e_best + 1e-6 {
+                    (e_star, e_best) = (e, m);
+                }
+            }
+            let in_ep: Vec<usize> = entries.iter().filter(|x| x.1 == e_star).map(|x| x.0).collect();
+            let t_best = entries[in_ep.iter().copied().find(|&j| entries[j].3 >= e_best - 1e-6).unwrap()].2;
+            let cands: Vec<usize> = in_ep
+                .into_iter()
+                .filter(|&j| {
+                    let t = entries[j].2;
+                    match window {
+                        Window::Episode => true,
+                        Window::Causal(n) => t <= t_best && t + n.max(1) > t_best,
+                        Window::Local(n) => t + n >= t_best && t <= t_best + n,
+                    }
+                })
+                .collect();
+            soft(cands, f64::from(tau))
+        }
+    }
+}
+
+fn bank() -> impl Strategy<Value = (Vec<Vec<Vec<f32>>>, Vec<f32>)> {
+    // Small integer coordinates make exact ties common; episodes of 1..6 entries.
+    let key = prop::collection::vec(-2i8..=2, 4).prop_map(|v| v.into_iter().map(f32::from).collect::<Vec<f32>>());
+    let ep = prop::collection::vec(key.clone(), 1..6);
+    (prop::collection::vec(ep, 1..7), key).prop_filter("non-zero query and keys", |(eps, q)| {
+        q.iter().any(|x| *x != 0.0) && eps.iter().flatten().all(|k| k.iter().any(|x| *x != 0.0))
+    })
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(512))]
+    #[test]
+    fn retrieval_equals_the_reference((eps, q) in bank(), tau in 0.05f32..1.0, n in 1usize..4) {
+        let mut idx = KeyIndex::new(4);
+        for (e, ep) in eps.iter().enumerate() {
+            let flat: Vec<f32> = ep.iter().flatten().copied().collect();
+            idx.push_episode(e as u64 + 100, &flat).unwrap();
+        }
+        for mode in [
+            Mode::Nearest,
+            Mode::Global { tau },
+            Mode::CoarseToFine { tau, window: Window::Episode },
+            Mode::CoarseToFine { tau, window: Window::Causal(n) },
+            Mode::CoarseToFine { tau, window: Window::Local(n) },
+        ] {
+            let got = idx.retrieve(&q, mode).unwrap();
+            let want = reference(&eps, &q, mode);
+            prop_assert_eq!(got.len(), want.len(), "{:?}", mode);
+            let sum: f32 = got.iter().map(|x| x.1).sum();
+            prop_assert!((sum - 1.0).abs() < 1e-5);
+            for ((gj, gw), (wj, ww)) in got.iter().zip(&want) {
+                prop_assert_eq!(gj, wj, "{:?}", mode);
+                prop_assert!((f64::from(*gw) - ww).abs() < 1e-5, "{:?}: {} vs {}", mode, gw, ww);
+            }
+        }
+    }
+}
+
+#[test]
+fn retrieved_values_and_errors() {
+    let mut idx = KeyIndex::new(2);
+    idx.push_episode(7, &[1.0, 0.0, 0.0, 1.0]).unwrap();
+    idx.push_episode(9, &[0.0, 2.0]).unwrap(); // a single-entry episode, same direction as entry 1
+                                               // Entry 1 and entry 2 tie exactly; the earlier one (episode 7) wins.
+    let w = idx.retrieve(&[0.0, 1.0], Mode::CoarseToFine { tau: 0.1, window: Window::Episode }).unwrap();
+    assert_eq!(w.iter().map(|x| x.0).collect::<Vec<_>>(), vec![0, 1]);
+    let u = KeyIndex::pool_values(&w, &[10.0, 20.0, 30.0], 1);
+    assert!((u[0] - (10.0 * w[0].1 + 20.0 * w[1].1)).abs() < 1e-5 && u[0] > 19.0);
+    assert!(idx.retrieve(&[1.0], Mode::Nearest).unwrap_err().contains("2"));
+    assert!(idx.push_episode(1, &[f32::NAN, 0.0]).unwrap_err().contains("non-finite"));
+    assert!(KeyIndex::new(2).retrieve(&[1.0, 0.0], Mode::Nearest).unwrap_err().contains("empty"));
+}
