@@ -5,6 +5,7 @@ pub mod data;
 pub mod dora;
 pub mod eval;
 pub mod graph;
+pub mod memory;
 pub mod operators;
 pub mod policy;
 pub mod vjepa;

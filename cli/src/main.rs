@@ -182,6 +182,17 @@ enum ModelCmd {
 
 #[derive(Subcommand)]
 enum BenchCmd {
+    /// Memory-bank retrieval (coarse-to-fine and nearest) over random banks; `--dump` feeds the faiss script.
+    Retrieval {
+        #[arg(long, value_delimiter = ',', default_value = "100000,1000000")]
+        entries: Vec<usize>,
+        #[arg(long, default_value_t = 512)]
+        dim: usize,
+        #[arg(long, default_value_t = 20)]
+        queries: usize,
+        #[arg(long)]
+        dump: Option<PathBuf>,
+    },
     /// V-JEPA 2 encoder throughput (images/s per view) at batch 1 and 8.
     Encode {
         #[arg(long, default_value = "small")]
@@ -296,6 +307,9 @@ fn main() -> anyhow::Result<()> {
             vjepa::cache(&m.model, m.config.as_deref(), &data, &views, tokens, batch)
         }
         Cmd::Bench { cmd: BenchCmd::Encode { preset, reps } } => vjepa::bench_encode(&preset, reps),
+        Cmd::Bench { cmd: BenchCmd::Retrieval { entries, dim, queries, dump } } => {
+            unimpa::memory::bench_retrieval(&entries, dim, queries, dump.as_deref())
+        }
         Cmd::Vjepa { cmd: VjepaCmd::Info { preset, keys } } => vjepa::info(&preset, keys),
         Cmd::Vjepa { cmd: VjepaCmd::Probe { m, data, view, state, json } } => {
             vjepa::probe(&m.model, m.config.as_deref(), &data, &view, &state, json.as_deref())

@@ -55,6 +55,19 @@ pub struct KeyIndex {
     episode_of: Vec<u32>,
 }
 
+/// Dot product with 8 independent partial sums (so the compiler can use SIMD lanes).
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let mut acc = [0f32; 8];
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
+    for (x, y) in ca.zip(cb) {
+        for l in 0..8 {
+            acc[l] += x[l] * y[l];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 fn normalise(v: &mut [f32]) {
     let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
     if n > 0.0 {
@@ -83,6 +96,11 @@ impl KeyIndex {
         &self.episodes
     }
 
+    /// The normalised keys, row-major `[len, dim]`.
+    pub fn keys(&self) -> &[f32] {
+        &self.keys
+    }
+
     /// Appends one episode's keys (`n x dim`, time order); they are l2-normalised.
     pub fn push_episode(&mut self, episode: u64, keys: &[f32]) -> Result<(), String> {
         if self.dim == 0 || keys.is_empty() || keys.len() % self.dim != 0 {
@@ -104,11 +122,25 @@ impl KeyIndex {
         Ok(())
     }
 
-    /// `k_j . q / |q|` for every entry (cosine similarity).
+    /// `k_j . q / |q|` for every entry (cosine similarity): one mat-vec over
+    /// the contiguous key buffer, split across the available cores.
     pub fn similarities(&self, q: &[f32]) -> Vec<f32> {
         let mut qn = q.to_vec();
         normalise(&mut qn);
-        self.keys.chunks_exact(self.dim).map(|k| k.iter().zip(&qn).map(|(a, b)| a * b).sum()).collect()
+        let mut out = vec![0f32; self.len()];
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+        let per = self.len().div_ceil(threads.max(1)).max(4096);
+        std::thread::scope(|sc| {
+            for (chunk_out, chunk_keys) in out.chunks_mut(per).zip(self.keys.chunks(per * self.dim)) {
+                let qn = &qn;
+                sc.spawn(move || {
+                    for (o, k) in chunk_out.iter_mut().zip(chunk_keys.chunks_exact(self.dim)) {
+                        *o = dot(k, qn);
+                    }
+                });
+            }
+        });
+        out
     }
 
     /// The best entry (lowest index among ties).

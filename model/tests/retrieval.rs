@@ -112,3 +112,26 @@ fn retrieved_values_and_errors() {
     assert!(idx.push_episode(1, &[f32::NAN, 0.0]).unwrap_err().contains("non-finite"));
     assert!(KeyIndex::new(2).retrieve(&[1.0, 0.0], Mode::Nearest).unwrap_err().contains("empty"));
 }
+
+#[test]
+fn threaded_similarities_equal_a_plain_loop_on_a_big_bank() {
+    let (m, d) = (10_000, 37);
+    let mut rng = unimpa_model::Rng::new(8);
+    let keys = rng.normals(m * d);
+    let mut idx = KeyIndex::new(d);
+    for (e, chunk) in keys.chunks(100 * d).enumerate() {
+        idx.push_episode(e as u64, chunk).unwrap();
+    }
+    let q = rng.normals(d);
+    let qn: f64 = q.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+    let got = idx.similarities(&q);
+    assert_eq!(got.len(), m);
+    for (j, k) in keys.chunks(d).enumerate() {
+        let kn: f64 = k.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+        let want: f64 = k.iter().zip(&q).map(|(a, b)| f64::from(*a) * f64::from(*b)).sum::<f64>() / (kn * qn);
+        assert!((f64::from(got[j]) - want).abs() < 1e-5, "entry {j}: {} vs {want}", got[j]);
+    }
+    // Nearest = the argmax of those similarities.
+    let best = idx.retrieve(&q, Mode::Nearest).unwrap()[0].0;
+    assert!(got.iter().all(|s| *s <= got[best] + 1e-6));
+}
