@@ -53,6 +53,15 @@ pub fn policy_parameters(cfg: &PolicyConfig) -> candle_core::Result<Vec<(String,
     shapes::record(|vb| Policy::new(cfg, vb))
 }
 
+/// FNV-1a (64 bit) of `bytes`, continuing from `h` (start with [`FNV_OFFSET`]):
+/// the one stable hash behind word ids, seeded weights and cache checksums.
+pub fn fnv1a(h: u64, bytes: &[u8]) -> u64 {
+    bytes.iter().fold(h, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3))
+}
+
+/// FNV-1a's offset basis.
+pub const FNV_OFFSET: u64 = 0xcbf2_9ce4_8422_2325;
+
 /// `max |a - b|` over all elements (shapes must match), as f64: the
 /// comparison every parity test makes.
 pub fn max_abs_diff(a: &candle_core::Tensor, b: &candle_core::Tensor) -> candle_core::Result<f64> {

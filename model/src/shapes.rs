@@ -54,7 +54,7 @@ impl SimpleBackend for RandomWeights {
         if let (candle_nn::Init::Const(c), true) = (h, dims.len() < 2) {
             return Tensor::full(c as f32, s, dev)?.to_dtype(dtype);
         }
-        let key = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
+        let key = crate::fnv1a(crate::FNV_OFFSET, name.as_bytes());
         let mut rng = crate::Rng::derive(self.seed, key, 0);
         let fan_in: usize = dims.iter().skip(1).product::<usize>().max(1);
         let b = 1.0 / (fan_in as f64).sqrt();

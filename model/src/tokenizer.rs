@@ -29,11 +29,7 @@ impl WordHashTokenizer {
     }
 
     fn id(&self, word: &str) -> u32 {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in word.bytes() {
-            h ^= u64::from(b);
-            h = h.wrapping_mul(0x0100_0000_01b3);
-        }
+        let h = crate::fnv1a(crate::FNV_OFFSET, word.as_bytes());
         1 + (h % (self.vocab as u64 - 1)) as u32
     }
 

@@ -174,11 +174,6 @@ impl VJepaConfig {
     pub fn mlp_width(hidden: usize, ratio: f64) -> usize {
         (hidden as f64 * ratio) as usize
     }
-
-    /// Tokens of a clip of `frames` frames at the configured crop.
-    pub fn tokens_per_clip(&self, frames: usize) -> usize {
-        frames.max(self.tubelet_size) / self.tubelet_size * self.grid_size() * self.grid_size()
-    }
 }
 
 fn activation(name: &str, x: &Tensor) -> Result<Tensor> {

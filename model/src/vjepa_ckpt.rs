@@ -151,19 +151,6 @@ pub struct LoadedVJepa {
     pub unused: Vec<String>,
 }
 
-fn read_safetensors(path: &Path, dev: &Device) -> anyhow::Result<HashMap<String, Tensor>> {
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let st = safetensors::SafeTensors::deserialize(&bytes)
-        .map_err(|e| anyhow::anyhow!("{}: not a readable safetensors file ({e}); truncated or corrupt?", path.display()))?;
-    let mut out = HashMap::new();
-    for (name, view) in st.tensors() {
-        let t = candle_core::safetensors::Load::load(&view, dev)
-            .map_err(|e| anyhow::anyhow!("{}: tensor '{name}': {e}", path.display()))?;
-        out.insert(name, t);
-    }
-    Ok(out)
-}
-
 /// Loads `model` (an HF directory, or a `.safetensors` file with `config`
 /// naming its `config.json` or a preset) onto `dev` in f32.
 pub fn load(model: &Path, config: Option<&str>, dev: &Device) -> anyhow::Result<LoadedVJepa> {
@@ -198,7 +185,7 @@ pub fn load(model: &Path, config: Option<&str>, dev: &Device) -> anyhow::Result<
     };
     let mut raw = HashMap::new();
     for f in &files {
-        raw.extend(read_safetensors(f, dev)?);
+        raw.extend(crate::train::load_safetensors(f, dev)?.0);
     }
     let (tensors, layout) = canonical_keys(raw)?;
     let has_predictor = tensors.keys().any(|k| k.starts_with("predictor."));

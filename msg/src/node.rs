@@ -379,7 +379,7 @@ fn send(node: &mut DoraNode, outs: Vec<(String, Outgoing)>) {
 }
 
 /// How long a node stays up after its last event before dropping its dora node.
-const EXIT_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
+pub const EXIT_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
 
 /// Runs `Op` as a dora node: `--schema` prints its schema; otherwise the event loop.
 pub fn run<Op: Operator>() -> anyhow::Result<()> {

@@ -53,8 +53,7 @@ struct IndexLine {
 
 /// FNV-1a 64 of bytes, as 16 hex digits.
 pub fn fnv64(bytes: &[u8]) -> String {
-    let h = bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3));
-    format!("{h:016x}")
+    format!("{:016x}", unimpa_model::fnv1a(unimpa_model::FNV_OFFSET, bytes))
 }
 
 fn f32_bytes(v: &[f32]) -> Vec<u8> {
@@ -72,12 +71,12 @@ pub fn model_id(model: &Path, cfg: &VJepaConfig, tokens: usize) -> anyhow::Resul
         vec![model.to_path_buf()]
     };
     files.sort();
-    let mut all = Vec::new();
+    let mut h = unimpa_model::FNV_OFFSET;
     for f in &files {
-        all.extend(std::fs::read(f).with_context(|| format!("reading {}", f.display()))?);
+        h = unimpa_model::fnv1a(h, &std::fs::read(f).with_context(|| format!("reading {}", f.display()))?);
     }
-    all.extend(format!("crop={} tokens={tokens}", cfg.crop_size).bytes());
-    Ok(fnv64(&all)[..12].to_string())
+    h = unimpa_model::fnv1a(h, format!("crop={} tokens={tokens}", cfg.crop_size).as_bytes());
+    Ok(format!("{h:016x}")[..12].to_string())
 }
 
 pub fn cache_dir(dataset: &Path, model_id: &str) -> PathBuf {

@@ -57,6 +57,6 @@ pub fn main() -> anyhow::Result<()> {
     })?;
     tracing::info!(step = p.step, stopped, dir = %out.display(), "vjepa-pretrainer done");
     // See unimpa_msg::node::run: let the last samples leave before the node is dropped.
-    std::thread::sleep(std::time::Duration::from_millis(300));
+    std::thread::sleep(unimpa_msg::node::EXIT_LINGER);
     Ok(())
 }
