@@ -29,6 +29,7 @@
 pub mod config;
 pub mod jepa;
 pub mod mamba;
+pub mod memory;
 pub mod multistream;
 pub mod nn;
 pub mod policy;
