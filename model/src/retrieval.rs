@@ -122,6 +122,29 @@ impl KeyIndex {
         Ok(())
     }
 
+    /// Appends entries of `episode`: they extend the last episode when it has
+    /// the same id (within-rollout insertion), else start a new one.
+    pub fn push_entries(&mut self, episode: u64, keys: &[f32]) -> Result<(), String> {
+        match self.episodes.last() {
+            Some(&(id, _, _)) if id == episode => {}
+            _ => return self.push_episode(episode, keys),
+        }
+        if keys.is_empty() || keys.len() % self.dim != 0 || keys.iter().any(|v| !v.is_finite()) {
+            return Err(format!("episode {episode}: keys must be a non-empty, finite multiple of dim {}", self.dim));
+        }
+        let pos = (self.episodes.len() - 1) as u32;
+        for row in keys.chunks_exact(self.dim) {
+            let mut r = row.to_vec();
+            normalise(&mut r);
+            self.keys.extend_from_slice(&r);
+            self.episode_of.push(pos);
+        }
+        if let Some(last) = self.episodes.last_mut() {
+            last.2 = self.episode_of.len();
+        }
+        Ok(())
+    }
+
     /// `k_j . q / |q|` for every entry (cosine similarity): one mat-vec over
     /// the contiguous key buffer, split across the available cores.
     pub fn similarities(&self, q: &[f32]) -> Vec<f32> {

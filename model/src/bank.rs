@@ -1,0 +1,408 @@
+//! Memory-bank files (paper Eq. memory_entry): one append-only file per bank.
+//!
+//! ```text
+//! header : "UNIMPABK" | version u32 | json_len u32 | json (BankHeader) | fnv1a64(json) u64
+//! record : "ENTR" | payload_len u32 | flags u8 | payload | fnv1a64(tag .. payload) u64
+//! payload: episode u64 | t u32 | k_v [V, d_m] | u_v [V, T_v, d_m] | k_a [d_m] | u_a [M, d_m] | chunk [K, D]
+//! ```
+//!
+//! All numbers little-endian, values f32; `chunk` is the executed action
+//! chunk A_t in raw (robot) units, for the nearest-neighbour-copy variant.
+//! An append writes its records in one `write` and `fsync`s before it
+//! returns; its last record carries the commit flag. Crash safety: a record
+//! cut short at the end of the file (a process killed mid-append) and any
+//! records after the last commit are not acknowledged entries, so the loader
+//! drops them (and says so) and the next append truncates them away; a
+//! complete record whose checksum fails, a bad header or a foreign file is
+//! refused with the offset and the reason.
+
+use crate::fnv1a;
+use crate::retrieval::{KeyIndex, Mode};
+use anyhow::{bail, Context};
+use serde::{Deserialize, Serialize};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+pub const MAGIC: &[u8; 8] = b"UNIMPABK";
+pub const VERSION: u32 = 1;
+const TAG: &[u8; 4] = b"ENTR";
+const COMMIT: u8 = 1;
+/// tag + payload_len + flags, and the trailing checksum.
+const RECORD_OVERHEAD: usize = 4 + 4 + 1 + 8;
+
+/// Sizes of one entry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BankLayout {
+    pub views: usize,
+    pub d_m: usize,
+    pub visual_tokens: usize,
+    pub history: usize,
+    pub chunk: usize,
+    pub action_dim: usize,
+}
+
+impl BankLayout {
+    pub fn from_config(c: &crate::memory::MemoryConfig) -> Self {
+        Self {
+            views: c.views,
+            d_m: c.d_m,
+            visual_tokens: c.visual_tokens(),
+            history: c.history,
+            chunk: c.chunk,
+            action_dim: c.action_dim,
+        }
+    }
+
+    pub fn value_v_len(&self) -> usize {
+        self.visual_tokens * self.d_m
+    }
+
+    pub fn value_a_len(&self) -> usize {
+        self.history * self.d_m
+    }
+
+    pub fn chunk_len(&self) -> usize {
+        self.chunk * self.action_dim
+    }
+
+    /// f32 values per entry after episode and t.
+    fn floats(&self) -> usize {
+        self.views * (self.d_m + self.value_v_len()) + self.d_m + self.value_a_len() + self.chunk_len()
+    }
+
+    pub fn payload_len(&self) -> usize {
+        8 + 4 + 4 * self.floats()
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct BankHeader {
+    pub format: String,
+    pub version: u32,
+    pub layout: BankLayout,
+    /// Id of the frozen memory encoders that made the entries.
+    pub encoders: String,
+    /// Names of the views, in entry order.
+    pub views: Vec<String>,
+}
+
+/// One memory entry M_{e,t}.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Entry {
+    pub episode: u64,
+    pub t: u32,
+    /// `[V, d_m]` unit visual keys.
+    pub keys_v: Vec<f32>,
+    /// `[V, T_v, d_m]`.
+    pub values_v: Vec<f32>,
+    pub key_a: Vec<f32>,
+    /// `[M, d_m]`.
+    pub value_a: Vec<f32>,
+    /// `[K, D]` raw actions A_t.
+    pub chunk: Vec<f32>,
+}
+
+impl Entry {
+    fn check(&self, l: &BankLayout) -> anyhow::Result<()> {
+        let parts = [
+            ("keys_v", self.keys_v.len(), l.views * l.d_m),
+            ("values_v", self.values_v.len(), l.views * l.value_v_len()),
+            ("key_a", self.key_a.len(), l.d_m),
+            ("value_a", self.value_a.len(), l.value_a_len()),
+            ("chunk", self.chunk.len(), l.chunk_len()),
+        ];
+        for (name, got, want) in parts {
+            if got != want {
+                bail!("entry (episode {}, t {}): '{name}' has {got} values, the bank layout {want}", self.episode, self.t);
+            }
+        }
+        let all = [&self.keys_v, &self.values_v, &self.key_a, &self.value_a, &self.chunk];
+        if all.iter().any(|v| v.iter().any(|x| !x.is_finite())) {
+            bail!("entry (episode {}, t {}): non-finite value; not stored", self.episode, self.t);
+        }
+        Ok(())
+    }
+
+    fn encode(&self, flags: u8, out: &mut Vec<u8>) {
+        let start = out.len();
+        out.extend_from_slice(TAG);
+        let len = 8 + 4 + 4 * (self.keys_v.len() + self.values_v.len() + self.key_a.len() + self.value_a.len() + self.chunk.len());
+        out.extend_from_slice(&(len as u32).to_le_bytes());
+        out.push(flags);
+        out.extend_from_slice(&self.episode.to_le_bytes());
+        out.extend_from_slice(&self.t.to_le_bytes());
+        for v in [&self.keys_v, &self.values_v, &self.key_a, &self.value_a, &self.chunk] {
+            for x in v.iter() {
+                out.extend_from_slice(&x.to_le_bytes());
+            }
+        }
+        let h = fnv1a(crate::FNV_OFFSET, &out[start..]);
+        out.extend_from_slice(&h.to_le_bytes());
+    }
+
+    fn decode(p: &[u8], l: &BankLayout) -> Self {
+        let episode = u64::from_le_bytes(p[0..8].try_into().unwrap_or_default());
+        let t = u32::from_le_bytes(p[8..12].try_into().unwrap_or_default());
+        let mut off = 12;
+        let mut take = |n: usize| -> Vec<f32> {
+            let v = p[off..off + 4 * n].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+            off += 4 * n;
+            v
+        };
+        let keys_v = take(l.views * l.d_m);
+        let values_v = take(l.views * l.value_v_len());
+        let key_a = take(l.d_m);
+        let value_a = take(l.value_a_len());
+        let chunk = take(l.chunk_len());
+        Self { episode, t, keys_v, values_v, key_a, value_a, chunk }
+    }
+}
+
+/// What [`Bank::open`] found beyond the acknowledged entries.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Recovery {
+    /// Bytes of a record cut short at the end of the file.
+    pub torn_bytes: usize,
+    /// Complete records after the last commit (an append that did not finish).
+    pub uncommitted: usize,
+}
+
+/// A loaded bank: entries, with one key index per visual view and one for actions.
+pub struct Bank {
+    pub path: PathBuf,
+    pub header: BankHeader,
+    pub entries: Vec<Entry>,
+    pub recovery: Recovery,
+    visual: Vec<KeyIndex>,
+    action: KeyIndex,
+    values_a: Vec<f32>,
+    values_v: Vec<Vec<f32>>,
+    /// File length covered by acknowledged entries.
+    committed_len: u64,
+}
+
+/// Which bank direction a query addresses.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Direction {
+    /// Visual-Action bank, view `v`: visual key -> visual value u_v.
+    Visual(usize),
+    /// Action-Visual bank: action key -> action value u_a.
+    Action,
+}
+
+fn header_bytes(h: &BankHeader) -> anyhow::Result<Vec<u8>> {
+    let json = serde_json::to_vec(h)?;
+    let mut out = Vec::with_capacity(json.len() + 24);
+    out.extend_from_slice(MAGIC);
+    out.extend_from_slice(&VERSION.to_le_bytes());
+    out.extend_from_slice(&(json.len() as u32).to_le_bytes());
+    out.extend_from_slice(&json);
+    out.extend_from_slice(&fnv1a(crate::FNV_OFFSET, &json).to_le_bytes());
+    Ok(out)
+}
+
+impl Bank {
+    /// Creates an empty bank file (refuses to overwrite one).
+    pub fn create(path: &Path, layout: BankLayout, encoders: &str, views: &[String]) -> anyhow::Result<Self> {
+        if views.len() != layout.views {
+            bail!("bank {}: {} view names for a layout of {} views", path.display(), views.len(), layout.views);
+        }
+        let header = BankHeader {
+            format: "unimpa-memory-bank".into(),
+            version: VERSION,
+            layout,
+            encoders: encoders.into(),
+            views: views.to_vec(),
+        };
+        let bytes = header_bytes(&header)?;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(path)
+            .with_context(|| format!("creating bank {}", path.display()))?;
+        f.write_all(&bytes)?;
+        f.sync_all()?;
+        Ok(Self::empty(path, header, bytes.len() as u64))
+    }
+
+    fn empty(path: &Path, header: BankHeader, committed_len: u64) -> Self {
+        let l = header.layout;
+        Self {
+            path: path.to_path_buf(),
+            entries: Vec::new(),
+            recovery: Recovery::default(),
+            visual: (0..l.views).map(|_| KeyIndex::new(l.d_m)).collect(),
+            action: KeyIndex::new(l.d_m),
+            values_a: Vec::new(),
+            values_v: vec![Vec::new(); l.views],
+            header,
+            committed_len,
+        }
+    }
+
+    /// Loads a bank: every acknowledged entry, verified record by record.
+    pub fn open(path: &Path) -> anyhow::Result<Self> {
+        let mut bytes = Vec::new();
+        std::fs::File::open(path)
+            .and_then(|mut f| f.read_to_end(&mut bytes))
+            .with_context(|| format!("reading bank {}", path.display()))?;
+        let p = path.display();
+        if bytes.len() < 24 || &bytes[..8] != MAGIC {
+            bail!("{p}: not a unimpa memory bank (no '{}' header)", String::from_utf8_lossy(MAGIC));
+        }
+        let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+        if version != VERSION {
+            bail!("{p}: bank format version {version}, this build reads version {VERSION}");
+        }
+        let jl = u32::from_le_bytes([bytes[12], bytes[13], bytes[14], bytes[15]]) as usize;
+        if bytes.len() < 16 + jl + 8 {
+            bail!("{p}: truncated header ({} bytes, the header needs {})", bytes.len(), 16 + jl + 8);
+        }
+        let json = &bytes[16..16 + jl];
+        let sum = u64::from_le_bytes(bytes[16 + jl..24 + jl].try_into().unwrap_or_default());
+        if fnv1a(crate::FNV_OFFSET, json) != sum {
+            bail!("{p}: header checksum mismatch (corrupt file)");
+        }
+        let header: BankHeader = serde_json::from_slice(json).map_err(|e| anyhow::anyhow!("{p}: bad header: {e}"))?;
+        let l = header.layout;
+        let mut bank = Self::empty(path, header, (24 + jl) as u64);
+        let mut off = 24 + jl;
+        let mut pending = Vec::new();
+        let mut index = 0usize;
+        while off < bytes.len() {
+            let rest = &bytes[off..];
+            if rest.len() < 9 {
+                bank.recovery.torn_bytes = rest.len();
+                break;
+            }
+            if &rest[..4] != TAG {
+                bail!("{p}: record {index} at byte {off}: bad tag (corrupt file)");
+            }
+            let len = u32::from_le_bytes([rest[4], rest[5], rest[6], rest[7]]) as usize;
+            if len != l.payload_len() {
+                bail!("{p}: record {index} at byte {off}: payload of {len} bytes, the layout needs {}", l.payload_len());
+            }
+            if rest.len() < RECORD_OVERHEAD + len {
+                bank.recovery.torn_bytes = rest.len();
+                break;
+            }
+            let body = &rest[..9 + len];
+            let sum = u64::from_le_bytes(rest[9 + len..17 + len].try_into().unwrap_or_default());
+            if fnv1a(crate::FNV_OFFSET, body) != sum {
+                bail!("{p}: record {index} at byte {off}: checksum mismatch (corrupt file)");
+            }
+            pending.push(Entry::decode(&rest[9..9 + len], &l));
+            off += RECORD_OVERHEAD + len;
+            index += 1;
+            if rest[8] & COMMIT != 0 {
+                for e in pending.drain(..) {
+                    bank.index(e)?;
+                }
+                bank.committed_len = off as u64;
+            }
+        }
+        bank.recovery.uncommitted = pending.len();
+        if bank.recovery != Recovery::default() {
+            tracing::warn!(
+                bank = %p, torn_bytes = bank.recovery.torn_bytes, uncommitted = bank.recovery.uncommitted,
+                entries = bank.entries.len(), "bank ends with an interrupted append; it is ignored and overwritten by the next append"
+            );
+        }
+        Ok(bank)
+    }
+
+    fn index(&mut self, e: Entry) -> anyhow::Result<()> {
+        let l = self.header.layout;
+        for v in 0..l.views {
+            self.visual[v]
+                .push_entries(e.episode, &e.keys_v[v * l.d_m..(v + 1) * l.d_m])
+                .map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))?;
+            self.values_v[v].extend_from_slice(&e.values_v[v * l.value_v_len()..(v + 1) * l.value_v_len()]);
+        }
+        self.action.push_entries(e.episode, &e.key_a).map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))?;
+        self.values_a.extend_from_slice(&e.value_a);
+        self.entries.push(e);
+        Ok(())
+    }
+
+    /// Appends entries durably: when this returns Ok they survive a kill -9
+    /// (written in one go, fsync'ed, committed by their last record). Entries
+    /// of one episode must be contiguous; an episode may be continued by the
+    /// next append (within-rollout insertion).
+    pub fn append(&mut self, entries: Vec<Entry>) -> anyhow::Result<()> {
+        if entries.is_empty() {
+            return Ok(());
+        }
+        let l = self.header.layout;
+        let last_ep = self.entries.last().map(|e| e.episode);
+        let mut seen: Vec<u64> = self.episode_ids();
+        for (i, e) in entries.iter().enumerate() {
+            e.check(&l)?;
+            let continues = if i == 0 { last_ep == Some(e.episode) } else { entries[i - 1].episode == e.episode };
+            if !continues && seen.contains(&e.episode) {
+                bail!("{}: episode {} already has entries that are not the last ones; episodes must be contiguous", self.path.display(), e.episode);
+            }
+            seen.push(e.episode);
+        }
+        let mut buf = Vec::with_capacity(entries.len() * (l.payload_len() + RECORD_OVERHEAD));
+        for (i, e) in entries.iter().enumerate() {
+            e.encode(if i + 1 == entries.len() { COMMIT } else { 0 }, &mut buf);
+        }
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&self.path)
+            .with_context(|| format!("opening bank {} for append", self.path.display()))?;
+        // Drop an interrupted append's leftovers before writing.
+        f.set_len(self.committed_len)?;
+        f.seek(SeekFrom::Start(self.committed_len))?;
+        f.write_all(&buf).with_context(|| format!("appending to bank {}", self.path.display()))?;
+        f.sync_data()?;
+        self.committed_len += buf.len() as u64;
+        self.recovery = Recovery::default();
+        for e in entries {
+            self.index(e)?;
+        }
+        Ok(())
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    /// Episode ids in bank order.
+    pub fn episode_ids(&self) -> Vec<u64> {
+        self.action.episodes().iter().map(|e| e.0).collect()
+    }
+
+    pub fn keys(&self, dir: Direction) -> &KeyIndex {
+        match dir {
+            Direction::Visual(v) => &self.visual[v],
+            Direction::Action => &self.action,
+        }
+    }
+
+    /// Retrieval weights `(entry, weight)` of query `q` in direction `dir`.
+    pub fn retrieve(&self, dir: Direction, q: &[f32], mode: Mode) -> anyhow::Result<Vec<(usize, f32)>> {
+        if let Direction::Visual(v) = dir {
+            if v >= self.visual.len() {
+                bail!("bank has {} views, asked for view {v}", self.visual.len());
+            }
+        }
+        self.keys(dir).retrieve(q, mode).map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))
+    }
+
+    /// `sum_j w_j u_j` over the values of direction `dir`.
+    pub fn pool(&self, dir: Direction, weights: &[(usize, f32)]) -> Vec<f32> {
+        let l = self.header.layout;
+        match dir {
+            Direction::Visual(v) => KeyIndex::pool_values(weights, &self.values_v[v], l.value_v_len()),
+            Direction::Action => KeyIndex::pool_values(weights, &self.values_a, l.value_a_len()),
+        }
+    }
+}

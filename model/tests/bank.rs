@@ -1,0 +1,236 @@
+//! Bank files: round trip, within-rollout insertion, refusal of corrupt and
+//! foreign files, recovery from torn and uncommitted appends, and a child
+//! process killed with SIGKILL while appending loses no acknowledged entry.
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Command, Stdio};
+use unimpa_model::bank::{Bank, BankLayout, Direction, Entry};
+use unimpa_model::retrieval::{Mode, Window};
+use unimpa_model::Rng;
+
+fn layout() -> BankLayout {
+    BankLayout { views: 2, d_m: 8, visual_tokens: 4, history: 3, chunk: 2, action_dim: 4 }
+}
+
+/// A deterministic entry: the same (episode, t) always gives the same values.
+fn entry(episode: u64, t: u32) -> Entry {
+    let l = layout();
+    let mut r = Rng::derive(42, episode, t as u64);
+    Entry {
+        episode,
+        t,
+        keys_v: r.normals(l.views * l.d_m),
+        values_v: r.normals(l.views * l.value_v_len()),
+        key_a: r.normals(l.d_m),
+        value_a: r.normals(l.value_a_len()),
+        chunk: r.normals(l.chunk_len()),
+    }
+}
+
+fn views() -> Vec<String> {
+    vec!["main".into(), "wrist".into()]
+}
+
+fn episode(e: u64, n: u32) -> Vec<Entry> {
+    (0..n).map(|t| entry(e, t)).collect()
+}
+
+#[test]
+fn round_trip_and_retrieval() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    let mut b = Bank::create(&p, layout(), "enc-1", &views()).unwrap();
+    b.append(episode(3, 5)).unwrap();
+    b.append(episode(9, 4)).unwrap();
+    let r = Bank::open(&p).unwrap();
+    assert_eq!(r.entries, b.entries);
+    assert_eq!(r.header.encoders, "enc-1");
+    assert_eq!(r.episode_ids(), vec![3, 9]);
+    let q = entry(9, 2).key_a;
+    let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
+    let w = r.retrieve(Direction::Action, &q, mode).unwrap();
+    // The query is entry (9, 2): the coarse stage picks episode 9 and the
+    // causal window ends at the match.
+    assert_eq!(w.iter().map(|x| x.0).collect::<Vec<_>>(), vec![5, 6, 7]);
+    assert!((w.iter().map(|x| x.1).sum::<f32>() - 1.0).abs() < 1e-5);
+    let pooled = r.pool(Direction::Action, &w);
+    let want: Vec<f32> = (0..layout().value_a_len())
+        .map(|i| w.iter().map(|&(j, wj)| wj * r.entries[j].value_a[i]).sum())
+        .collect();
+    assert_eq!(pooled, want);
+    let nn = r.retrieve(Direction::Visual(1), &entry(3, 4).keys_v[8..16], Mode::Nearest).unwrap();
+    assert_eq!(nn, vec![(4, 1.0)]);
+}
+
+#[test]
+fn within_rollout_insertion_extends_the_episode() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    let mut b = Bank::create(&p, layout(), "e", &views()).unwrap();
+    b.append(episode(1, 3)).unwrap();
+    for t in 0..4 {
+        b.append(vec![entry(2, t)]).unwrap();
+    }
+    let r = Bank::open(&p).unwrap();
+    assert_eq!(r.len(), 7);
+    assert_eq!(r.keys(Direction::Action).episodes(), &[(1, 0, 3), (2, 3, 7)]);
+    // An episode that is not the last one cannot be continued.
+    let mut r = r;
+    let err = r.append(vec![entry(1, 3)]).unwrap_err().to_string();
+    assert!(err.contains("contiguous"), "{err}");
+    assert_eq!(Bank::open(&p).unwrap().len(), 7);
+}
+
+#[test]
+fn bad_entries_are_refused_and_nothing_is_written() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    let mut b = Bank::create(&p, layout(), "e", &views()).unwrap();
+    b.append(episode(1, 2)).unwrap();
+    let len = std::fs::metadata(&p).unwrap().len();
+    let mut nan = entry(2, 0);
+    nan.value_a[1] = f32::NAN;
+    assert!(b.append(vec![entry(2, 1), nan]).unwrap_err().to_string().contains("non-finite"));
+    let mut short = entry(2, 0);
+    short.chunk.pop();
+    assert!(b.append(vec![short]).unwrap_err().to_string().contains("'chunk'"));
+    assert_eq!(std::fs::metadata(&p).unwrap().len(), len);
+    assert!(Bank::create(&p, layout(), "e", &views()).is_err(), "create must not overwrite a bank");
+}
+
+#[test]
+fn corrupt_or_foreign_files_are_refused_with_a_reason() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    let mut b = Bank::create(&p, layout(), "e", &views()).unwrap();
+    b.append(episode(1, 3)).unwrap();
+    let good = std::fs::read(&p).unwrap();
+    let try_bytes = |bytes: &[u8]| {
+        let q = d.path().join("x.umb");
+        std::fs::write(&q, bytes).unwrap();
+        Bank::open(&q).map(|b| b.len()).map_err(|e| e.to_string())
+    };
+    // A byte flipped inside the second record's values.
+    let rec = layout().payload_len() + 17;
+    let start = good.len() - 3 * rec;
+    let mut bad = good.clone();
+    bad[start + rec + 40] ^= 0x55;
+    let err = try_bytes(&bad).unwrap_err();
+    assert!(err.contains("record 1") && err.contains("checksum"), "{err}");
+    // The header JSON.
+    let mut bad = good.clone();
+    bad[20] ^= 1;
+    assert!(try_bytes(&bad).unwrap_err().contains("header"));
+    // Truncated inside the header; another file format; a newer version.
+    assert!(try_bytes(&good[..30]).unwrap_err().contains("header"));
+    assert!(try_bytes(b"PAR1 not a bank at all, really not").unwrap_err().contains("not a unimpa memory bank"));
+    let mut v2 = good.clone();
+    v2[8] = 2;
+    assert!(try_bytes(&v2).unwrap_err().contains("version 2"));
+    assert_eq!(try_bytes(&good).unwrap(), 3);
+}
+
+#[test]
+fn torn_and_uncommitted_appends_are_dropped_and_overwritten() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    let mut b = Bank::create(&p, layout(), "e", &views()).unwrap();
+    b.append(episode(1, 2)).unwrap();
+    let acked = std::fs::read(&p).unwrap();
+    b.append(episode(2, 3)).unwrap();
+    let full = std::fs::read(&p).unwrap();
+    let rec = layout().payload_len() + 17;
+    // Every cut inside the second append: the first append survives intact.
+    for cut in (acked.len() + 1..full.len()).step_by(97) {
+        std::fs::write(&p, &full[..cut]).unwrap();
+        let mut r = Bank::open(&p).unwrap();
+        assert_eq!(r.len(), 2, "cut at {cut}");
+        let done = (cut - acked.len()) / rec;
+        assert_eq!(r.recovery.uncommitted, done.min(2), "cut at {cut}");
+        assert_eq!(r.recovery.torn_bytes, (cut - acked.len()) % rec, "cut at {cut}");
+        // The next append replaces the leftovers.
+        r.append(episode(7, 2)).unwrap();
+        let again = Bank::open(&p).unwrap();
+        assert_eq!(again.recovery, Default::default());
+        assert_eq!(again.episode_ids(), vec![1, 7]);
+    }
+}
+
+/// Child side of the kill test: appends episodes of 1..24 entries of 32 KB and
+/// prints `ack <entries>` after each append returns. Runs only when spawned.
+#[test]
+#[ignore = "child process of sigkill_during_appends_loses_no_acknowledged_entry"]
+fn bank_append_child() {
+    let Ok(path) = std::env::var("UNIMPA_BANK_CHILD") else { return };
+    let p = Path::new(&path);
+    let big = BankLayout { views: 2, d_m: 64, visual_tokens: 64, history: 10, chunk: 10, action_dim: 4 };
+    let mut b = match Bank::open(p) {
+        Ok(b) => b,
+        Err(_) => Bank::create(p, big, "kill-test", &views()).unwrap(),
+    };
+    let mut total = b.len();
+    let first = b.episode_ids().iter().max().map_or(0, |m| m + 1);
+    for e in first.. {
+        let n = 1 + (e % 24) as u32;
+        let entries: Vec<Entry> = (0..n)
+            .map(|t| {
+                let v = (e * 1000 + t as u64) as f32;
+                Entry {
+                    episode: e,
+                    t,
+                    keys_v: vec![v; big.views * big.d_m],
+                    values_v: vec![v; big.views * big.value_v_len()],
+                    key_a: vec![v; big.d_m],
+                    value_a: vec![v; big.value_a_len()],
+                    chunk: vec![v; big.chunk_len()],
+                }
+            })
+            .collect();
+        b.append(entries).unwrap();
+        total += n as usize;
+        println!("ack {total}");
+    }
+}
+
+#[test]
+fn sigkill_during_appends_loses_no_acknowledged_entry() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    let exe = std::env::current_exe().unwrap();
+    let mut rng = Rng::new(5);
+    for round in 0..8 {
+        let mut child = Command::new(&exe)
+            .args(["bank_append_child", "--exact", "--ignored", "--nocapture", "--test-threads=1"])
+            .env("UNIMPA_BANK_CHILD", &p)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let out = child.stdout.take().unwrap();
+        let mut acked = 0usize;
+        let stop_after = 3 + (rng.uniform() * 20.0) as usize;
+        let mut lines = BufReader::new(out).lines();
+        let mut seen = 0;
+        while let Some(Ok(line)) = lines.next() {
+            if let Some(n) = line.strip_prefix("ack ") {
+                acked = n.trim().parse().unwrap();
+                seen += 1;
+                if seen >= stop_after {
+                    break;
+                }
+            }
+        }
+        // SIGKILL while the child is in the middle of further appends.
+        std::thread::sleep(std::time::Duration::from_micros((rng.uniform() * 3000.0) as u64));
+        child.kill().unwrap();
+        child.wait().unwrap();
+        let b = Bank::open(&p).unwrap_or_else(|e| panic!("round {round}: bank does not load after kill -9: {e}"));
+        eprintln!("round {round}: acked {acked}, loaded {}, recovery {:?}", b.len(), b.recovery);
+        assert!(acked > 0 && b.len() >= acked, "round {round}: {} entries loaded, {acked} were acknowledged", b.len());
+        for e in &b.entries {
+            let v = (e.episode * 1000 + e.t as u64) as f32;
+            assert!(e.values_v.iter().chain(&e.chunk).all(|x| *x == v), "round {round}: entry content changed");
+        }
+    }
+}
