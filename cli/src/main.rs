@@ -31,6 +31,11 @@ enum Cmd {
         #[command(flatten)]
         args: TrainArgs,
     },
+    /// Bidirectional memory bank: build bank files, evaluate alignment and retrieval.
+    Memory {
+        #[command(subcommand)]
+        cmd: MemoryCmd,
+    },
     /// V-JEPA 2 encoder: encode images, probe features, cache features of a dataset.
     Vjepa {
         #[command(subcommand)]
@@ -98,6 +103,43 @@ enum TrainCmd {
     Vjepa {
         #[command(flatten)]
         args: TrainArgs,
+    },
+    /// Stage-1 bidirectional memory pretraining (configs/train/memory-small.yml);
+    /// with --bank, then builds the bank of the training episodes.
+    Memory {
+        #[command(flatten)]
+        args: TrainArgs,
+        #[arg(long)]
+        bank: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum MemoryCmd {
+    /// Build (or extend) a bank file from a dataset with a run's frozen encoders.
+    Bank {
+        /// Stage-1 run directory (`unimpa train memory --out`).
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Include the held-out episodes too.
+        #[arg(long)]
+        all: bool,
+        /// Values without Mamba state (the "w/o temporal modeling" bank).
+        #[arg(long)]
+        no_temporal: bool,
+    },
+    /// Alignment and retrieval on held-out episodes: one or more NAME=RUN_DIR:BANK_FILE; figures from the first.
+    Eval {
+        #[arg(long, required = true, num_args = 1..)]
+        run: Vec<String>,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -299,6 +341,22 @@ fn main() -> anyhow::Result<()> {
         Cmd::Train { what: Some(TrainCmd::Vjepa { args }), .. } => {
             let (c, d, o) = args.paths()?;
             vjepa::train(c, d, o, args.steps, args.until)
+        }
+        Cmd::Train { what: Some(TrainCmd::Memory { args, bank }), .. } => {
+            let (c, d, o) = args.paths()?;
+            unimpa::memory::train(c, d, o, args.steps, args.until, bank.as_deref())
+        }
+        Cmd::Memory { cmd: MemoryCmd::Bank { run, data, out, all, no_temporal } } => {
+            unimpa::memory::bank(&run, &data, &out, all, no_temporal)
+        }
+        Cmd::Memory { cmd: MemoryCmd::Eval { run, data, out } } => {
+            let mut runs = Vec::new();
+            for r in &run {
+                let (name, rest) = r.split_once('=').with_context(|| format!("--run {r}: expected NAME=RUN_DIR:BANK_FILE"))?;
+                let (dir, bank) = rest.rsplit_once(':').with_context(|| format!("--run {r}: expected NAME=RUN_DIR:BANK_FILE"))?;
+                runs.push((name.to_string(), PathBuf::from(dir), PathBuf::from(bank)));
+            }
+            unimpa::memory::eval(&runs, &data, &out)
         }
         Cmd::Vjepa { cmd: VjepaCmd::Encode { m, image, pixels, tokens, out } } => {
             vjepa::encode(&m.model, m.config.as_deref(), &image, pixels.as_deref(), tokens, &out)

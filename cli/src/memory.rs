@@ -60,3 +60,155 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
     }
     Ok(())
 }
+
+/// `unimpa train memory`: stage-1 pretraining, then (with `bank`) the bank of the training episodes.
+pub fn train(
+    config: &Path,
+    data: &Path,
+    out: &Path,
+    steps: Option<usize>,
+    until: Option<usize>,
+    bank: Option<&Path>,
+) -> anyhow::Result<()> {
+    use memory_trainer::{build_bank, LoadedMemory, MemoryData, MemoryTrainer, Stage1Config};
+    let mut cfg = Stage1Config::load(config)?;
+    if let Some(s) = steps {
+        cfg.train.steps = s;
+    }
+    let mut t = MemoryTrainer::new(cfg, out)?;
+    let md = MemoryData::open(data, &t.mcfg, &t.cfg.data)?;
+    let (train, held) = md.split();
+    let start = t.step;
+    let t0 = Instant::now();
+    let mut first = None;
+    let mut last = None;
+    t.run(&md, until, |m| {
+        first.get_or_insert(m.clone());
+        last = Some(m.clone());
+        true
+    })?;
+    let secs = t0.elapsed().as_secs_f64();
+    let fmt = |m: &Option<memory_trainer::Stage1Metrics>| {
+        m.as_ref().map_or("-".to_string(), |m| format!("{:.4} (rec {:.4} ret {:.4} pair {:.3})", m.loss, m.rec, m.ret, m.pair))
+    };
+    println!(
+        "stage 1: {} params, steps {start}..{} on {} training episodes ({} held out): L_bank {} -> {}, {:.0} entries/s; weights in {}",
+        t.param_count(),
+        t.step,
+        train.len(),
+        held.len(),
+        fmt(&first),
+        fmt(&last),
+        ((t.step - start) * t.cfg.train.lanes * t.cfg.train.window) as f64 / secs.max(1e-9),
+        out.join(memory_trainer::files::WEIGHTS).display()
+    );
+    if let Some(b) = bank {
+        let mem = LoadedMemory::load(out, &candle_core::Device::Cpu)?;
+        let bank = build_bank(&mem, &md, &train, b, t.cfg.objective.temporal)?;
+        println!("bank {}: {} entries of {} episodes", b.display(), bank.len(), bank.episode_ids().len());
+    }
+    Ok(())
+}
+
+/// `unimpa memory bank`: builds (or extends) a bank from a dataset with frozen encoders.
+pub fn bank(run: &Path, data: &Path, out: &Path, all: bool, no_temporal: bool) -> anyhow::Result<()> {
+    use memory_trainer::{build_bank, LoadedMemory, MemoryData, Stage1Config};
+    let cfg = Stage1Config::load(&run.join(memory_trainer::files::CONFIG))?;
+    let mem = LoadedMemory::load(run, &candle_core::Device::Cpu)?;
+    let md = MemoryData::open(data, &mem.cfg, &cfg.data)?;
+    let eps: Vec<usize> = if all { (0..md.episodes.len()).collect() } else { md.split().0 };
+    let t0 = Instant::now();
+    let b = build_bank(&mem, &md, &eps, out, !no_temporal && cfg.objective.temporal)?;
+    println!(
+        "bank {}: {} entries of {} episodes, {:.1} s, {:.1} MB",
+        out.display(),
+        b.len(),
+        b.episode_ids().len(),
+        t0.elapsed().as_secs_f64(),
+        std::fs::metadata(out).map(|m| m.len() as f64 / 1e6).unwrap_or(0.0)
+    );
+    Ok(())
+}
+
+/// `unimpa memory eval`: alignment and retrieval on the held-out episodes,
+/// for a run and optionally a second run to compare (e.g. untrained or an
+/// ablation); writes `report.json` and the figures into `out`.
+pub fn eval(runs: &[(String, std::path::PathBuf, std::path::PathBuf)], data: &Path, out: &Path) -> anyhow::Result<()> {
+    use memory_trainer::eval::{alignment, episode_codes, plot_offsets, plot_prototype, plot_values_pca, retrieval};
+    use memory_trainer::{LoadedMemory, MemoryData, Stage1Config};
+    use unimpa_model::retrieval::{Mode, Window};
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let mut report = serde_json::Map::new();
+    let mut aligns = Vec::new();
+    println!(
+        "{:<12} {:>8} {:>10} {:>10} {:>8} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9} {:>9}",
+        "run",
+        "entries",
+        "top1 v>a",
+        "top1 a>v",
+        "chance",
+        "rec_vis",
+        "ret_vis",
+        "rec_act",
+        "ret_act",
+        "proto",
+        "nn-copy",
+        "mean"
+    );
+    for (i, (name, run, bank_path)) in runs.iter().enumerate() {
+        let cfg = Stage1Config::load(&run.join(memory_trainer::files::CONFIG))?;
+        let mem = LoadedMemory::load(run, &candle_core::Device::Cpu)?;
+        let md = MemoryData::open(data, &mem.cfg, &cfg.data)?;
+        let (_, held) = md.split();
+        if held.is_empty() {
+            anyhow::bail!("{}: data.holdout_every leaves no held-out episode to evaluate on", run.display());
+        }
+        let bank = unimpa_model::bank::Bank::open(bank_path)?;
+        if bank.header.encoders != mem.id {
+            anyhow::bail!(
+                "{}: made by encoders {}, the run {} has {}",
+                bank_path.display(),
+                bank.header.encoders,
+                run.display(),
+                mem.id
+            );
+        }
+        let codes = held.iter().map(|&e| episode_codes(&mem, &md, e)).collect::<anyhow::Result<Vec<_>>>()?;
+        let a = alignment(&codes);
+        let mode = Mode::CoarseToFine { tau: mem.cfg.tau as f32, window: Window::Causal(mem.cfg.causal_history) };
+        let (r, series) = retrieval(&mem, &bank, &md, &codes, mode)?;
+        let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+        println!(
+            "{:<12} {:>8} {:>10.3} {:>10.3} {:>8.4} {:>9.4} {:>9.4} {:>9.4} {:>9.4} {:>9.4} {:>9.4} {:>9.4}",
+            name,
+            a.entries,
+            mean(&a.top1_v2a),
+            mean(&a.top1_a2v),
+            a.chance,
+            r.rec_visual,
+            r.ret_visual,
+            r.rec_action,
+            r.ret_action,
+            r.prototype_action,
+            r.nn_copy_action,
+            r.mean_action
+        );
+        report.insert(
+            name.clone(),
+            serde_json::json!({"run": run, "bank": bank_path, "step": mem.step, "alignment": a, "retrieval": r}),
+        );
+        if i == 0 {
+            if let Some(c) = codes.first() {
+                plot_values_pca(&out.join("values_pca.png"), c)?;
+            }
+            if let Some(s) = series.first() {
+                plot_prototype(&out.join("prototype.png"), s)?;
+            }
+        }
+        aligns.push(a);
+    }
+    plot_offsets(&out.join("offset_similarity.png"), &aligns.iter().collect::<Vec<_>>())?;
+    std::fs::write(out.join("report.json"), serde_json::to_string_pretty(&report)?)?;
+    println!("report and figures (offset_similarity.png, values_pca.png, prototype.png) in {}", out.display());
+    Ok(())
+}

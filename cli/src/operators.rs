@@ -13,5 +13,8 @@ pub fn schemas() -> Vec<NodeSchema> {
         policy_trainer::node::TrainerNode::schema(),
         vjepa_encoder::VJepaEncoderNode::schema(),
         vjepa_pretrainer::node::schema(),
+        memory_trainer::node::schema(),
+        action_prior::ActionPriorNode::schema(),
+        visual_memory::VisualMemoryNode::schema(),
     ]
 }

@@ -128,7 +128,8 @@ impl Entry {
     fn encode(&self, flags: u8, out: &mut Vec<u8>) {
         let start = out.len();
         out.extend_from_slice(TAG);
-        let len = 8 + 4 + 4 * (self.keys_v.len() + self.values_v.len() + self.key_a.len() + self.value_a.len() + self.chunk.len());
+        let len =
+            8 + 4 + 4 * (self.keys_v.len() + self.values_v.len() + self.key_a.len() + self.value_a.len() + self.chunk.len());
         out.extend_from_slice(&(len as u32).to_le_bytes());
         out.push(flags);
         out.extend_from_slice(&self.episode.to_le_bytes());
@@ -342,7 +343,11 @@ impl Bank {
             e.check(&l)?;
             let continues = if i == 0 { last_ep == Some(e.episode) } else { entries[i - 1].episode == e.episode };
             if !continues && seen.contains(&e.episode) {
-                bail!("{}: episode {} already has entries that are not the last ones; episodes must be contiguous", self.path.display(), e.episode);
+                bail!(
+                    "{}: episode {} already has entries that are not the last ones; episodes must be contiguous",
+                    self.path.display(),
+                    e.episode
+                );
             }
             seen.push(e.episode);
         }

@@ -55,9 +55,8 @@ fn round_trip_and_retrieval() {
     assert_eq!(w.iter().map(|x| x.0).collect::<Vec<_>>(), vec![5, 6, 7]);
     assert!((w.iter().map(|x| x.1).sum::<f32>() - 1.0).abs() < 1e-5);
     let pooled = r.pool(Direction::Action, &w);
-    let want: Vec<f32> = (0..layout().value_a_len())
-        .map(|i| w.iter().map(|&(j, wj)| wj * r.entries[j].value_a[i]).sum())
-        .collect();
+    let want: Vec<f32> =
+        (0..layout().value_a_len()).map(|i| w.iter().map(|&(j, wj)| wj * r.entries[j].value_a[i]).sum()).collect();
     assert_eq!(pooled, want);
     let nn = r.retrieve(Direction::Visual(1), &entry(3, 4).keys_v[8..16], Mode::Nearest).unwrap();
     assert_eq!(nn, vec![(4, 1.0)]);

@@ -9,20 +9,47 @@
 //! generator seeded by (`NOISE_SEED`, episode, step), so a replayed episode
 //! gives the same chunks whatever the message timing. The chunk is sent
 //! normalised; the chunk broker un-normalises and clips it.
+//!
+//! Prototype-biased flow (paper Eq. prototype_source_distribution): with
+//! `PRIOR=bias` the node pairs each prefix with the `action-prior`'s `prior`
+//! for the same episode/step (either may come first) and starts from
+//! `x_1 = eps + LAMBDA_P * P_a`, `P_a` normalised with the checkpoint's
+//! statistics. A prefix whose prior has not come when the next prefix
+//! arrives is denoised from plain noise (logged), so a dead prior node
+//! degrades the policy to the baseline instead of stalling it.
 
-use anyhow::bail;
+use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
+use unimpa_datasets::{NormMode, Normalizer};
 use unimpa_model::run::{load_run, LoadedRun};
+use unimpa_model::KvCache;
 use unimpa_model::Rng;
-use unimpa_msg::meta::{carry_ids, get_int};
+use unimpa_msg::meta::{carry_ids, get_int, get_str};
 use unimpa_msg::node::{env_parse, env_path};
 use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec, TensorMsg};
+
+/// A decoded prefix waiting for its prior.
+struct Waiting {
+    episode: i64,
+    step: i64,
+    cache: KvCache,
+    state: Tensor,
+    meta: MetadataParameters,
+}
 
 pub struct FlowDenoiser {
     run: LoadedRun,
     seed: u64,
     pub chunks: usize,
+    /// Chunks that started from a prototype-biased source.
+    pub biased: usize,
     dev: Device,
+    /// `Some(lambda_p)` with `PRIOR=bias`.
+    lambda_p: Option<f32>,
+    action_norm: Option<Normalizer>,
+    waiting: Option<Waiting>,
+    /// Normalised priors by (episode, step), newest last.
+    priors: Vec<((i64, i64), Vec<f32>)>,
 }
 
 impl FlowDenoiser {
@@ -30,21 +57,71 @@ impl FlowDenoiser {
         let dev = Device::Cpu;
         let run = load_run(checkpoint, &dev)?;
         tracing::info!(checkpoint = %checkpoint.display(), preset = %run.cfg.model.preset, step = run.step, "flow-denoiser loaded");
-        Ok(Self { run, seed, chunks: 0, dev })
+        Ok(Self { run, seed, chunks: 0, biased: 0, dev, lambda_p: None, action_norm: None, waiting: None, priors: Vec::new() })
+    }
+
+    /// Turns on prototype-biased flow with strength `lambda_p`; priors arrive
+    /// in raw units and are normalised with the checkpoint's `stats.json`.
+    pub fn with_prior(mut self, lambda_p: f32) -> anyhow::Result<Self> {
+        let path = self.run.dir.join(unimpa_model::run::files::STATS);
+        let stats = unimpa_datasets::reader::read_stats_json(&path)?;
+        let feature = &self.run.cfg.data.action;
+        let s = stats.get(feature).with_context(|| format!("{}: no stats for '{feature}'", path.display()))?;
+        let mode = if self.run.cfg.data.norm == "quantile" { NormMode::Quantile } else { NormMode::MeanStd };
+        self.action_norm = Some(Normalizer::from_stats(feature, s, mode)?);
+        self.lambda_p = Some(lambda_p);
+        Ok(self)
     }
 
     /// The chunk for one prefix: [K, D] normalised actions.
     pub fn denoise(&self, prefix: &unimpa_msg::bundle::Bundle, episode: i64, step: i64) -> anyhow::Result<Vec<f32>> {
+        let (cache, state) = vlm_prefix::decode_prefix(prefix, &self.run.cfg.model, &self.dev)?;
+        self.denoise_from(&cache, &state, episode, step, None)
+    }
+
+    /// Euler integration from `x_1 = eps (+ lambda_p P_a)`; `prior` normalised `[K * D]`.
+    fn denoise_from(
+        &self,
+        cache: &KvCache,
+        state: &Tensor,
+        episode: i64,
+        step: i64,
+        prior: Option<&[f32]>,
+    ) -> anyhow::Result<Vec<f32>> {
         let m = &self.run.cfg.model;
-        let (cache, state) = vlm_prefix::decode_prefix(prefix, m, &self.dev)?;
         let mut rng = Rng::derive(self.seed, episode as u64, step as u64);
-        let noise = Tensor::from_vec(rng.normals(m.chunk * m.action_dim), (1, m.chunk, m.action_dim), &self.dev)?;
-        let a = self.run.policy.sample(&cache, &state, &noise)?;
+        let mut x1 = rng.normals(m.chunk * m.action_dim);
+        if let (Some(p), Some(l)) = (prior, self.lambda_p) {
+            x1.iter_mut().zip(p).for_each(|(x, p)| *x += l * p);
+        }
+        let noise = Tensor::from_vec(x1, (1, m.chunk, m.action_dim), &self.dev)?;
+        let a = self.run.policy.sample(cache, state, &noise)?;
         let v = a.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|x| !x.is_finite()) {
             bail!("denoised chunk for episode {episode} step {step} is not finite; not sent");
         }
         Ok(v)
+    }
+}
+
+impl FlowDenoiser {
+    #[allow(clippy::too_many_arguments)]
+    fn emit(
+        &mut self,
+        cache: &KvCache,
+        state: &Tensor,
+        e: i64,
+        t: i64,
+        prior: Option<&[f32]>,
+        meta: &MetadataParameters,
+        out: &mut Outputs,
+    ) -> anyhow::Result<()> {
+        let v = self.denoise_from(cache, state, e, t, prior)?;
+        let m = &self.run.cfg.model;
+        out.tensor("action_chunk", &TensorMsg::from_vec(&[m.chunk, m.action_dim], v)?, meta)?;
+        self.chunks += 1;
+        self.biased += usize::from(prior.is_some());
+        Ok(())
     }
 }
 
@@ -54,6 +131,12 @@ impl Operator for FlowDenoiser {
             .param("K", Some("CHUNK"), Some(10))
             .param("D", Some("ACTION_DIM"), Some(4))
             .input("prefix", PortSpec::tensor(DType::Bundle, &[]).describe("vlm-prefix output (k.{l}, v.{l}, valid, state)"))
+            .input(
+                "prior",
+                PortSpec::tensor(DType::Float32, &[Dim::Sym("K".into()), Dim::Sym("D".into())])
+                    .optional()
+                    .describe("action-prior's P_a (raw units, metadata episode/step); used with env PRIOR=bias"),
+            )
             .output(
                 "action_chunk",
                 PortSpec::tensor(DType::Float32, &[Dim::Sym("K".into()), Dim::Sym("D".into())])
@@ -64,7 +147,18 @@ impl Operator for FlowDenoiser {
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
         let ckpt = env_path(env, "CHECKPOINT", "a run directory from `unimpa train` (config.yml + checkpoint/)")?;
         let seed: u64 = env_parse(env, "NOISE_SEED", 0, "a non-negative integer")?;
-        let me = Self::new(&ckpt, seed)?;
+        let mut me = Self::new(&ckpt, seed)?;
+        match env("PRIOR").unwrap_or_default().as_str() {
+            "" | "off" => {}
+            "bias" => {
+                let l: f32 = env_parse(env, "LAMBDA_P", 1.0, "a number >= 0")?;
+                if !(l.is_finite() && l >= 0.0) {
+                    bail!("env LAMBDA_P = {l}: expected a number >= 0");
+                }
+                me = me.with_prior(l)?;
+            }
+            other => bail!("env PRIOR = {other:?}: expected off or bias"),
+        }
         let m = &me.run.cfg.model;
         if (b["K"], b["D"]) != (m.chunk, m.action_dim) {
             bail!(
@@ -85,13 +179,56 @@ impl Operator for FlowDenoiser {
                 let (Some(e), Some(t)) = (get_int(p, "prefix", "episode")?, get_int(p, "prefix", "step")?) else {
                     bail!("port 'prefix': missing metadata 'episode'/'step'");
                 };
-                let v = self.denoise(b, e, t)?;
-                let m = &self.run.cfg.model;
+                let (cache, state) = vlm_prefix::decode_prefix(b, &self.run.cfg.model, &self.dev)?;
                 let mut meta = MetadataParameters::new();
                 carry_ids(p, &mut meta);
-                out.tensor("action_chunk", &TensorMsg::from_vec(&[m.chunk, m.action_dim], v)?, &meta)?;
-                self.chunks += 1;
+                if self.lambda_p.is_none() {
+                    return self.emit(&cache, &state, e, t, None, &meta, out);
+                }
+                if let Some(i) = self.priors.iter().position(|(k, _)| *k == (e, t)) {
+                    let (_, prior) = self.priors.remove(i);
+                    return self.emit(&cache, &state, e, t, Some(&prior), &meta, out);
+                }
+                if let Some(w) = self.waiting.take() {
+                    tracing::warn!(
+                        episode = w.episode,
+                        step = w.step,
+                        "no prior came for this plan before the next one; denoising from plain noise"
+                    );
+                    self.emit(&w.cache, &w.state, w.episode, w.step, None, &w.meta, out)?;
+                }
+                self.waiting = Some(Waiting { episode: e, step: t, cache, state, meta });
                 Ok(())
+            }
+            ("prior", Payload::Tensor(tm)) => {
+                let (Some(e), Some(t)) = (get_int(p, "prior", "episode")?, get_int(p, "prior", "step")?) else {
+                    bail!("port 'prior': missing metadata 'episode'/'step'");
+                };
+                let (Some(norm), Some(_)) = (&self.action_norm, self.lambda_p) else {
+                    bail!("port 'prior': a prior arrived but env PRIOR is not 'bias'; dropped");
+                };
+                if get_str(p, "prior", "variant")? == Some("condition-only") {
+                    bail!("port 'prior': variant condition-only needs a policy that reads P_a as a condition (a stage-2 UniMPA checkpoint); this checkpoint biases the source only — prior dropped");
+                }
+                let mut v = tm.values::<f32>()?.into_owned();
+                if v.iter().any(|x| !x.is_finite()) {
+                    bail!("port 'prior': non-finite values for episode {e} step {t}; dropped");
+                }
+                for row in v.chunks_exact_mut(norm.dim()) {
+                    norm.normalize(row);
+                }
+                match self.waiting.take() {
+                    Some(w) if (w.episode, w.step) == (e, t) => self.emit(&w.cache, &w.state, e, t, Some(&v), &w.meta, out),
+                    other => {
+                        self.waiting = other;
+                        self.priors.retain(|(k, _)| k.0 == e && k.1 < t);
+                        self.priors.push(((e, t), v));
+                        if self.priors.len() > 4 {
+                            self.priors.remove(0);
+                        }
+                        Ok(())
+                    }
+                }
             }
             (port, payload) => bail!("port '{port}': unexpected {} payload", payload.kind()),
         }

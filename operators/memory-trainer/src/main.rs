@@ -1,0 +1,4 @@
+//! dora entry point of the `memory-trainer` node.
+fn main() -> anyhow::Result<()> {
+    memory_trainer::node::main()
+}
