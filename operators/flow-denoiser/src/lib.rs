@@ -325,4 +325,80 @@ mod tests {
         assert_eq!(disp.handle("prefix", Arc::new(UInt8Array::from(good)), &p3).len(), 1);
         assert_eq!(disp.op.chunks, 1);
     }
+
+    fn setup_prior() -> (tempfile::TempDir, Dispatcher<FlowDenoiser>) {
+        let d = tempfile::tempdir().unwrap();
+        init_run(d.path(), &tiny_train_config(), 3, &unit_stats_json(&[("observation.state", 4), ("action", 4)])).unwrap();
+        let path = d.path().to_string_lossy().to_string();
+        let env = move |k: &str| match k {
+            "CHECKPOINT" => Some(path.clone()),
+            "CHUNK" => Some("4".into()),
+            "PRIOR" => Some("bias".into()),
+            "LAMBDA_P" => Some("0.5".into()),
+            _ => None,
+        };
+        let disp = Dispatcher::<FlowDenoiser>::new(&env).unwrap();
+        (d, disp)
+    }
+
+    fn chunk_of(out: &[(String, Outgoing)]) -> Vec<f32> {
+        let (port, Outgoing::Array(_, arr)) = &out[0] else { panic!("expected an array") };
+        assert_eq!(port, "action_chunk");
+        arr.as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec()
+    }
+
+    #[test]
+    fn biased_flow_pairs_prefix_and_prior_in_either_order() {
+        let (_d, mut disp) = setup_prior();
+        let (buf, p) = prefix_bytes(&disp.op, [0.1, 0.2, -0.3, 0.0]);
+        let prior: Vec<f32> = (0..16).map(|i| (i as f32 - 8.0) * 0.2).collect();
+        let prior_arr = || Arc::new(Float32Array::from(prior.clone())) as arrow::array::ArrayRef;
+        let tensor_ids = |step: i64| {
+            let mut m = TensorMsg::from_vec(&[4, 4], prior.clone()).unwrap().params();
+            m.insert("episode".into(), Parameter::Integer(2));
+            m.insert("step".into(), Parameter::Integer(step));
+            m
+        };
+        let (p7, p8t) = (tensor_ids(7), tensor_ids(8));
+        // Prefix first: it waits; the prior completes it.
+        assert!(disp.handle("prefix", Arc::new(UInt8Array::from(buf.clone())), &p).is_empty());
+        let a = chunk_of(&disp.handle("prior", prior_arr(), &p7));
+        // Prior first: the same chunk.
+        assert!(disp.handle("prior", prior_arr(), &p7).is_empty());
+        let b = chunk_of(&disp.handle("prefix", Arc::new(UInt8Array::from(buf.clone())), &p));
+        assert_eq!(a, b);
+        assert_eq!((disp.op.chunks, disp.op.biased), (2, 2));
+        // It is the Euler integration from eps + 0.5 * P_a (unit stats: P_a unchanged by normalisation).
+        let m = disp.op.run.cfg.model.clone();
+        let (cache, state) = vlm_prefix::decode_prefix(
+            &Bundle::decode("prefix", Arc::new(UInt8Array::from(buf.clone())), &p).unwrap(),
+            &m,
+            &Device::Cpu,
+        )
+        .unwrap();
+        let mut rng = Rng::derive(0, 2, 7);
+        let x1: Vec<f32> = rng.normals(16).iter().zip(&prior).map(|(e, p)| e + 0.5 * p).collect();
+        let want = disp.op.run.policy.sample(&cache, &state, &Tensor::from_vec(x1, (1, 4, 4), &Device::Cpu).unwrap()).unwrap();
+        let want = want.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(want.iter().zip(&a).all(|(x, y)| (x - y).abs() < 1e-4), "{want:?} vs {a:?}");
+        let plain =
+            disp.op.denoise(&Bundle::decode("prefix", Arc::new(UInt8Array::from(buf.clone())), &p).unwrap(), 2, 7).unwrap();
+        assert!(plain.iter().zip(&a).any(|(x, y)| (x - y).abs() > 1e-2), "the prior must move the chunk");
+        // A plan whose prior never comes is denoised from plain noise when the next plan arrives.
+        assert!(disp.handle("prefix", Arc::new(UInt8Array::from(buf.clone())), &p).is_empty());
+        let mut p8 = p.clone();
+        p8.insert("step".into(), Parameter::Integer(8));
+        assert!(chunk_of(&disp.handle("prefix", Arc::new(UInt8Array::from(buf)), &p8)) == plain);
+        // condition-only and NaN priors are dropped with an error; the node goes on.
+        let mut pc = p8t.clone();
+        pc.insert("variant".into(), Parameter::String("condition-only".into()));
+        assert!(disp.handle("prior", prior_arr(), &pc).is_empty());
+        let mut nan = prior.clone();
+        nan[3] = f32::NAN;
+        assert!(disp.handle("prior", Arc::new(Float32Array::from(nan)), &p8t).is_empty());
+        assert_eq!(disp.counters.failed.values().sum::<u64>() + disp.counters.rejected.values().sum::<u64>(), 2);
+        // The step-8 plan is still waiting; its valid prior completes it.
+        assert_eq!(chunk_of(&disp.handle("prior", prior_arr(), &p8t)).len(), 16);
+        assert_eq!((disp.op.chunks, disp.op.biased), (4, 3));
+    }
 }
