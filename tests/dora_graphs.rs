@@ -389,3 +389,83 @@ fn vjepa_pretraining_graph_equals_the_cli_run() {
     let lines = std::fs::read_to_string(w.join("graph-run/metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 4);
 }
+
+/// Stage 1 at `tiny` on two recorded demonstrations with a real V-JEPA
+/// feature cache: the training graph gives the CLI's weights and builds the
+/// bank; then one closed-loop episode where the nn-copy action prior (no
+/// policy) drives the arm through the real deploy graph.
+#[test]
+fn stage1_memory_graph_equals_the_cli_and_nn_copy_closes_the_loop() {
+    require_dora();
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let data = w.join("demo");
+    unimpa(
+        &["data", "generate", "--tasks", "reach", "--episodes-per-task", "2", "--image-size", "32", "--max-steps", "60", "--out"],
+        &[&data],
+    );
+    let fx = root().join("tests/fixtures/vjepa2/tiny_a_seed1");
+    unimpa(&["vjepa", "cache", "--tokens", "4", "--model"], &[&fx, Path::new("--data"), &data]);
+    let cfg = w.join("memory-tiny.yml");
+    std::fs::write(
+        &cfg,
+        "model: {preset: tiny, feature_dim: 64, chunk: 10, history: 10}\n\
+         data: {views: [observation.images.corner4, observation.images.gripper], holdout_every: 0}\n\
+         train: {steps: 6, lanes: 2, window: 4, lr: 1.0e-3, log_every: 2, save_every: 3}\n",
+    )
+    .unwrap();
+    let (graph_run, cli_run) = (w.join("graph-run"), w.join("cli-run"));
+    dora_run(
+        &root().join("graphs/train/stage1-memory.yml"),
+        w,
+        &[
+            ("CONFIG", cfg.display().to_string()),
+            ("DATA", data.display().to_string()),
+            ("OUT", graph_run.display().to_string()),
+            ("BANK", graph_run.join("bank.umb").display().to_string()),
+        ],
+        Duration::from_secs(120),
+    );
+    let bank = cli_run.join("bank.umb");
+    let out = unimpa(
+        &["train", "memory", "--config"],
+        &[&cfg, Path::new("--data"), &data, Path::new("--out"), &cli_run, Path::new("--bank"), &bank],
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("steps 0..6"), "{}", String::from_utf8_lossy(&out.stdout));
+    // Tensors bit for bit (the files' metadata order is not fixed).
+    let load = |d: &Path| {
+        let (w, meta) = unimpa_model::train::load_safetensors(&d.join("memory.safetensors"), &candle_core::Device::Cpu).unwrap();
+        let mut v: Vec<(String, Vec<u32>)> = w
+            .into_iter()
+            .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()))
+            .collect();
+        v.sort();
+        (v, meta)
+    };
+    let ((wa, ma), (wb, mb)) = (load(&graph_run), load(&cli_run));
+    assert!(wa.len() > 40 && wa == wb && ma == mb, "the stage-1 graph and the CLI trained different weights");
+    assert_eq!(std::fs::read_to_string(graph_run.join("metrics.jsonl")).unwrap().lines().count(), 3);
+    let gb = unimpa_model::bank::Bank::open(&graph_run.join("bank.umb")).unwrap();
+    let cb = unimpa_model::bank::Bank::open(&bank).unwrap();
+    assert!(gb.len() > 10 && gb.entries == cb.entries, "banks differ");
+
+    let json = w.join("eval.json");
+    let out = unimpa(
+        &["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "20", "--graph"],
+        &[
+            &root().join("graphs/deploy/metaworld-nn-copy.yml"),
+            Path::new("--set"),
+            Path::new(&format!("MEMORY={}", cli_run.display())),
+            Path::new("--set"),
+            Path::new(&format!("BANK={}", bank.display())),
+            Path::new("--set"),
+            Path::new(&format!("STATS={}", data.join("meta/stats.json").display())),
+            Path::new("--json"),
+            &json,
+        ],
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("| reach"));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let steps = v["episodes"][0]["steps"].as_u64().unwrap();
+    assert!((1..=20).contains(&steps), "{v}");
+}

@@ -10,12 +10,16 @@ use std::time::{Duration, Instant};
 
 pub struct EvalArgs {
     pub graph: PathBuf,
-    pub checkpoint: PathBuf,
+    /// Policy run directory; `None` for graphs without a policy (e.g. nn-copy), whose
+    /// shapes and statistics then come from the graph file or `set`.
+    pub checkpoint: Option<PathBuf>,
     pub tasks: String,
     pub episodes: usize,
     pub seed: u64,
     pub max_steps: Option<usize>,
     pub json: Option<PathBuf>,
+    /// Extra env overrides `KEY=VALUE`, applied to every node that has the key.
+    pub set: Vec<String>,
 }
 
 #[derive(Debug, Clone, Default, serde::Serialize)]
@@ -48,8 +52,10 @@ fn read_rows(path: &Path) -> Vec<serde_json::Value> {
 }
 
 pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
-    let ckpt = a.checkpoint.canonicalize().with_context(|| format!("--checkpoint {}", a.checkpoint.display()))?;
-    let run_cfg = crate::policy::run_config(&ckpt)?;
+    let ckpt = match &a.checkpoint {
+        Some(c) => Some(c.canonicalize().with_context(|| format!("--checkpoint {}", c.display()))?),
+        None => None,
+    };
     let tasks: Vec<&str> = a.tasks.split(',').map(str::trim).filter(|t| !t.is_empty()).collect();
     if tasks.is_empty() || a.episodes == 0 {
         bail!("--tasks and --episodes: expected at least one task and one episode");
@@ -70,19 +76,26 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
         ("EPISODES_PER_TASK".into(), a.episodes.to_string()),
         ("SEED".into(), a.seed.to_string()),
         ("RESULTS".into(), results.to_string_lossy().into()),
-        ("CHECKPOINT".into(), ckpt.to_string_lossy().into()),
-        ("STATS".into(), ckpt.join(unimpa_model::run::files::STATS).to_string_lossy().into()),
     ];
-    // Shapes come from the checkpoint: the graph's CHUNK/ACTION_DIM/STATE_DIM follow it.
-    let m = &run_cfg.model;
-    overrides.push(("CHUNK".into(), m.chunk.to_string()));
-    overrides.push(("ACTION_DIM".into(), m.action_dim.to_string()));
-    overrides.push(("STATE_DIM".into(), m.state_dim.to_string()));
-    if let Some(r) = env_values(&text, "REPLAN_STEPS").into_iter().filter_map(|v| v.parse::<usize>().ok()).max() {
-        if r > m.chunk {
-            tracing::warn!("REPLAN_STEPS {r} > the checkpoint's chunk {}: re-planning every {} steps", m.chunk, m.chunk);
-            overrides.push(("REPLAN_STEPS".into(), m.chunk.to_string()));
+    if let Some(ckpt) = &ckpt {
+        let run_cfg = crate::policy::run_config(ckpt)?;
+        overrides.push(("CHECKPOINT".into(), ckpt.to_string_lossy().into()));
+        overrides.push(("STATS".into(), ckpt.join(unimpa_model::run::files::STATS).to_string_lossy().into()));
+        // Shapes come from the checkpoint: the graph's CHUNK/ACTION_DIM/STATE_DIM follow it.
+        let m = &run_cfg.model;
+        overrides.push(("CHUNK".into(), m.chunk.to_string()));
+        overrides.push(("ACTION_DIM".into(), m.action_dim.to_string()));
+        overrides.push(("STATE_DIM".into(), m.state_dim.to_string()));
+        if let Some(r) = env_values(&text, "REPLAN_STEPS").into_iter().filter_map(|v| v.parse::<usize>().ok()).max() {
+            if r > m.chunk {
+                tracing::warn!("REPLAN_STEPS {r} > the checkpoint's chunk {}: re-planning every {} steps", m.chunk, m.chunk);
+                overrides.push(("REPLAN_STEPS".into(), m.chunk.to_string()));
+            }
         }
+    }
+    for kv in &a.set {
+        let (k, v) = kv.split_once('=').with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+        overrides.push((k.trim().to_string(), v.to_string()));
     }
     if let Some(m) = a.max_steps {
         overrides.push(("MAX_STEPS".into(), m.to_string()));
@@ -91,7 +104,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     let gpath = work.join("eval.yml");
     std::fs::write(&gpath, derived)?;
     let log = work.join("dora.log");
-    tracing::info!(graph = %gpath.display(), log = %log.display(), checkpoint = %ckpt.display(), "starting closed-loop evaluation");
+    tracing::info!(graph = %gpath.display(), log = %log.display(), checkpoint = ?ckpt, "starting closed-loop evaluation");
     let total = tasks.len() * a.episodes;
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
@@ -129,7 +142,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     println!("| {:<23} | {:>8} | {:>6.1}% |            |", "average", rows.len(), 100.0 * avg);
     let json = serde_json::json!({
         "graph": a.graph.display().to_string(),
-        "checkpoint": ckpt.display().to_string(),
+        "checkpoint": ckpt.as_ref().map(|c| c.display().to_string()),
+        "set": a.set,
         "seed": a.seed,
         "episodes_per_task": a.episodes,
         "tasks": per,

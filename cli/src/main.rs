@@ -45,9 +45,10 @@ enum Cmd {
     Eval {
         #[arg(long, default_value = "graphs/deploy/metaworld-baseline.yml")]
         graph: PathBuf,
-        /// Run directory from `unimpa train` (config.yml + stats.json + checkpoint/).
+        /// Run directory from `unimpa train` (config.yml + stats.json + checkpoint/);
+        /// omit for graphs without a policy (nn-copy).
         #[arg(long)]
-        checkpoint: PathBuf,
+        checkpoint: Option<PathBuf>,
         #[arg(long, default_value = data::DEFAULT_TASKS)]
         tasks: String,
         /// Episodes per task.
@@ -59,6 +60,9 @@ enum Cmd {
         max_steps: Option<usize>,
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Env override for every node that has the key, e.g. --set VARIANT=nn-copy (repeatable).
+        #[arg(long)]
+        set: Vec<String>,
     },
     /// Model presets.
     Model {
@@ -331,8 +335,8 @@ fn main() -> anyhow::Result<()> {
         Cmd::Data { cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph } } => {
             data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph })
         }
-        Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json } => {
-            eval::eval(&eval::EvalArgs { graph, checkpoint, tasks, episodes, seed, max_steps, json }).map(|_| ())
+        Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json, set } => {
+            eval::eval(&eval::EvalArgs { graph, checkpoint, tasks, episodes, seed, max_steps, json, set }).map(|_| ())
         }
         Cmd::Train { what: None, args } => {
             let (c, d, o) = args.paths()?;

@@ -1,0 +1,46 @@
+# Closed loop with the "NN action copy" row of Tab. ablation_action_prior: no policy at all —
+# the action history queries the Action-Visual bank and the nearest entry's stored chunk is executed:
+#   sim -> broker -(plan_request, executed actions)-> action-prior (VARIANT nn-copy) -> broker -> sim
+#   unimpa memory bank --run checkpoints/memory-small --data data/demo --out checkpoints/memory-small/bank.umb
+#   unimpa eval --graph graphs/deploy/metaworld-nn-copy.yml --episodes 10
+nodes:
+  - id: sim
+    path: ../../nodes/metaworld-sim/metaworld_sim.py
+    inputs:
+      action: broker/action
+    outputs: [image_corner4, image_gripper, state, obs_full, instruction, episode]
+    env:
+      TASKS: reach,push,pick-place,drawer-open,button-press-topdown
+      EPISODES_PER_TASK: 10
+      SEED: 1            # held-out initial conditions (the demonstrations use SEED 0)
+      MAX_STEPS: 200
+      IMAGE_SIZE: 128
+      STOP_ON_SUCCESS: 1
+      RESULTS: ""
+
+  - id: action-prior
+    path: ../../target/debug/action-prior
+    inputs:
+      action: {source: broker/action, queue_size: 64, queue_policy: backpressure}
+      plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
+    outputs: [prior, action_chunk]
+    env:
+      MEMORY: ../../checkpoints/memory-small
+      BANK: ../../checkpoints/memory-small/bank.umb
+      VARIANT: nn-copy
+      RETRIEVAL: coarse-to-fine
+      CHUNK: 10
+      ACTION_DIM: 4
+
+  - id: broker
+    path: ../../target/debug/chunk-broker
+    inputs:
+      action_chunk: action-prior/action_chunk
+      state: sim/state
+      episode: sim/episode
+    outputs: [action, plan_request]
+    env:
+      CHUNK: 10
+      REPLAN_STEPS: 5
+      NORM: mean_std
+      STATS: ../../data/demo/meta/stats.json
