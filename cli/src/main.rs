@@ -135,6 +135,9 @@ enum MemoryCmd {
         /// Values without Mamba state (the "w/o temporal modeling" bank).
         #[arg(long)]
         no_temporal: bool,
+        /// Added to the dataset's episode indices: append recorded rollouts to an existing bank.
+        #[arg(long, default_value_t = 0)]
+        episode_offset: u64,
     },
     /// Alignment and retrieval on held-out episodes: one or more NAME=RUN_DIR:BANK_FILE; figures from the first.
     Eval {
@@ -350,8 +353,8 @@ fn main() -> anyhow::Result<()> {
             let (c, d, o) = args.paths()?;
             unimpa::memory::train(c, d, o, args.steps, args.until, bank.as_deref())
         }
-        Cmd::Memory { cmd: MemoryCmd::Bank { run, data, out, all, no_temporal } } => {
-            unimpa::memory::bank(&run, &data, &out, all, no_temporal)
+        Cmd::Memory { cmd: MemoryCmd::Bank { run, data, out, all, no_temporal, episode_offset } } => {
+            unimpa::memory::bank(&run, &data, &out, all, no_temporal, episode_offset)
         }
         Cmd::Memory { cmd: MemoryCmd::Eval { run, data, out } } => {
             let mut runs = Vec::new();

@@ -682,6 +682,10 @@ impl MemoryTrainer {
 
 /// Encodes whole episodes with the frozen encoders: one entry per frame.
 pub fn encode_episode(mem: &LoadedMemory, data: &MemoryData, ep: usize, temporal: bool) -> anyhow::Result<Vec<Entry>> {
+    encode_episode_as(mem, data, ep, temporal, data.episodes[ep].2)
+}
+
+fn encode_episode_as(mem: &LoadedMemory, data: &MemoryData, ep: usize, temporal: bool, id: u64) -> anyhow::Result<Vec<Entry>> {
     let dev = Device::Cpu;
     let (w, _) = data.episode_window(ep, Target::Future, &dev)?;
     let (e, _) = mem.model.encoders.forward(&w, None, temporal)?;
@@ -692,7 +696,7 @@ pub fn encode_episode(mem: &LoadedMemory, data: &MemoryData, ep: usize, temporal
     let (nkv, nuv, nka, nua) = (c.views * c.d_m, c.views * c.visual_tokens() * c.d_m, c.d_m, c.history * c.d_m);
     Ok((0..t)
         .map(|s| Entry {
-            episode: data.episodes[ep].2,
+            episode: id,
             t: s as u32,
             keys_v: kv[s * nkv..(s + 1) * nkv].to_vec(),
             values_v: uv[s * nuv..(s + 1) * nuv].to_vec(),
@@ -712,6 +716,21 @@ pub fn build_bank(
     path: &Path,
     temporal: bool,
 ) -> anyhow::Result<Bank> {
+    build_bank_with_offset(mem, data, episodes, path, temporal, 0)
+}
+
+/// [`build_bank`] with bank episode ids = the dataset's `episode_index +
+/// episode_offset`, so finished rollouts recorded as a new dataset can be
+/// appended to the bank of the demonstrations without retraining (the
+/// paper's asynchronous memory construction).
+pub fn build_bank_with_offset(
+    mem: &LoadedMemory,
+    data: &MemoryData,
+    episodes: &[usize],
+    path: &Path,
+    temporal: bool,
+    episode_offset: u64,
+) -> anyhow::Result<Bank> {
     let mut bank = if path.exists() {
         let b = Bank::open(path)?;
         if b.header.encoders != mem.id {
@@ -725,12 +744,116 @@ pub fn build_bank(
     let bar = indicatif::ProgressBar::new(episodes.len() as u64);
     for &ep in episodes {
         bar.inc(1);
-        if have.contains(&data.episodes[ep].2) {
+        let id = data.episodes[ep].2 + episode_offset;
+        if have.contains(&id) {
             continue;
         }
-        bank.append(encode_episode(mem, data, ep, temporal)?)?;
+        bank.append(encode_episode_as(mem, data, ep, temporal, id)?)?;
     }
     bar.finish();
     tracing::info!(entries = bank.len(), episodes = bank.episode_ids().len(), bank = %path.display(), "bank ready");
     Ok(bank)
+}
+
+/// Within-rollout memory insertion (the paper's future work 1, behind a
+/// flag in the deployment graph): frames of the running episode go through
+/// the frozen encoders one step at a time with the carried Mamba state, and
+/// each entry is appended to the bank as soon as its chunk A_t (the next K
+/// executed actions) is known; [`OnlineWriter::finish`] pads the last
+/// chunks with the final action, as the dataset does.
+pub struct OnlineWriter {
+    episode: u64,
+    t: u32,
+    state: Option<MemoryState>,
+    /// Entries whose chunk is still being filled: (entry, actions so far).
+    pending: std::collections::VecDeque<(Entry, Vec<f32>)>,
+}
+
+impl OnlineWriter {
+    pub fn new(episode: u64) -> Self {
+        Self { episode, t: 0, state: None, pending: Default::default() }
+    }
+
+    /// One frame: features `[V, N_v, d_f]`, patches `[V, T_v, 3 p^2]` (in [0, 1]),
+    /// history `[M, D]` normalised. The entry waits for its chunk.
+    pub fn push_frame(&mut self, mem: &LoadedMemory, features: &[f32], patches: &[f32], history: &[f32]) -> anyhow::Result<()> {
+        let c = &mem.cfg;
+        let dev = Device::Cpu;
+        let w = Window {
+            features: Tensor::from_slice(features, (1, 1, c.views, c.feature_tokens, c.feature_dim), &dev)?,
+            patches: Tensor::from_slice(patches, (1, 1, c.views, c.visual_tokens(), c.patch_dim()), &dev)?,
+            history: Tensor::from_slice(history, (1, 1, c.history, c.action_dim), &dev)?,
+        };
+        let (e, st) = mem.model.encoders.forward(&w, self.state.as_ref(), true)?;
+        self.state = Some(st);
+        let flat = |x: &Tensor| -> anyhow::Result<Vec<f32>> { Ok(x.flatten_all()?.to_vec1::<f32>()?) };
+        let entry = Entry {
+            episode: self.episode,
+            t: self.t,
+            keys_v: flat(&e.keys_v)?,
+            values_v: flat(&e.values_v)?,
+            key_a: flat(&e.keys_a)?,
+            value_a: flat(&e.values_a)?,
+            chunk: Vec::new(),
+        };
+        self.pending.push_back((entry, Vec::new()));
+        self.t += 1;
+        Ok(())
+    }
+
+    /// The action executed at the latest frame (raw units); completed entries are appended.
+    pub fn push_action(&mut self, mem: &LoadedMemory, action: &[f32], bank: &mut Bank) -> anyhow::Result<usize> {
+        let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);
+        if action.len() != d || action.iter().any(|v| !v.is_finite()) {
+            bail!("online memory: action must be {d} finite values, got {action:?}");
+        }
+        for (_, acts) in self.pending.iter_mut() {
+            if acts.len() < k * d {
+                acts.extend_from_slice(action);
+            }
+        }
+        let mut done = Vec::new();
+        while self.pending.front().is_some_and(|(_, a)| a.len() == k * d) {
+            if let Some((mut e, a)) = self.pending.pop_front() {
+                e.chunk = a;
+                done.push(e);
+            }
+        }
+        let n = done.len();
+        bank.append(done)?;
+        Ok(n)
+    }
+
+    /// Ends the episode: pending entries get their chunk padded with the last action.
+    pub fn finish(mut self, mem: &LoadedMemory, bank: &mut Bank) -> anyhow::Result<usize> {
+        let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);
+        let mut done = Vec::new();
+        let mut last: Option<Vec<f32>> = None;
+        while let Some((mut e, mut a)) = self.pending.pop_front() {
+            if a.len() >= d {
+                last = Some(a[a.len() - d..].to_vec());
+            }
+            let Some(l) = &last else {
+                bail!("online memory: entry t={} has no executed action to pad its chunk with", e.t);
+            };
+            while a.len() < k * d {
+                a.extend_from_slice(l);
+            }
+            e.chunk = a;
+            done.push(e);
+        }
+        let n = done.len();
+        bank.append(done)?;
+        Ok(n)
+    }
+}
+
+impl MemoryData {
+    /// Frame `f`'s features `[V, N_v, d_f]` and patches (for the online writer and tests).
+    pub fn frame_inputs(&self, ep: usize, t: usize) -> (Vec<f32>, Vec<f32>) {
+        let c = &self.cfg;
+        let fl = c.views * c.feature_tokens * c.feature_dim;
+        let f = self.episodes[ep].0 + t;
+        (self.features[f * fl..(f + 1) * fl].to_vec(), self.frame_patches(f).to_vec())
+    }
 }

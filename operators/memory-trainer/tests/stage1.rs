@@ -5,7 +5,10 @@
 //! held-out evaluation produces finite numbers and the figures.
 
 use memory_trainer::eval::{alignment, episode_codes, plot_offsets, plot_prototype, plot_values_pca, retrieval};
-use memory_trainer::{build_bank, encode_episode, LoadedMemory, MemoryData, MemoryTrainer, Stage1Config, Stage1Metrics};
+use memory_trainer::{
+    build_bank, build_bank_with_offset, encode_episode, LoadedMemory, MemoryData, MemoryTrainer, OnlineWriter, Stage1Config,
+    Stage1Metrics,
+};
 use std::path::{Path, PathBuf};
 use unimpa_datasets::{synthetic, LeRobotDataset};
 use unimpa_model::bank::Bank;
@@ -107,6 +110,35 @@ fn train_resume_bank_and_evaluate() {
     build_bank(&mem, &md, &train, &bank_path, true).unwrap();
     assert_eq!(std::fs::metadata(&bank_path).unwrap().len(), len);
     let bank = Bank::open(&bank_path).unwrap();
+
+    // Within-rollout insertion: a held-out episode fed frame by frame gives the
+    // entries of the one-pass encoding, appended while the episode runs.
+    let mut live = Bank::open(&bank_path).unwrap();
+    let before = live.len();
+    let ep = held[0];
+    let mut wr = OnlineWriter::new(900);
+    let mut seen_during = 0;
+    for t in 0..12 {
+        let (f, p) = md.frame_inputs(ep, t);
+        wr.push_frame(&mem, &f, &p, &md.history(ep, t)).unwrap();
+        let a = &md.chunk(ep, t, true)[..2];
+        wr.push_action(&mem, a, &mut live).unwrap();
+        seen_during = seen_during.max(live.len() - before);
+    }
+    assert!(seen_during >= 12 - 4 + 1, "entries appear during the rollout ({seen_during})");
+    wr.finish(&mem, &mut live).unwrap();
+    let reloaded = Bank::open(&bank_path).unwrap();
+    let online = &reloaded.entries[before..];
+    let offline = encode_episode(&mem, &md, ep, true).unwrap();
+    assert_eq!(online.len(), 12);
+    for (a, b) in online.iter().zip(&offline) {
+        assert_eq!((a.episode, a.t, &a.chunk), (900, b.t, &b.chunk));
+        let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| (p - q).abs() < 1e-4);
+        assert!(close(&a.values_v, &b.values_v) && close(&a.value_a, &b.value_a) && close(&a.keys_v, &b.keys_v));
+    }
+    // Asynchronous construction: the held-out episodes appended under new ids.
+    let more = build_bank_with_offset(&mem, &md, &held, &bank_path, true, 1000).unwrap();
+    assert_eq!(more.len(), before + 12 + 24);
 
     let codes: Vec<_> = held.iter().map(|&e| episode_codes(&mem, &md, e).unwrap()).collect();
     let a = alignment(&codes);
