@@ -20,7 +20,7 @@ from safetensors.numpy import load_file
 
 def main(d: str) -> None:
     print(f"faiss {faiss.__version__}, {faiss.omp_get_max_threads()} threads")
-    print(f"  {'entries':>9} {'faiss 1-query ms':>17} {'faiss batch ms/q':>17} {'ours nearest ms':>16} {'ours c2f ms':>12} {'faiss/ours':>11} {'top-1 agree':>12}")
+    print(f"  {'entries':>9} {'faiss 1-query ms':>17} {'faiss batch ms/q':>17} {'ours nearest ms':>16} {'ours c2f ms':>12} {'faiss/ours':>11} {'ours batch ms/q':>16} {'batch faiss/ours':>17} {'top-1 agree':>12}")
     for path in sorted(glob.glob(os.path.join(d, "bank_*.safetensors")), key=lambda p: int(p.split("_")[-1].split(".")[0])):
         m = int(path.split("_")[-1].split(".")[0])
         t = load_file(path)
@@ -40,8 +40,9 @@ def main(d: str) -> None:
         batch = (time.perf_counter() - t0) * 1000 / len(qn)
         ours = json.load(open(os.path.join(d, f"ours_{m}.json")))
         nearest, c2f = ours["nearest"]["ms_per_query"], ours["coarse-to-fine (32)"]["ms_per_query"]
+        ours_batch = ours.get("batched", {}).get("ms_per_query", float("nan"))
         agree = sum(int(a == b) for a, b in zip(top, ours_top1)) / len(top)
-        print(f"  {m:>9} {single:>17.3f} {batch:>17.3f} {nearest:>16.3f} {c2f:>12.3f} {single / c2f:>10.2f}x {agree:>11.0%}")
+        print(f"  {m:>9} {single:>17.3f} {batch:>17.3f} {nearest:>16.3f} {c2f:>12.3f} {single / c2f:>10.2f}x {ours_batch:>16.3f} {batch / ours_batch:>16.2f}x {agree:>11.0%}")
 
 
 if __name__ == "__main__":

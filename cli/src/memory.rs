@@ -44,6 +44,16 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
             println!("  {m:>9} {name:>22} {ms:>12.3} {:>16.3e}", m as f64 / (ms / 1000.0));
             report.insert(name.to_string(), serde_json::json!({"ms_per_query": ms}));
         }
+        // All queries in one pass over the bank.
+        let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
+        let flat = qs.concat();
+        idx.retrieve_batch(&flat, mode).map_err(anyhow::Error::msg)?; // warm-up
+        let t0 = Instant::now();
+        let batch = idx.retrieve_batch(&flat, mode).map_err(anyhow::Error::msg)?;
+        let ms = t0.elapsed().as_secs_f64() * 1000.0 / queries as f64;
+        let name = format!("c2f, batch of {queries}");
+        println!("  {m:>9} {name:>22} {ms:>12.3} {:>16.3e}", m as f64 / (ms / 1000.0));
+        report.insert("batched".to_string(), serde_json::json!({"ms_per_query": ms, "queries": batch.len()}));
         if let Some(dir) = dump {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
             let dev = candle_core::Device::Cpu;

@@ -185,11 +185,72 @@ impl KeyIndex {
         if self.is_empty() {
             return Err("retrieval from an empty bank".into());
         }
-        let sims = self.similarities(q);
-        let best = Self::best(&sims).ok_or("no entries")?;
+        self.weights_from(&self.similarities(q), mode)
+    }
+
+    /// Similarities of `n` queries (`qs`: `n x dim`) in one pass over the keys:
+    /// each key row is read once and dotted with every query (the queries stay
+    /// in cache), the bank split across the cores. Row `i` of the result is
+    /// query `i`'s similarities, equal to [`KeyIndex::similarities`].
+    pub fn similarities_batch(&self, qs: &[f32]) -> Vec<Vec<f32>> {
+        let d = self.dim.max(1);
+        let nq = qs.len() / d;
+        let qn: Vec<f32> = qs
+            .chunks_exact(d)
+            .flat_map(|q| {
+                let mut v = q.to_vec();
+                normalise(&mut v);
+                v
+            })
+            .collect();
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+        let per = self.len().div_ceil(threads.max(1)).max(4096);
+        let parts: Vec<Vec<f32>> = std::thread::scope(|sc| {
+            let handles: Vec<_> = self
+                .keys
+                .chunks(per * d)
+                .map(|chunk_keys| {
+                    let qn = &qn;
+                    sc.spawn(move || {
+                        let rows = chunk_keys.len() / d;
+                        let mut local = vec![0f32; nq * rows];
+                        for (r, k) in chunk_keys.chunks_exact(d).enumerate() {
+                            for (qi, q) in qn.chunks_exact(d).enumerate() {
+                                local[qi * rows + r] = dot(k, q);
+                            }
+                        }
+                        local
+                    })
+                })
+                .collect();
+            handles.into_iter().map(|h| h.join().unwrap_or_default()).collect()
+        });
+        let mut out = vec![Vec::with_capacity(self.len()); nq];
+        for part in &parts {
+            let rows = part.len() / nq.max(1);
+            for (qi, o) in out.iter_mut().enumerate() {
+                o.extend_from_slice(&part[qi * rows..(qi + 1) * rows]);
+            }
+        }
+        out
+    }
+
+    /// [`KeyIndex::retrieve`] for a batch of queries (`n x dim`), one pass over the bank.
+    pub fn retrieve_batch(&self, qs: &[f32], mode: Mode) -> Result<Vec<Vec<(usize, f32)>>, String> {
+        if self.dim == 0 || qs.len() % self.dim != 0 {
+            return Err(format!("queries have {} values, not a multiple of dim {}", qs.len(), self.dim));
+        }
+        if self.is_empty() {
+            return Err("retrieval from an empty bank".into());
+        }
+        self.similarities_batch(qs).iter().map(|s| self.weights_from(s, mode)).collect()
+    }
+
+    fn weights_from(&self, sims: &[f32], mode: Mode) -> Result<Vec<(usize, f32)>, String> {
+        let best = Self::best(sims).ok_or("no entries")?;
         let range = match mode {
             Mode::Nearest => return Ok(vec![(best, 1.0)]),
-            Mode::Global { tau } => return Ok(softmax_over(&sims, 0..sims.len(), tau)),
+            Mode::Global { tau } => return Ok(softmax_over(sims, 0..sims.len(), tau)),
             Mode::CoarseToFine { tau, window } => {
                 // Coarse: the episode holding the best entry is argmax_e max_s sim.
                 let (_, start, end) = self.episodes[self.episode_of[best] as usize];
@@ -201,7 +262,7 @@ impl KeyIndex {
                 (r, tau)
             }
         };
-        Ok(softmax_over(&sims, range.0, range.1))
+        Ok(softmax_over(sims, range.0, range.1))
     }
 
     /// `sum_j w_j u_j` for values `u` (`len x vdim`, entry order).

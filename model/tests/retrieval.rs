@@ -135,3 +135,26 @@ fn threaded_similarities_equal_a_plain_loop_on_a_big_bank() {
     let best = idx.retrieve(&q, Mode::Nearest).unwrap()[0].0;
     assert!(got.iter().all(|s| *s <= got[best] + 1e-6));
 }
+
+#[test]
+fn batched_queries_equal_single_queries() {
+    let (m, d, nq) = (9_000, 33, 7);
+    let mut rng = unimpa_model::Rng::new(9);
+    let mut idx = KeyIndex::new(d);
+    for (e, chunk) in rng.normals(m * d).chunks(90 * d).enumerate() {
+        idx.push_episode(e as u64, chunk).unwrap();
+    }
+    let qs = rng.normals(nq * d);
+    let sims = idx.similarities_batch(&qs);
+    assert_eq!(sims.len(), nq);
+    for (i, q) in qs.chunks(d).enumerate() {
+        assert_eq!(sims[i], idx.similarities(q), "query {i}");
+    }
+    for mode in [Mode::Nearest, Mode::Global { tau: 0.1 }, Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) }] {
+        let batch = idx.retrieve_batch(&qs, mode).unwrap();
+        for (i, q) in qs.chunks(d).enumerate() {
+            assert_eq!(batch[i], idx.retrieve(q, mode).unwrap(), "{mode:?} query {i}");
+        }
+    }
+    assert!(idx.retrieve_batch(&qs[..d + 1], Mode::Nearest).is_err());
+}
