@@ -6,10 +6,9 @@
 use action_prior::{ActionPrior, ActionPriorNode, Variant};
 use arrow::array::{Float32Array, StringArray};
 use candle_core::{Device, Tensor};
-use memory_trainer::{build_bank, LoadedMemory, MemoryData, MemoryTrainer, Stage1Config};
+use memory_trainer::{LoadedMemory, MemoryData};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
-use unimpa_datasets::{synthetic, LeRobotDataset};
 use unimpa_model::bank::{Bank, Direction};
 use unimpa_model::retrieval::{Mode, Window};
 use unimpa_msg::node::Outgoing;
@@ -25,31 +24,8 @@ struct Setup {
 
 fn setup() -> Setup {
     let tmp = tempfile::tempdir().unwrap();
-    let root = tmp.path().join("ds");
-    synthetic::moving_square(&root, 4, 10, 24).unwrap();
-    let ds = LeRobotDataset::open(&root).unwrap();
-    let fx = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../tests/fixtures/vjepa2/tiny_a_seed1");
-    let enc = vjepa_encoder::FrozenEncoder::load(&fx, None, 4).unwrap();
-    let views: Vec<String> = synthetic::VIEWS.iter().map(|s| s.to_string()).collect();
-    vjepa_encoder::cache::build(&ds, &enc, &fx, &views, 4).unwrap();
-    let cfg = Stage1Config::from_yaml(
-        &format!(
-            "model: {{preset: tiny, feature_dim: 64, action_dim: 2}}\ndata: {{views: [\"{}\", \"{}\"], holdout_every: 4}}\n\
-             train: {{steps: 4, lanes: 2, window: 4, lr: 1.0e-3, log_every: 2}}\n",
-            views[0], views[1]
-        ),
-        "test",
-    )
-    .unwrap();
-    let run = tmp.path().join("run");
-    let mut t = MemoryTrainer::new(cfg, &run).unwrap();
-    let md = MemoryData::open(&root, &t.mcfg, &t.cfg.data).unwrap();
-    t.run(&md, None, |_| true).unwrap();
-    let mem = LoadedMemory::load(&run, &Device::Cpu).unwrap();
-    let (train, _) = md.split();
-    let bank = tmp.path().join("bank.umb");
-    build_bank(&mem, &md, &train, &bank, true).unwrap();
-    Setup { _tmp: tmp, run, bank, md, train }
+    let t = memory_trainer::testing::tiny_memory(tmp.path(), 4, 10).unwrap();
+    Setup { _tmp: tmp, run: t.run, bank: t.bank, md: t.data, train: t.train }
 }
 
 fn prior(s: &Setup, v: Variant) -> ActionPrior {

@@ -15,6 +15,8 @@
 
 pub mod eval;
 pub mod node;
+#[doc(hidden)]
+pub mod testing;
 
 use anyhow::{bail, Context};
 use candle_core::{DType, Device, Tensor};

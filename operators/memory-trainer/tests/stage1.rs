@@ -159,3 +159,16 @@ fn train_resume_bank_and_evaluate() {
         assert!(std::fs::metadata(figs.join(f)).unwrap().len() > 1000, "{f} is empty");
     }
 }
+
+#[test]
+fn patches_round_trip_to_the_image() {
+    // [3, S, S] in [-1, 1] with distinct values per channel/row/column.
+    let (s, p) = (8usize, 4usize);
+    let rgb: Vec<u8> = (0..s * s * 3).map(|i| ((i * 37) % 256) as u8).collect();
+    let px = unimpa_model::preprocess::rgb8_to_pixels(&rgb, s, s, s).unwrap();
+    let patches = memory_trainer::patchify(&px, s, p);
+    assert_eq!(patches.len(), (s / p) * (s / p) * 3 * p * p);
+    // Token 1 is the top-right patch; its first value is channel 0 at (row 0, col p).
+    assert!((patches[3 * p * p] - f32::from(rgb[p * 3]) / 255.0).abs() < 1e-6);
+    assert_eq!(memory_trainer::unpatchify_rgb8(&patches, s, p), rgb);
+}
