@@ -64,3 +64,33 @@ fn shipped_vjepa_encoder_loads_and_matches_the_documented_config() {
     }
     assert!(dir.join(vjepa_pretrainer::files::LOSS_PLOT).exists());
 }
+
+/// The committed `checkpoints/memory-small`: stage 1 of `configs/train/memory-small.yml`
+/// to the last step, L_bank fell, and its held-out report shows the aligned
+/// pair retrieved far above chance and far above the untrained encoders.
+#[test]
+fn shipped_memory_loads_and_its_report_beats_the_untrained_bank() {
+    let dir = root().join("checkpoints/memory-small");
+    let documented = memory_trainer::Stage1Config::load(&root().join("configs/train/memory-small.yml")).unwrap();
+    let used = memory_trainer::Stage1Config::load(&dir.join(memory_trainer::files::CONFIG)).unwrap();
+    assert_eq!(used, documented, "checkpoints/memory-small was not trained with configs/train/memory-small.yml");
+    let mem = memory_trainer::LoadedMemory::load(&dir, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(mem.step, documented.train.steps);
+    assert_eq!(mem.cfg, unimpa_model::memory::MemoryConfig::small());
+    let lines: Vec<memory_trainer::Stage1Metrics> = std::fs::read_to_string(dir.join(memory_trainer::files::METRICS))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.last().unwrap().step, mem.step);
+    let mean = |x: &[memory_trainer::Stage1Metrics]| x.iter().map(|m| m.loss).sum::<f32>() / x.len() as f32;
+    assert!(mean(&lines[lines.len() - 3..]) < 0.5 * mean(&lines[..3]));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("eval/report.json")).unwrap()).unwrap();
+    let top1 =
+        |run: &str| r[run]["alignment"]["top1_v2a"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).sum::<f64>() / 2.0;
+    let chance = r["trained"]["alignment"]["chance"].as_f64().unwrap();
+    assert!(top1("trained") > 50.0 * chance && top1("trained") > 10.0 * top1("untrained"), "{r}");
+    for f in ["offset_similarity.png", "values_pca.png", "prototype.png"] {
+        assert!(dir.join("eval").join(f).exists(), "{f}");
+    }
+}

@@ -148,12 +148,22 @@ fn batched_queries_equal_single_queries() {
     let sims = idx.similarities_batch(&qs);
     assert_eq!(sims.len(), nq);
     for (i, q) in qs.chunks(d).enumerate() {
-        assert_eq!(sims[i], idx.similarities(q), "query {i}");
+        let one = idx.similarities(q);
+        assert_eq!(sims[i].len(), one.len());
+        let diff = sims[i].iter().zip(&one).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+        assert!(diff < 1e-5, "query {i}: batched similarities differ by {diff}");
     }
+    // Same retrieval (ties are resolved within TIE, so summation order does not flip them).
     for mode in [Mode::Nearest, Mode::Global { tau: 0.1 }, Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) }] {
         let batch = idx.retrieve_batch(&qs, mode).unwrap();
         for (i, q) in qs.chunks(d).enumerate() {
-            assert_eq!(batch[i], idx.retrieve(q, mode).unwrap(), "{mode:?} query {i}");
+            let one = idx.retrieve(q, mode).unwrap();
+            assert_eq!(
+                batch[i].iter().map(|x| x.0).collect::<Vec<_>>(),
+                one.iter().map(|x| x.0).collect::<Vec<_>>(),
+                "{mode:?} query {i}"
+            );
+            assert!(batch[i].iter().zip(&one).all(|(a, b)| (a.1 - b.1).abs() < 1e-4), "{mode:?} query {i}");
         }
     }
     assert!(idx.retrieve_batch(&qs[..d + 1], Mode::Nearest).is_err());
