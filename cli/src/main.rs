@@ -120,6 +120,11 @@ enum TrainCmd {
 
 #[derive(Subcommand)]
 enum MemoryCmd {
+    /// Parameter counts of a memory preset (paper, small, tiny) per part, without allocating weights.
+    Info {
+        #[arg(long, default_value = "small")]
+        preset: String,
+    },
     /// Build (or extend) a bank file from a dataset with a run's frozen encoders.
     Bank {
         /// Stage-1 run directory (`unimpa train memory --out`).
@@ -356,6 +361,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Memory { cmd: MemoryCmd::Bank { run, data, out, all, no_temporal, episode_offset } } => {
             unimpa::memory::bank(&run, &data, &out, all, no_temporal, episode_offset)
         }
+        Cmd::Memory { cmd: MemoryCmd::Info { preset } } => unimpa::memory::info(&preset),
         Cmd::Memory { cmd: MemoryCmd::Eval { run, data, out } } => {
             let mut runs = Vec::new();
             for r in &run {

@@ -222,3 +222,27 @@ pub fn eval(runs: &[(String, std::path::PathBuf, std::path::PathBuf)], data: &Pa
     println!("report and figures (offset_similarity.png, values_pca.png, prototype.png) in {}", out.display());
     Ok(())
 }
+
+/// `unimpa memory info`: parameter counts per part of a memory preset.
+pub fn info(preset: &str) -> anyhow::Result<()> {
+    let cfg = unimpa_model::memory::MemoryConfig::preset(preset)?;
+    let shapes = unimpa_model::shapes::record(|vb| unimpa_model::memory::MemoryModel::new(&cfg, vb))?;
+    let mut parts: std::collections::BTreeMap<String, usize> = Default::default();
+    for (name, shape) in &shapes {
+        // memory.visual.0.mamba.layers... -> "memory.visual.0.mamba"
+        let key: Vec<&str> = name.split('.').collect();
+        let k = match key.as_slice() {
+            ["memory", "visual", v, part, ..] => format!("memory.visual.{v}.{part}"),
+            ["memory", "action", part, ..] => format!("memory.action.{part}"),
+            [a, b, ..] => format!("{a}.{b}"),
+            _ => name.clone(),
+        };
+        *parts.entry(k).or_default() += shape.iter().product::<usize>();
+    }
+    println!("memory preset '{preset}': {}", serde_json::to_string(&cfg)?);
+    for (k, n) in &parts {
+        println!("  {k:<32} {n:>12}");
+    }
+    println!("  {:<32} {:>12}", "total", parts.values().sum::<usize>());
+    Ok(())
+}
