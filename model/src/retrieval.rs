@@ -68,41 +68,6 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
-/// `out[i * n + j] = q_i . k_j` for row-major `q` `[m, d]` and keys `k` `[n, d]`
-/// (a matrix-matrix product with the `gemm` crate's kernels, one thread).
-fn qk_gemm(q: &[f32], k: &[f32], m: usize, n: usize, d: usize, out: &mut [f32]) {
-    assert!(q.len() >= m * d && k.len() >= n * d && out.len() >= m * n, "qk_gemm: buffers too small");
-    if m == 0 || n == 0 {
-        return;
-    }
-    // SAFETY: the three buffers hold at least m*d, n*d and m*n f32 (checked
-    // above) and the strides below address exactly those elements: dst
-    // [m, n] row-major, lhs q [m, d] row-major, rhs k^T [d, n] read from k.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            d,
-            out.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            q.as_ptr(),
-            1,
-            d as isize,
-            k.as_ptr(),
-            d as isize,
-            1,
-            0.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
-    }
-}
-
 fn normalise(v: &mut [f32]) {
     let n = v.iter().map(|x| x * x).sum::<f32>().sqrt();
     if n > 0.0 {
@@ -224,10 +189,9 @@ impl KeyIndex {
     }
 
     /// Similarities of `n` queries (`qs`: `n x dim`) in one pass over the keys:
-    /// a blocked matrix-matrix product per slice of the bank (the `gemm`
-    /// crate's kernels), the slices split across the cores. Row `i` of the
-    /// result is query `i`'s similarities, equal to [`KeyIndex::similarities`]
-    /// up to float summation order.
+    /// each key row is read once and dotted with every query (the queries stay
+    /// in cache), the bank split across the cores. Row `i` of the result is
+    /// query `i`'s similarities, equal to [`KeyIndex::similarities`].
     pub fn similarities_batch(&self, qs: &[f32]) -> Vec<Vec<f32>> {
         let d = self.dim.max(1);
         let nq = qs.len() / d;
@@ -250,7 +214,11 @@ impl KeyIndex {
                     sc.spawn(move || {
                         let rows = chunk_keys.len() / d;
                         let mut local = vec![0f32; nq * rows];
-                        qk_gemm(qn, chunk_keys, nq, rows, d, &mut local);
+                        for (r, k) in chunk_keys.chunks_exact(d).enumerate() {
+                            for (qi, q) in qn.chunks_exact(d).enumerate() {
+                                local[qi * rows + r] = dot(k, q);
+                            }
+                        }
                         local
                     })
                 })

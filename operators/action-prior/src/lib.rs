@@ -262,10 +262,20 @@ impl Operator for ActionPriorNode {
             }
             ("plan_request", Payload::Text(_)) => {
                 let (e, s) = ids("plan_request")?;
-                let pr = self.prior.prior(e, s)?;
                 let c = &self.prior.mem.cfg;
                 let mut meta = MetadataParameters::new();
                 carry_ids(p, &mut meta);
+                let pr = match self.prior.prior(e, s) {
+                    Ok(pr) => pr,
+                    // The denoiser waits for a prior per plan: answer with the
+                    // plain Gaussian source rather than leave it waiting.
+                    Err(err) if self.prior.variant != Variant::NnCopy => {
+                        tracing::error!(episode = e, step = s, "prior failed, sending a zero prior: {err:#}");
+                        meta.insert("error".into(), Parameter::String(format!("{err:#}")));
+                        Prior { values: vec![0.0; c.chunk * c.action_dim], similarity: 0.0, entry: 0 }
+                    }
+                    Err(err) => return Err(err),
+                };
                 meta.insert("variant".into(), Parameter::String(self.prior.variant.name().into()));
                 meta.insert("similarity".into(), Parameter::Float(f64::from(pr.similarity)));
                 meta.insert("entry".into(), Parameter::Integer(pr.entry as i64));

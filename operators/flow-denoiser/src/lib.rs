@@ -14,9 +14,11 @@
 //! `PRIOR=bias` the node pairs each prefix with the `action-prior`'s `prior`
 //! for the same episode/step (either may come first) and starts from
 //! `x_1 = eps + LAMBDA_P * P_a`, `P_a` normalised with the checkpoint's
-//! statistics. A prefix whose prior has not come when the next prefix
-//! arrives is denoised from plain noise (logged), so a dead prior node
-//! degrades the policy to the baseline instead of stalling it.
+//! statistics. The `action-prior` answers every plan request (a zero prior
+//! when its retrieval fails); a prefix whose prior has not come when the
+//! next prefix arrives is denoised from plain noise (logged). A prior node
+//! that dies leaves the plan waiting: the broker then holds its last safe
+//! action (the watchdog of the deployment issue turns that into a stop).
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
