@@ -94,6 +94,14 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
         bail!("the recorder wrote no dataset; see {}:\n{}", log.display(), dora::tail(&log, 30));
     }
     println!("{} episodes run, {kept} kept, {} dropped (failed or incomplete demonstrations)", done, done - kept);
+    if kept == 0 {
+        bail!(
+            "no demonstration succeeded, so {} holds no episodes: raise --max-steps (now {}) or check the expert's log {}",
+            out_abs.display(),
+            a.max_steps,
+            log.display()
+        );
+    }
     let ds = LeRobotDataset::open(&out_abs)?;
     print_info(&ds);
     // The derived graph and dora's logs are kept only when something failed.
