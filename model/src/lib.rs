@@ -41,6 +41,7 @@ pub mod run;
 pub mod shapes;
 pub mod tokenizer;
 pub mod train;
+pub mod trigger;
 pub mod vision;
 pub mod vjepa;
 pub mod vjepa_ckpt;
