@@ -4,6 +4,7 @@
 pub mod data;
 pub mod dora;
 pub mod eval;
+pub mod gate;
 pub mod graph;
 pub mod memory;
 pub mod operators;

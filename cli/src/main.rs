@@ -31,6 +31,11 @@ enum Cmd {
         #[command(flatten)]
         args: TrainArgs,
     },
+    /// Trigger gate: its evidence over a dataset and how often it fires.
+    Gate {
+        #[command(subcommand)]
+        cmd: GateCmd,
+    },
     /// Bidirectional memory bank: build bank files, evaluate alignment and retrieval.
     Memory {
         #[command(subcommand)]
@@ -115,6 +120,31 @@ enum TrainCmd {
         args: TrainArgs,
         #[arg(long)]
         bank: Option<PathBuf>,
+    },
+}
+
+#[derive(Subcommand)]
+enum GateCmd {
+    /// Quantiles of r_lat (with the true future as F_hat) and of the chunk's motion, and the firing rate at the thresholds.
+    Stats {
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value = "observation.images.corner4")]
+        view: String,
+        #[arg(long, default_value_t = 10)]
+        chunk: usize,
+        #[arg(long, default_value_t = 5)]
+        horizon: usize,
+        #[arg(long, default_value_t = 0.3)]
+        eta_lat: f32,
+        #[arg(long, default_value_t = 0.8)]
+        eta_p: f32,
+        #[arg(long, default_value_t = 0.8)]
+        eta_r: f32,
+        #[arg(long, default_value_t = 0.5)]
+        eta_g: f32,
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
 }
 
@@ -360,6 +390,10 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Memory { cmd: MemoryCmd::Bank { run, data, out, all, no_temporal, episode_offset } } => {
             unimpa::memory::bank(&run, &data, &out, all, no_temporal, episode_offset)
+        }
+        Cmd::Gate { cmd: GateCmd::Stats { data, view, chunk, horizon, eta_lat, eta_p, eta_r, eta_g, json } } => {
+            let th = unimpa_model::trigger::Thresholds { eta_lat, eta_p, eta_r, eta_g, eta_q: 0.0 };
+            unimpa::gate::stats(&unimpa::gate::StatsArgs { data: &data, view: &view, chunk, horizon, th, json: json.as_deref() })
         }
         Cmd::Memory { cmd: MemoryCmd::Info { preset } } => unimpa::memory::info(&preset),
         Cmd::Memory { cmd: MemoryCmd::Eval { run, data, out } } => {
