@@ -337,8 +337,9 @@ pub fn check_text(text: &str, file: &Path, dir: &Path, reg: &Registry) -> Vec<Di
 
 /// Rewrites a graph for a run: relative `path`s become absolute (so the
 /// graph can live anywhere), bare executable names are resolved on `PATH`
-/// (with `extra_bin` first), and `env` keys in `overrides` are set on every
-/// node that already declares them.
+/// (with `extra_bin` first), env values that are relative paths (`./`,
+/// `../`) are joined to the graph's directory, and `env` keys in
+/// `overrides` are set on every node that already declares them.
 pub fn derive_graph(
     text: &str,
     graph_dir: &Path,
@@ -361,6 +362,16 @@ pub fn derive_graph(
             }
         }
         if let Some(Value::Mapping(env)) = m.get_mut(Value::from("env")) {
+            // Relative file paths in env values are relative to the graph file.
+            for (_, v) in env.iter_mut() {
+                if let Value::String(s) = v {
+                    if s.starts_with("../") || s.starts_with("./") {
+                        let j = graph_dir.join(s.as_str());
+                        let abs = std::path::absolute(&j).unwrap_or(j);
+                        *v = Value::from(abs.to_string_lossy().to_string());
+                    }
+                }
+            }
             for (k, v) in overrides {
                 if env.contains_key(Value::from(k.as_str())) {
                     env.insert(Value::from(k.as_str()), Value::from(v.as_str()));

@@ -16,5 +16,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         memory_trainer::node::schema(),
         action_prior::ActionPriorNode::schema(),
         visual_memory::VisualMemoryNode::schema(),
+        trigger_gate::TriggerGate::schema(),
     ]
 }
