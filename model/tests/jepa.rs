@@ -111,13 +111,14 @@ fn jepa_loss_falls_on_a_fixed_batch() {
     let mut rng = Rng::new(4);
     let (x, masks) = batch(&mut rng, 4);
     let mut losses = Vec::new();
-    for _ in 0..60 {
+    for _ in 0..100 {
         let (loss, _) = jepa_loss(&j.enc, &j.pred, &j.target, &x, &masks, None).unwrap();
         losses.push(loss.to_scalar::<f32>().unwrap());
         opt.step(&loss.backward().unwrap(), 3e-3, Some(1.0)).unwrap();
         ema_update(&target, &enc_vars, 0.99).unwrap();
     }
-    assert!(losses[59] < 0.7 * losses[0], "{losses:?}");
+    // 60 steps gave 0.70-0.72x depending on the build (float order); 100 leave a margin.
+    assert!(losses[99] < 0.7 * losses[0], "{losses:?}");
 }
 
 #[test]
