@@ -70,8 +70,26 @@ pub enum TimeConditioning {
     Mlp,
 }
 
+/// UniMPA's World Expert (paper Sec. 3.1, Eq. expert_inputs): a third Gemma
+/// stream of `tokens` zero-initialised transition queries between the prefix
+/// and the action block, and the latent head h_lat onto V-JEPA space.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct WorldConfig {
+    /// The same architecture as the action expert (paper: 18 x 1024, 8 heads, FFN 4096).
+    pub expert: GemmaConfig,
+    /// N_w transition queries (paper: 16).
+    pub tokens: usize,
+    /// h_lat output per view: `latent_tokens x latent_dim` (paper: 16 x 1408;
+    /// `latent_tokens` must equal `tokens`: one transition token per latent token).
+    pub latent_views: usize,
+    pub latent_tokens: usize,
+    pub latent_dim: usize,
+}
+
 /// The pi0.5-style policy: vision tower + Gemma backbone (the VLM prefix)
-/// and a Gemma action expert that predicts the flow velocity.
+/// and a Gemma action expert that predicts the flow velocity; with `world`,
+/// the full UniMPA multi-stream model.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
@@ -100,6 +118,9 @@ pub struct PolicyConfig {
     pub denoise_steps: usize,
     #[serde(default = "default_theta")]
     pub rope_theta: f64,
+    /// The World Expert; `None` is the pi0.5 baseline (the paper's "General" row).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub world: Option<WorldConfig>,
 }
 
 fn default_state_bins() -> usize {
@@ -112,7 +133,7 @@ fn default_theta() -> f64 {
     10_000.0
 }
 
-pub const PRESETS: [&str; 3] = ["tiny", "small", "paper"];
+pub const PRESETS: [&str; 6] = ["tiny", "small", "paper", "unimpa-tiny", "unimpa-small", "unimpa-paper"];
 
 fn gemma(width: usize, depth: usize, mlp_dim: usize, num_heads: usize, num_kv_heads: usize, head_dim: usize) -> GemmaConfig {
     GemmaConfig { width, depth, mlp_dim, num_heads, num_kv_heads, head_dim, rms_eps: 1e-6 }
@@ -141,7 +162,28 @@ impl PolicyConfig {
             time_conditioning: TimeConditioning::AdaRms,
             denoise_steps: 10,
             rope_theta: 10_000.0,
+            world: None,
         };
+        if let Some(base_name) = name.strip_prefix("unimpa-") {
+            // The baseline preset plus a World Expert shaped like its action
+            // expert, 16 transition queries, h_lat onto the V-JEPA features
+            // of each view (paper: ViT-g 16 x 1408; small/tiny: vjepa-small 16 x 128 / tiny 4 x 64).
+            let mut c = Self::preset(base_name)?;
+            let (tokens, dim) = match base_name {
+                "paper" => (16, 1408),
+                "small" => (16, 128),
+                _ => (4, 64),
+            };
+            c.preset = name.into();
+            c.world = Some(WorldConfig {
+                expert: c.action_expert.clone(),
+                tokens,
+                latent_views: c.views,
+                latent_tokens: tokens,
+                latent_dim: dim,
+            });
+            return Ok(c);
+        }
         Ok(match name {
             "tiny" => {
                 base("tiny", vision(32, 16, 32, 1, 64, 2), gemma(32, 2, 64, 2, 1, 16), gemma(24, 2, 48, 2, 1, 16), 2, 512, 8, 4)
@@ -232,6 +274,21 @@ impl PolicyConfig {
         }
         if self.state_encoding == StateEncoding::PrefixTokens && self.state_bins >= self.vocab_size {
             anyhow::bail!("key 'state_bins' ({}) must be below 'vocab_size' ({})", self.state_bins, self.vocab_size);
+        }
+        if let Some(w) = &self.world {
+            let e = &w.expert;
+            if (b.depth, b.num_heads, b.num_kv_heads, b.head_dim) != (e.depth, e.num_heads, e.num_kv_heads, e.head_dim) {
+                anyhow::bail!(
+                    "keys 'world.expert.depth/num_heads/num_kv_heads/head_dim' must equal the backbone's ({} {} {} {}): the streams share one attention per layer",
+                    b.depth, b.num_heads, b.num_kv_heads, b.head_dim
+                );
+            }
+            if w.tokens == 0 || w.latent_tokens != w.tokens || w.latent_views == 0 || w.latent_dim == 0 {
+                anyhow::bail!(
+                    "key 'world': tokens ({}) must be >= 1 and equal latent_tokens ({}); latent_views ({}) and latent_dim ({}) >= 1",
+                    w.tokens, w.latent_tokens, w.latent_views, w.latent_dim
+                );
+            }
         }
         for (k, n) in
             [("views", self.views), ("chunk", self.chunk), ("action_dim", self.action_dim), ("denoise_steps", self.denoise_steps)]

@@ -46,7 +46,7 @@ pub mod vision;
 pub mod vjepa;
 pub mod vjepa_ckpt;
 
-pub use config::{GemmaConfig, PolicyConfig, StateEncoding, TimeConditioning, VisionConfig};
+pub use config::{GemmaConfig, PolicyConfig, StateEncoding, TimeConditioning, VisionConfig, WorldConfig};
 pub use multistream::{KvCache, MultiStream, Stream, StreamTokens};
 pub use policy::{Observation, Policy};
 pub use rng::Rng;

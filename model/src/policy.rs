@@ -24,9 +24,12 @@ use candle_nn::{Embedding, Linear, VarBuilder};
 pub const PREFIX_BLOCK: u32 = 0;
 /// Block index of the action tokens in the baseline (UniMPA puts world tokens between).
 pub const ACTION_BLOCK: u32 = 1;
-/// Stream index of the backbone / the action expert in [`MultiStream`].
+/// Block of the world tokens (UniMPA): prefix < world < action (appendix block mask).
+pub const WORLD_BLOCK: u32 = 1;
+/// Stream index of the backbone / the action expert / the World Expert in [`MultiStream`].
 pub const BACKBONE: usize = 0;
 pub const ACTION_EXPERT: usize = 1;
+pub const WORLD_EXPERT: usize = 2;
 
 /// One batch of observations, already normalised.
 #[derive(Debug, Clone)]
@@ -63,6 +66,15 @@ pub struct Policy {
     action_out_proj: Linear,
     time: TimeMlp,
     state_proj: Option<Linear>,
+    world: Option<WorldParts>,
+}
+
+/// The World Expert's own parameters besides its stream: the zero-initialised
+/// transition queries and the per-view latent head h_lat.
+#[derive(Debug, Clone)]
+struct WorldParts {
+    queries: Tensor,
+    latent_head: Vec<crate::memory::Mlp>,
 }
 
 impl Policy {
@@ -81,8 +93,21 @@ impl Policy {
         let ada = cfg.time_conditioning == TimeConditioning::AdaRms;
         let backbone = Stream::new(&cfg.backbone, None, false, lm)?;
         let expert = Stream::new(&cfg.action_expert, ada.then_some(wa), true, pg.pp("gemma_expert.model"))?;
-        let max_pos = cfg.prefix_len() + cfg.suffix_len() + 64;
-        let transformer = MultiStream::new(vec![backbone, expert], cfg.rope_theta, max_pos, vb.device())?;
+        let mut streams = vec![backbone, expert];
+        let mut world = None;
+        if let Some(w) = &cfg.world {
+            streams.push(Stream::new(&w.expert, None, true, pg.pp("world_expert.model"))?);
+            let ww = w.expert.width;
+            world = Some(WorldParts {
+                // Eq. expert_inputs: the transition queries start at zero.
+                queries: vb.get_with_hints((w.tokens, ww), "world_queries", candle_nn::Init::Const(0.0))?,
+                latent_head: (0..w.latent_views)
+                    .map(|v| crate::memory::Mlp::new(ww, ww, w.latent_dim, vb.pp(format!("latent_head.{v}"))))
+                    .collect::<Result<_>>()?,
+            });
+        }
+        let max_pos = cfg.prefix_len() + cfg.world.as_ref().map_or(0, |w| w.tokens) + cfg.suffix_len() + 64;
+        let transformer = MultiStream::new(streams, cfg.rope_theta, max_pos, vb.device())?;
         let time = if ada {
             TimeMlp::Ada {
                 mlp_in: linear(wa, wa, true, vb.pp("time_mlp_in"))?,
@@ -108,7 +133,47 @@ impl Policy {
             action_out_proj: linear(wa, cfg.action_dim, true, vb.pp("action_out_proj"))?,
             time,
             state_proj,
+            world,
         })
+    }
+
+    /// The action tokens' block: after the world tokens when there are any.
+    pub fn action_block(&self) -> u32 {
+        if self.world.is_some() {
+            WORLD_BLOCK + 1
+        } else {
+            ACTION_BLOCK
+        }
+    }
+
+    pub fn has_world(&self) -> bool {
+        self.world.is_some()
+    }
+
+    /// The N_w transition queries for a batch of `b` (world stream tokens).
+    pub fn embed_world(&self, b: usize) -> Result<Option<StreamTokens>> {
+        let Some(w) = &self.world else { return Ok(None) };
+        let (n, d) = w.queries.dims2()?;
+        let x = w.queries.unsqueeze(0)?.broadcast_as((b, n, d))?.contiguous()?;
+        Ok(Some(StreamTokens { stream: WORLD_EXPERT, x, blocks: vec![WORLD_BLOCK; n], valid: None, cond: None }))
+    }
+
+    /// Runs the World Expert once on the prefix cache (the `world-expert`
+    /// operator's step): transition tokens Z_tr [B, N_w, w] and the cache
+    /// the action expert reads at every Euler step (prefix + world K/V).
+    /// The baseline returns the prefix cache unchanged and no Z_tr.
+    pub fn world_step(&self, prefix: &KvCache) -> Result<(Option<Tensor>, KvCache)> {
+        let Some(tokens) = self.embed_world(prefix.batch())? else { return Ok((None, prefix.clone())) };
+        let out = self.transformer.forward(&[tokens], Some(prefix))?;
+        let z = out.hidden.into_iter().next().flatten();
+        Ok((z, prefix.concat(&out.kv)?))
+    }
+
+    /// h_lat: Z_tr [B, N_w, w] -> predicted V-JEPA features F_hat [B, V, N_v, d_f].
+    pub fn latent(&self, z_tr: &Tensor) -> Result<Tensor> {
+        let Some(w) = &self.world else { candle_core::bail!("latent head: this policy has no World Expert") };
+        let per_view = w.latent_head.iter().map(|h| h.forward(z_tr)).collect::<Result<Vec<_>>>()?;
+        Tensor::stack(&per_view, 1)
     }
 
     /// Prefix tokens: image tokens of every view, instruction, (pi0.5) state tokens.
@@ -159,6 +224,11 @@ impl Policy {
         Ok(self.transformer.forward(&[self.embed_prefix(obs)?], None)?.kv)
     }
 
+    /// The cache the denoiser reads: prefix K/V, plus the world K/V for UniMPA.
+    pub fn plan_cache(&self, obs: &Observation) -> Result<KvCache> {
+        Ok(self.world_step(&self.prefix_cache(obs)?)?.1)
+    }
+
     /// Action-block tokens for noisy actions `x` [B, K, D] at flow time `rho` [B].
     pub fn embed_suffix(&self, state: &Tensor, x: &Tensor, rho: &Tensor) -> Result<StreamTokens> {
         let c = &self.cfg;
@@ -181,7 +251,7 @@ impl Policy {
             tokens = Tensor::cat(&[&st, &tokens], 1)?;
         }
         let t = tokens.dim(1)?;
-        Ok(StreamTokens { stream: ACTION_EXPERT, x: tokens, blocks: vec![ACTION_BLOCK; t], valid: None, cond })
+        Ok(StreamTokens { stream: ACTION_EXPERT, x: tokens, blocks: vec![self.action_block(); t], valid: None, cond })
     }
 
     fn head(&self, hidden: Option<&Tensor>) -> Result<Tensor> {
@@ -199,8 +269,21 @@ impl Policy {
 
     /// Velocity from one joint forward of prefix and action block (training; parity reference).
     pub fn velocity_full(&self, obs: &Observation, x: &Tensor, rho: &Tensor) -> Result<Tensor> {
-        let out = self.transformer.forward(&[self.embed_prefix(obs)?, self.embed_suffix(&obs.state, x, rho)?], None)?;
-        self.head(out.hidden[1].as_ref())
+        Ok(self.forward_full(obs, x, rho)?.0)
+    }
+
+    /// One joint forward of prefix, world tokens (UniMPA) and action block:
+    /// (velocity [B, K, D], Z_tr [B, N_w, w] when there is a World Expert).
+    pub fn forward_full(&self, obs: &Observation, x: &Tensor, rho: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        let mut inputs = vec![self.embed_prefix(obs)?];
+        if let Some(w) = self.embed_world(obs.batch()?)? {
+            inputs.push(w);
+        }
+        inputs.push(self.embed_suffix(&obs.state, x, rho)?);
+        let out = self.transformer.forward(&inputs, None)?;
+        let n = out.hidden.len();
+        let z = if n == 3 { out.hidden[1].clone() } else { None };
+        Ok((self.head(out.hidden[n - 1].as_ref())?, z))
     }
 
     fn euler(&self, noise: &Tensor, mut velocity: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>) -> Result<Tensor> {
@@ -229,10 +312,31 @@ impl Policy {
     /// Flow-matching loss (Eq. action_flow_loss): `|| v(x_rho, rho) - (eps - A) ||^2`, mean over
     /// batch, chunk and action dims. `actions`, `noise` [B, K, D]; `rho` [B].
     pub fn flow_loss(&self, obs: &Observation, actions: &Tensor, noise: &Tensor, rho: &Tensor) -> Result<Tensor> {
+        Ok(self.unimpa_loss(obs, actions, noise, rho, None)?.0)
+    }
+
+    /// Stage-2 terms: (L_act, L_lat). `noise` is the flow source (eps, or
+    /// eps + lambda_p P_a for prototype-biased flow); with `future` V-JEPA
+    /// features [B, V, N_v, d_f] of the frame at t + Delta, L_lat = the mean
+    /// squared error of h_lat(Z_tr) to them (stop-gradient targets).
+    pub fn unimpa_loss(
+        &self,
+        obs: &Observation,
+        actions: &Tensor,
+        noise: &Tensor,
+        rho: &Tensor,
+        future: Option<&Tensor>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let r = rho.reshape((rho.dim(0)?, 1, 1))?;
         let x = (noise.broadcast_mul(&r)? + actions.broadcast_mul(&(r.neg()? + 1.0)?)?)?;
         let u = (noise - actions)?;
-        let v = self.velocity_full(obs, &x, rho)?;
-        (v - u)?.sqr()?.mean_all()
+        let (v, z) = self.forward_full(obs, &x, rho)?;
+        let l_act = (v - u)?.sqr()?.mean_all()?;
+        let l_lat = match (future, z) {
+            (Some(f), Some(z)) => Some((self.latent(&z)? - f.detach())?.sqr()?.mean_all()?),
+            (Some(_), None) => candle_core::bail!("L_lat needs a World Expert (a unimpa-* preset)"),
+            (None, _) => None,
+        };
+        Ok((l_act, l_lat))
     }
 }

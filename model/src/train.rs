@@ -19,8 +19,9 @@ pub fn sorted_vars(vm: &VarMap) -> Vec<(String, Var)> {
 }
 
 /// Seeded re-initialisation (candle's CPU init is not seedable): matrices
-/// uniform in +-1/sqrt(fan_in), embeddings N(0, 0.02), biases 0; other 1-D
-/// vectors (norm weights) keep their constant init.
+/// uniform in +-1/sqrt(fan_in), embeddings N(0, 0.02), biases and the World
+/// Expert's transition queries 0; other 1-D vectors (norm weights) keep
+/// their constant init.
 pub fn seeded_init(vm: &VarMap, seed: u64) -> candle_core::Result<()> {
     let mut rng = Rng::new(seed);
     for (name, var) in sorted_vars(vm) {
@@ -28,7 +29,10 @@ pub fn seeded_init(vm: &VarMap, seed: u64) -> candle_core::Result<()> {
         let dims = shape.dims();
         let n = shape.elem_count();
         let vals: Option<Vec<f32>> = if dims.len() >= 2 {
-            if name.contains("embed_tokens") || name.contains("position_embedding") {
+            if name.ends_with("world_queries") {
+                // UniMPA's transition queries start at zero (Eq. expert_inputs).
+                Some(vec![0.0; n])
+            } else if name.contains("embed_tokens") || name.contains("position_embedding") {
                 Some((0..n).map(|_| (rng.normal() * 0.02) as f32).collect())
             } else {
                 let fan_in: usize = dims[1..].iter().product();

@@ -282,3 +282,114 @@ fn tokenizer_is_deterministic_and_pads() {
     let s = unimpa_model::tokenizer::state_tokens(&[-1.0, 0.0, 0.999, 5.0, f32::NAN], 256, 1000);
     assert_eq!(s, vec![1000, 1128, 1255, 1255, 1128]);
 }
+
+/// UniMPA's World Expert: the block mask keeps world tokens blind to the
+/// action tokens, the once-per-plan world step + cached denoising equals the
+/// full recompute, the queries start at zero and every variable (queries,
+/// world stream, latent head included) gets a gradient from L_act + L_lat.
+#[test]
+fn world_expert_block_mask_caching_and_gradients() {
+    let cfg = PolicyConfig::preset("unimpa-tiny").unwrap();
+    let w = cfg.world.clone().unwrap();
+    let (vm, p) = build(&cfg, 21);
+    assert_eq!(p.action_block(), 2);
+    let names: Vec<String> = train::sorted_vars(&vm).into_iter().map(|(n, _)| n).collect();
+    let q = train::sorted_vars(&vm).into_iter().find(|(n, _)| n == "world_queries").unwrap().1;
+    assert_eq!(q.dims(), &[w.tokens, w.expert.width]);
+    assert_eq!(q.as_tensor().abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    assert!(names.iter().any(|n| n.starts_with("paligemma_with_expert.world_expert.model.layers.1.")));
+    let o = obs(&cfg, 2, 22);
+    let rho = Tensor::from_vec(vec![0.3f32, 0.8], 2, &Device::Cpu).unwrap();
+    let (x1, x2) = (randn((2, cfg.chunk, cfg.action_dim), 1), randn((2, cfg.chunk, cfg.action_dim), 2));
+    let (v1, z1) = p.forward_full(&o, &x1, &rho).unwrap();
+    let (v2, z2) = p.forward_full(&o, &x2, &rho).unwrap();
+    let (z1, z2) = (z1.unwrap(), z2.unwrap());
+    assert_eq!(max_abs_diff(&z1, &z2), 0.0, "world tokens saw the action tokens");
+    assert!(max_abs_diff(&v1, &v2) > 1e-4);
+    // Another observation moves the world tokens.
+    let (_, z3) = p.forward_full(&obs(&cfg, 2, 23), &x1, &rho).unwrap();
+    assert!(max_abs_diff(&z1, &z3.unwrap()) > 1e-4);
+    // World step once on the prefix cache == the joint forward; cached sampling == uncached.
+    let (zs, cache) = p.world_step(&p.prefix_cache(&o).unwrap()).unwrap();
+    assert!(max_abs_diff(&zs.unwrap(), &z1) < 1e-5);
+    assert_eq!(cache.len(), cfg.prefix_len() + w.tokens);
+    let noise = randn((2, cfg.chunk, cfg.action_dim), 3);
+    let a = p.sample(&cache, &o.state, &noise).unwrap();
+    let b = p.sample_uncached(&o, &noise).unwrap();
+    assert!(max_abs_diff(&a, &b) < 1e-5, "cached {}", max_abs_diff(&a, &b));
+    // h_lat onto V-JEPA space; L_act + L_lat trains every variable.
+    let f_hat = p.latent(&z1).unwrap();
+    assert_eq!(f_hat.dims(), &[2, w.latent_views, w.latent_tokens, w.latent_dim]);
+    let future = randn((2 * w.latent_views, w.latent_tokens, w.latent_dim), 4)
+        .reshape((2, w.latent_views, w.latent_tokens, w.latent_dim))
+        .unwrap();
+    let actions = randn((2, cfg.chunk, cfg.action_dim), 5);
+    let missing = |p: &Policy| {
+        let (l_act, l_lat) = p.unimpa_loss(&o, &actions, &noise, &rho, Some(&future)).unwrap();
+        let grads = (&l_act + &l_lat.unwrap()).unwrap().backward().unwrap();
+        let mut none = Vec::new();
+        for (name, var) in train::sorted_vars(&vm) {
+            match grads.get(var.as_tensor()) {
+                Some(g) if g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0 => {}
+                _ => none.push(name),
+            }
+        }
+        (none, grads)
+    };
+    // At zero queries the first world layer's input projections see a zero
+    // input, so exactly they get a zero gradient; the queries themselves do.
+    let (none, grads) = missing(&p);
+    assert!(none.iter().all(|n| n.starts_with("paligemma_with_expert.world_expert.model.layers.0.")), "{none:?}");
+    assert!(grads.get(q.as_tensor()).is_some());
+    let mut opt = train::AdamW::new(&vm, 0.9, 0.95, 1e-8, 0.0).unwrap();
+    opt.step(&grads, 1e-3, Some(1.0)).unwrap();
+    let (none, _) = missing(&p);
+    assert!(none.is_empty(), "no gradient after one step for {none:?}");
+    let (_, l_lat) = p.unimpa_loss(&o, &actions, &noise, &rho, Some(&future)).unwrap();
+    let l_lat = l_lat.unwrap();
+    // L_lat alone reaches the world stream but not the action expert's head.
+    let g = l_lat.backward().unwrap();
+    let head = train::sorted_vars(&vm).into_iter().find(|(n, _)| n == "action_out_proj.weight").unwrap().1;
+    assert!(g.get(head.as_tensor()).is_none());
+    assert!(g.get(q.as_tensor()).is_some());
+    // The baseline has no world: its plan cache is the prefix cache.
+    let base = PolicyConfig::preset("tiny").unwrap();
+    let (_, bp) = build(&base, 21);
+    let ob = obs(&base, 1, 9);
+    assert_eq!(bp.plan_cache(&ob).unwrap().len(), base.prefix_len());
+    assert!(!bp.has_world() && bp.action_block() == 1);
+}
+
+#[test]
+fn world_expert_config_sizes_and_errors() {
+    // unimpa-paper: the World Expert has the action expert's architecture, 16 queries, h_lat -> 16 x 1408 per view.
+    let c = PolicyConfig::preset("unimpa-paper").unwrap();
+    let w = c.world.as_ref().unwrap();
+    assert_eq!((w.expert.depth, w.expert.width, w.expert.num_heads, w.expert.mlp_dim), (18, 1024, 8, 4096));
+    assert_eq!((w.tokens, w.latent_tokens, w.latent_dim, w.latent_views), (16, 16, 1408, c.views));
+    let shapes = unimpa_model::policy_parameters(&c).unwrap();
+    let count = |prefix: &str| {
+        shapes.iter().filter(|(n, _)| n.starts_with(prefix)).map(|(_, s)| s.iter().product::<usize>()).sum::<usize>()
+    };
+    let world = count("paligemma_with_expert.world_expert.");
+    // The action expert's layers, with plain RMSNorm weights (37 x 1024: two
+    // per layer + the final norm) instead of its adaptive-norm dense layers.
+    let ada: usize = shapes
+        .iter()
+        .filter(|(n, _)| n.starts_with("paligemma_with_expert.gemma_expert.") && n.contains("norm.dense"))
+        .map(|(_, s)| s.iter().product::<usize>())
+        .sum();
+    assert!(world > 300_000_000, "{world}");
+    assert_eq!(world + ada, count("paligemma_with_expert.gemma_expert.") + 37 * 1024);
+    assert_eq!(count("world_queries"), 16 * 1024);
+    // A world expert that cannot share the attention is refused by key.
+    let mut bad = PolicyConfig::preset("unimpa-tiny").unwrap();
+    bad.world.as_mut().unwrap().expert.depth = 1;
+    assert!(bad.validate().unwrap_err().to_string().contains("world.expert.depth"));
+    let mut bad = PolicyConfig::preset("unimpa-tiny").unwrap();
+    bad.world.as_mut().unwrap().latent_tokens = 3;
+    assert!(bad.validate().unwrap_err().to_string().contains("latent_tokens"));
+    // The baseline presets serialise without a 'world' key (old checkpoints' configs still equal).
+    let y = serde_yaml::to_string(&PolicyConfig::preset("small").unwrap()).unwrap();
+    assert!(!y.contains("world"));
+}

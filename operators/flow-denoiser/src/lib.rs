@@ -97,7 +97,10 @@ impl FlowDenoiser {
             x1.iter_mut().zip(p).for_each(|(x, p)| *x += l * p);
         }
         let noise = Tensor::from_vec(x1, (1, m.chunk, m.action_dim), &self.dev)?;
-        let a = self.run.policy.sample(cache, state, &noise)?;
+        // UniMPA: the World Expert runs once per plan on the prefix cache and
+        // its K/V join the cache every Euler step reads (baseline: unchanged).
+        let (_, cache) = self.run.policy.world_step(cache)?;
+        let a = self.run.policy.sample(&cache, state, &noise)?;
         let v = a.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|x| !x.is_finite()) {
             bail!("denoised chunk for episode {episode} step {step} is not finite; not sent");
