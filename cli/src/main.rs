@@ -174,6 +174,18 @@ enum MemoryCmd {
         #[arg(long, default_value_t = 0)]
         episode_offset: u64,
     },
+    /// Per-frame action priors of a dataset (own episode left out of the retrieval), for stage-2 training.
+    Priors {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        bank: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        /// Default: <data>/features/prior-<memory id>.safetensors
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Alignment and retrieval on held-out episodes: one or more NAME=RUN_DIR:BANK_FILE; figures from the first.
     Eval {
         #[arg(long, required = true, num_args = 1..)]
@@ -394,6 +406,9 @@ fn main() -> anyhow::Result<()> {
         Cmd::Gate { cmd: GateCmd::Stats { data, view, chunk, horizon, eta_lat, eta_p, eta_r, eta_g, json } } => {
             let th = unimpa_model::trigger::Thresholds { eta_lat, eta_p, eta_r, eta_g, eta_q: 0.0 };
             unimpa::gate::stats(&unimpa::gate::StatsArgs { data: &data, view: &view, chunk, horizon, th, json: json.as_deref() })
+        }
+        Cmd::Memory { cmd: MemoryCmd::Priors { run, bank, data, out } } => {
+            unimpa::memory::priors(&run, &bank, &data, out.as_deref())
         }
         Cmd::Memory { cmd: MemoryCmd::Info { preset } } => unimpa::memory::info(&preset),
         Cmd::Memory { cmd: MemoryCmd::Eval { run, data, out } } => {

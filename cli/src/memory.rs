@@ -246,3 +246,42 @@ pub fn info(preset: &str) -> anyhow::Result<()> {
     println!("  {:<32} {:>12}", "total", parts.values().sum::<usize>());
     Ok(())
 }
+
+/// `unimpa memory priors`: the per-frame action priors of a dataset for stage-2 training.
+pub fn priors(run: &Path, bank_path: &Path, data: &Path, out: Option<&Path>) -> anyhow::Result<()> {
+    use memory_trainer::{frame_priors, prior_path, save_priors, LoadedMemory, MemoryData, Stage1Config};
+    use unimpa_model::retrieval::{Mode, Window};
+    let cfg = Stage1Config::load(&run.join(memory_trainer::files::CONFIG))?;
+    let mem = LoadedMemory::load(run, &candle_core::Device::Cpu)?;
+    let md = MemoryData::open(data, &mem.cfg, &cfg.data)?;
+    let bank = unimpa_model::bank::Bank::open(bank_path)?;
+    if bank.header.encoders != mem.id {
+        anyhow::bail!("{}: made by encoders {}, the run has {}", bank_path.display(), bank.header.encoders, mem.id);
+    }
+    let t0 = Instant::now();
+    let mode = Mode::CoarseToFine { tau: mem.cfg.tau as f32, window: Window::Causal(mem.cfg.causal_history) };
+    let p = frame_priors(&mem, &bank, &md, mode)?;
+    // How close the priors are to the chunks they stand in for (normalised L1).
+    let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);
+    let mut l1 = 0f64;
+    for (ep, &(from, to, _)) in md.episodes.iter().enumerate() {
+        for t in 0..to - from {
+            let truth = md.chunk(ep, t, false);
+            let mut pr = p[(from + t) * k * d..(from + t + 1) * k * d].to_vec();
+            for row in pr.chunks_exact_mut(d) {
+                mem.norm.normalize(row);
+            }
+            l1 += truth.iter().zip(&pr).map(|(a, b)| f64::from((a - b).abs())).sum::<f64>() / (k * d) as f64;
+        }
+    }
+    let frames = p.len() / (k * d);
+    let path = out.map(Path::to_path_buf).unwrap_or_else(|| prior_path(data, &mem));
+    save_priors(&path, p, &mem, &bank)?;
+    println!(
+        "priors {}: {frames} frames x [{k}, {d}], own episode left out of the retrieval, L1 to A_t {:.4} (normalised), {:.1} s",
+        path.display(),
+        l1 / frames.max(1) as f64,
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(())
+}

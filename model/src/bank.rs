@@ -402,6 +402,11 @@ impl Bank {
         self.keys(dir).retrieve(q, mode).map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))
     }
 
+    /// [`Bank::retrieve`] leaving out every entry of episode `exclude`.
+    pub fn retrieve_excluding(&self, dir: Direction, q: &[f32], mode: Mode, exclude: u64) -> anyhow::Result<Vec<(usize, f32)>> {
+        self.keys(dir).retrieve_excluding(q, mode, exclude).map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))
+    }
+
     /// `sum_j w_j u_j` over the values of direction `dir`.
     pub fn pool(&self, dir: Direction, weights: &[(usize, f32)]) -> Vec<f32> {
         let l = self.header.layout;

@@ -188,6 +188,26 @@ impl KeyIndex {
         self.weights_from(&self.similarities(q), mode)
     }
 
+    /// [`KeyIndex::retrieve`] with every entry of episode `exclude` left out
+    /// (training-time retrieval for a frame whose own episode is in the bank).
+    pub fn retrieve_excluding(&self, q: &[f32], mode: Mode, exclude: u64) -> Result<Vec<(usize, f32)>, String> {
+        if q.len() != self.dim {
+            return Err(format!("query has {} values, keys have {}", q.len(), self.dim));
+        }
+        let mut sims = self.similarities(q);
+        let mut left = sims.len();
+        for &(id, start, end) in &self.episodes {
+            if id == exclude {
+                sims[start..end].iter_mut().for_each(|s| *s = f32::NEG_INFINITY);
+                left -= end - start;
+            }
+        }
+        if left == 0 {
+            return Err(format!("retrieval excluding episode {exclude}: no other entries in the bank"));
+        }
+        self.weights_from(&sims, mode)
+    }
+
     /// Similarities of `n` queries (`qs`: `n x dim`) in one pass over the keys:
     /// each key row is read once and dotted with every query (the queries stay
     /// in cache), the bank split across the cores. Row `i` of the result is

@@ -99,6 +99,38 @@ struct TrainFile {
     #[serde(default)]
     data: DataConfig,
     train: OptimConfig,
+    #[serde(default)]
+    stage2: Option<Stage2Config>,
+}
+
+/// UniMPA stage 2 (paper Sec. 3.5, L_UniMPA = L_act + lambda_lat L_lat (+
+/// lambda_pix L_pix)): the frozen V-JEPA features of the frame at t + Delta
+/// supervise h_lat(Z_tr), and the memory's per-frame priors bias the flow
+/// source, `eps_tilde = eps + lambda_p P_a`. Needs a `unimpa-*` model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Stage2Config {
+    /// Paper: 1.0 (LIBERO), 0.01 (the others).
+    #[serde(default = "default_lambda")]
+    pub lambda_lat: f64,
+    /// Delta, in frames.
+    #[serde(default = "default_horizon")]
+    pub horizon: usize,
+    /// Feature cache model id (`<dataset>/features/vjepa-<id>`); the only one when unset.
+    #[serde(default)]
+    pub features: Option<String>,
+    /// Per-frame priors file (`unimpa memory priors`); none = plain Gaussian source.
+    #[serde(default)]
+    pub prior: Option<std::path::PathBuf>,
+    #[serde(default = "default_lambda")]
+    pub lambda_p: f64,
+}
+
+fn default_lambda() -> f64 {
+    1.0
+}
+fn default_horizon() -> usize {
+    5
 }
 
 /// The resolved config, saved as `<run>/config.yml` (and in the checkpoint).
@@ -108,13 +140,15 @@ pub struct TrainConfig {
     pub model: PolicyConfig,
     pub data: DataConfig,
     pub train: OptimConfig,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub stage2: Option<Stage2Config>,
 }
 
 impl TrainConfig {
     pub fn from_yaml_str(text: &str, origin: &str) -> anyhow::Result<Self> {
         let f: TrainFile = serde_yaml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         let model = PolicyConfig::from_yaml_value(f.model, &format!("{origin}: key 'model'"))?;
-        let c = TrainConfig { model, data: f.data, train: f.train };
+        let c = TrainConfig { model, data: f.data, train: f.train, stage2: f.stage2 };
         c.validate().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         Ok(c)
     }
@@ -144,6 +178,14 @@ impl TrainConfig {
         }
         if !matches!(self.data.norm.as_str(), "mean_std" | "quantile") {
             anyhow::bail!("key 'data.norm' = {:?}: expected mean_std or quantile", self.data.norm);
+        }
+        if let Some(s2) = &self.stage2 {
+            if self.model.world.is_none() {
+                anyhow::bail!("key 'stage2' needs a model with a World Expert (key 'model.preset': unimpa-tiny / unimpa-small / unimpa-paper)");
+            }
+            if !(s2.lambda_lat.is_finite() && s2.lambda_lat >= 0.0 && s2.lambda_p.is_finite() && s2.lambda_p >= 0.0) {
+                anyhow::bail!("keys 'stage2.lambda_lat' / 'stage2.lambda_p' must be numbers >= 0");
+            }
         }
         Ok(())
     }
@@ -241,5 +283,6 @@ pub fn tiny_train_config() -> TrainConfig {
             log_every: 1,
             checkpoint_every: 10,
         },
+        stage2: None,
     }
 }

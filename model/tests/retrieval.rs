@@ -168,3 +168,30 @@ fn batched_queries_equal_single_queries() {
     }
     assert!(idx.retrieve_batch(&qs[..d + 1], Mode::Nearest).is_err());
 }
+
+#[test]
+fn excluding_an_episode_retrieves_from_the_others() {
+    let d = 8;
+    let mut rng = unimpa_model::Rng::new(12);
+    let mut idx = KeyIndex::new(d);
+    let keys: Vec<Vec<f32>> = (0..3).map(|_| rng.normals(5 * d)).collect();
+    for (e, k) in keys.iter().enumerate() {
+        idx.push_episode(10 + e as u64, k).unwrap();
+    }
+    let q = &keys[1][2 * d..3 * d]; // entry 2 of episode 11 itself
+    let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
+    assert_eq!(idx.retrieve(q, Mode::Nearest).unwrap(), vec![(7, 1.0)]);
+    let w = idx.retrieve_excluding(q, mode, 11).unwrap();
+    assert!(w.iter().all(|(j, _)| !(5..10).contains(j)), "{w:?}");
+    assert!((w.iter().map(|x| x.1).sum::<f32>() - 1.0).abs() < 1e-5);
+    // The same as retrieving from a bank without that episode (indices shifted).
+    let mut other = KeyIndex::new(d);
+    other.push_episode(10, &keys[0]).unwrap();
+    other.push_episode(12, &keys[2]).unwrap();
+    let want: Vec<(usize, f32)> =
+        other.retrieve(q, mode).unwrap().into_iter().map(|(j, w)| (if j >= 5 { j + 5 } else { j }, w)).collect();
+    assert_eq!(w, want);
+    let mut single = KeyIndex::new(d);
+    single.push_episode(4, &keys[0]).unwrap();
+    assert!(single.retrieve_excluding(q, mode, 4).is_err());
+}

@@ -62,6 +62,8 @@ impl Operator for DatasetLoader {
                 bb.push("images", &[b, v, s, s, 3], &raw.images)?;
                 bb.push("state", &[b, sd], &raw.state)?;
                 bb.push("actions", &[b, k, d], &raw.actions)?;
+                let frames: Vec<i64> = raw.frames.iter().map(|&f| f as i64).collect();
+                bb.push("frames", &[b], &frames)?;
                 let mut p = MetadataParameters::new();
                 p.insert("batch".into(), Parameter::Integer(n));
                 p.insert("instructions".into(), Parameter::ListString(raw.instructions.clone()));

@@ -859,3 +859,70 @@ impl MemoryData {
         (self.features[f * fl..(f + 1) * fl].to_vec(), self.frame_patches(f).to_vec())
     }
 }
+
+/// Per-frame action priors P_a `[frames, K, D]` (raw units) for stage-2
+/// training: for every frame, `H_t` -> g_a -> retrieval from `bank` with the
+/// frame's own episode left out (so the prior never contains the chunk it is
+/// trained toward; at deployment the running episode is not in the bank
+/// either) -> the Action Proposer.
+pub fn frame_priors(
+    mem: &LoadedMemory,
+    bank: &Bank,
+    data: &MemoryData,
+    mode: unimpa_model::retrieval::Mode,
+) -> anyhow::Result<Vec<f32>> {
+    use unimpa_model::bank::Direction;
+    let c = &mem.cfg;
+    let (m, d, k) = (c.history, c.action_dim, c.chunk);
+    let dev = Device::Cpu;
+    let frames = data.episodes.last().map_or(0, |e| e.1);
+    let mut out = vec![0f32; frames * k * d];
+    let bar = indicatif::ProgressBar::new(data.episodes.len() as u64);
+    for (ep, &(from, to, id)) in data.episodes.iter().enumerate() {
+        bar.inc(1);
+        let n = to - from;
+        let hist: Vec<f32> = (0..n).flat_map(|t| data.history(ep, t)).collect();
+        let h = Tensor::from_vec(hist, (n, m, d), &dev)?;
+        let keys = mem.model.encoders.action_key(&h)?.to_vec2::<f32>()?;
+        let mut pooled = Vec::with_capacity(n * m * c.d_m);
+        for q in &keys {
+            let w = bank.retrieve_excluding(Direction::Action, q, mode, id)?;
+            pooled.extend(bank.pool(Direction::Action, &w));
+        }
+        let ubar = Tensor::from_vec(pooled, (n, m, c.d_m), &dev)?;
+        let mut p = mem.model.proposer.forward(&h, &ubar)?.flatten_all()?.to_vec1::<f32>()?;
+        for row in p.chunks_exact_mut(d) {
+            mem.norm.unnormalize(row);
+        }
+        if p.iter().any(|v| !v.is_finite()) {
+            bail!("episode {id}: non-finite prior");
+        }
+        out[from * k * d..to * k * d].copy_from_slice(&p);
+    }
+    bar.finish();
+    Ok(out)
+}
+
+/// Where [`frame_priors`] of a memory run are cached in a dataset.
+pub fn prior_path(dataset: &Path, mem: &LoadedMemory) -> PathBuf {
+    dataset.join("features").join(format!("prior-{}.safetensors", mem.id))
+}
+
+/// Writes the priors file (`prior` `[frames, K, D]`, metadata naming the memory and bank).
+pub fn save_priors(path: &Path, priors: Vec<f32>, mem: &LoadedMemory, bank: &Bank) -> anyhow::Result<()> {
+    let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);
+    let frames = priors.len() / (k * d).max(1);
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    let t = Tensor::from_vec(priors, (frames, k, d), &Device::Cpu)?;
+    let meta = HashMap::from([
+        ("format".to_string(), "unimpa-frame-priors".to_string()),
+        ("memory".to_string(), mem.id.clone()),
+        ("bank".to_string(), bank.path.display().to_string()),
+        ("bank_entries".to_string(), bank.len().to_string()),
+        ("units".to_string(), "raw".to_string()),
+        ("own_episode".to_string(), "excluded".to_string()),
+    ]);
+    save_safetensors(path, &[("prior".to_string(), t)], meta)
+}

@@ -43,6 +43,11 @@ pub struct Metrics {
     pub step: usize,
     pub epoch: usize,
     pub loss: f64,
+    /// Stage 2: the flow term and the latent term of the loss (means over the window).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub l_act: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub l_lat: Option<f64>,
     pub lr: f64,
     pub grad_norm: f64,
     pub samples_per_s: f64,
@@ -110,6 +115,8 @@ pub struct RawBatch {
     /// `[B, K, D]` raw action chunks (padded with the episode's last action).
     pub actions: Vec<f32>,
     pub instructions: Vec<String>,
+    /// Global frame index of each sample (stage 2 looks up features and priors by it).
+    pub frames: Vec<usize>,
 }
 
 /// Batches from a dataset in the sampler's seeded order.
@@ -168,8 +175,10 @@ impl<'a> BatchSource<'a> {
             state: Vec::new(),
             actions: Vec::new(),
             instructions: Vec::new(),
+            frames: Vec::new(),
         };
         for smp in &samples {
+            b.frames.push(smp.index);
             for view in &self.cache.frames {
                 b.images.extend_from_slice(&view[smp.index * px..(smp.index + 1) * px]);
             }
@@ -194,9 +203,98 @@ pub struct Learner {
     pub step: usize,
     out: PathBuf,
     dev: Device,
+    stage2: Option<Stage2Data>,
+    /// (L_act, L_lat) of the last step (stage 2).
+    pub last_terms: Option<(f64, f64)>,
+}
+
+/// What stage 2 reads per frame: V-JEPA features of the model's views, the
+/// end of each frame's episode, and the normalised priors.
+struct Stage2Data {
+    /// `[frames, V, N_v, d_f]`.
+    features: Vec<f32>,
+    per_frame: usize,
+    episode_end: Vec<usize>,
+    priors: Option<Vec<f32>>,
 }
 
 impl Learner {
+    /// Stage 2: loads the dataset's V-JEPA features (and priors) named by `stage2`.
+    pub fn attach_dataset(&mut self, ds: &LeRobotDataset) -> anyhow::Result<()> {
+        let Some(s2) = self.cfg.stage2.clone() else { return Ok(()) };
+        let Some(w) = self.cfg.model.world.clone() else { bail!("stage2 needs a World Expert") };
+        let cache = vjepa_encoder::cache::FeatureCache::open_for(&ds.root, s2.features.as_deref())?;
+        let origin = cache.dir.display().to_string();
+        if (cache.meta.tokens, cache.meta.dim) != (w.latent_tokens, w.latent_dim) || cache.meta.frames != ds.num_frames() {
+            bail!(
+                "{origin}: {} tokens x {} dims over {} frames; the model's latent head predicts {} x {} (key 'model.world') for {} frames",
+                cache.meta.tokens,
+                cache.meta.dim,
+                cache.meta.frames,
+                w.latent_tokens,
+                w.latent_dim,
+                ds.num_frames()
+            );
+        }
+        let idx: Vec<usize> = self
+            .cfg
+            .data
+            .views
+            .iter()
+            .map(|v| {
+                cache
+                    .meta
+                    .views
+                    .iter()
+                    .position(|c| c == v)
+                    .with_context(|| format!("{origin}: no view '{v}' (key 'data.views')"))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        if idx.len() != w.latent_views {
+            bail!("key 'model.world.latent_views' = {}: data.views has {}", w.latent_views, idx.len());
+        }
+        let n = ds.num_frames();
+        let per_frame = idx.len() * w.latent_tokens * w.latent_dim;
+        let mut features = Vec::with_capacity(n * per_frame);
+        for f in 0..n {
+            for &v in &idx {
+                features.extend_from_slice(cache.view(f, v).context("feature cache frame")?);
+            }
+        }
+        let mut episode_end = vec![0; n];
+        for e in &ds.episodes {
+            episode_end[e.from..e.to].iter_mut().for_each(|x| *x = e.to);
+        }
+        let m = &self.cfg.model;
+        let priors = match &s2.prior {
+            None => None,
+            Some(p) => {
+                let (t, meta) = train::load_safetensors(p, &self.dev)?;
+                let pr = t.get("prior").with_context(|| format!("{}: no 'prior' tensor (not a priors file?)", p.display()))?;
+                if pr.dims() != [n, m.chunk, m.action_dim] {
+                    bail!(
+                        "{}: priors {:?}, the dataset has {n} frames and the model chunk {} x {}",
+                        p.display(),
+                        pr.dims(),
+                        m.chunk,
+                        m.action_dim
+                    );
+                }
+                if meta.get("units").map(String::as_str) != Some("raw") {
+                    bail!("{}: priors must be in raw action units (metadata 'units')", p.display());
+                }
+                let mut v = pr.flatten_all()?.to_vec1::<f32>()?;
+                for row in v.chunks_exact_mut(m.action_dim) {
+                    self.action_norm.normalize(row);
+                }
+                Some(v)
+            }
+        };
+        tracing::info!(features = %origin, prior = ?s2.prior, horizon = s2.horizon, "stage 2 data attached");
+        self.stage2 = Some(Stage2Data { features, per_frame, episode_end, priors });
+        Ok(())
+    }
+
     /// Prepares (or resumes) the run in `out`; `stats_json` is the dataset's `meta/stats.json`.
     pub fn new(cfg: TrainConfig, stats_json: &Path, out: &Path) -> anyhow::Result<Self> {
         let dev = Device::Cpu;
@@ -222,7 +320,20 @@ impl Learner {
         let policy = Policy::new(m, VarBuilder::from_varmap(&vm, DType::F32, &dev))?;
         train::seeded_init(&vm, cfg.train.seed)?;
         let opt = train::AdamW::new(&vm, cfg.train.beta1, cfg.train.beta2, 1e-8, cfg.train.weight_decay)?;
-        let mut me = Self { cfg, state_norm, action_norm, tok, vm, policy, opt, step: 0, out: out.to_path_buf(), dev };
+        let mut me = Self {
+            cfg,
+            state_norm,
+            action_norm,
+            tok,
+            vm,
+            policy,
+            opt,
+            step: 0,
+            out: out.to_path_buf(),
+            dev,
+            stage2: None,
+            last_terms: None,
+        };
         me.prepare_dir(stats_json)?;
         Ok(me)
     }
@@ -343,8 +454,21 @@ impl Learner {
         let t = &self.cfg.train;
         let lr = train::lr_at(self.step, t.lr, t.warmup, t.steps, t.final_lr_ratio);
         let clip = (t.grad_clip > 0.0).then_some(t.grad_clip);
-        let (obs, actions, noise, rho) = self.tensors(raw)?;
-        let loss = self.policy.flow_loss(&obs, &actions, &noise, &rho)?;
+        let (obs, actions, mut noise, rho) = self.tensors(raw)?;
+        let loss = match (&self.stage2, &self.cfg.stage2) {
+            (Some(sd), Some(s2)) => {
+                let (future, prior) = self.stage2_tensors(sd, s2, raw)?;
+                if let Some(p) = prior {
+                    noise = (noise + (p * s2.lambda_p)?)?;
+                }
+                let (l_act, l_lat) = self.policy.unimpa_loss(&obs, &actions, &noise, &rho, Some(&future))?;
+                let l_lat = l_lat.context("stage 2: the model gave no latent prediction")?;
+                self.last_terms = Some((l_act.to_scalar::<f32>()? as f64, l_lat.to_scalar::<f32>()? as f64));
+                (l_act + (l_lat * s2.lambda_lat)?)?
+            }
+            (None, Some(_)) => bail!("stage 2: call Learner::attach_dataset before training"),
+            _ => self.policy.flow_loss(&obs, &actions, &noise, &rho)?,
+        };
         let lv = loss.to_scalar::<f32>()? as f64;
         if !lv.is_finite() {
             bail!("step {}: loss is {lv}", self.step);
@@ -353,6 +477,41 @@ impl Learner {
         let gn = self.opt.step(&grads, lr, clip)?;
         self.step += 1;
         Ok((lv, gn, lr))
+    }
+
+    /// Stage-2 tensors of a batch: future features `[B, V, N_v, d_f]` of the
+    /// frame `t + Delta` (clamped to the episode) and the normalised priors `[B, K, D]`.
+    fn stage2_tensors(
+        &self,
+        sd: &Stage2Data,
+        s2: &unimpa_model::run::Stage2Config,
+        raw: &RawBatch,
+    ) -> anyhow::Result<(Tensor, Option<Tensor>)> {
+        let m = &self.cfg.model;
+        let Some(w) = &m.world else { bail!("stage 2 needs a World Expert") };
+        if raw.frames.len() != raw.batch {
+            bail!(
+                "stage 2: the batch carries {} frame indices for {} samples (a loader without frame indices?)",
+                raw.frames.len(),
+                raw.batch
+            );
+        }
+        let (mut fut, mut pri) = (Vec::with_capacity(raw.batch * sd.per_frame), Vec::new());
+        let kd = m.chunk * m.action_dim;
+        for &f in &raw.frames {
+            let Some(&end) = sd.episode_end.get(f) else { bail!("stage 2: frame {f} is not in the dataset") };
+            let g = (f + s2.horizon).min(end.saturating_sub(1));
+            fut.extend_from_slice(&sd.features[g * sd.per_frame..(g + 1) * sd.per_frame]);
+            if let Some(p) = &sd.priors {
+                pri.extend_from_slice(&p[f * kd..(f + 1) * kd]);
+            }
+        }
+        let future = Tensor::from_vec(fut, (raw.batch, w.latent_views, w.latent_tokens, w.latent_dim), &self.dev)?;
+        let prior = match sd.priors {
+            Some(_) => Some(Tensor::from_vec(pri, (raw.batch, m.chunk, m.action_dim), &self.dev)?),
+            None => None,
+        };
+        Ok((future, prior))
     }
 
     pub fn save_checkpoint(&self, epoch: usize) -> anyhow::Result<()> {
@@ -387,6 +546,7 @@ pub struct Logger {
     start: Instant,
     window: Instant,
     acc: (f64, f64, usize),
+    terms: (f64, f64, usize),
     pub lines: Vec<Metrics>,
 }
 
@@ -398,7 +558,14 @@ impl Logger {
             .append(true)
             .open(&mpath)
             .with_context(|| format!("opening {}", mpath.display()))?;
-        Ok(Self { file, start: Instant::now(), window: Instant::now(), acc: (0.0, 0.0, 0), lines: Vec::new() })
+        Ok(Self {
+            file,
+            start: Instant::now(),
+            window: Instant::now(),
+            acc: (0.0, 0.0, 0),
+            terms: (0.0, 0.0, 0),
+            lines: Vec::new(),
+        })
     }
 
     /// Records one step; at log / checkpoint / final steps writes the line, the checkpoint and the plot.
@@ -412,15 +579,21 @@ impl Logger {
         stop: usize,
     ) -> anyhow::Result<Option<Metrics>> {
         self.acc = (self.acc.0 + loss, self.acc.1 + gn, self.acc.2 + 1);
+        if let Some((a, l)) = l.last_terms {
+            self.terms = (self.terms.0 + a, self.terms.1 + l, self.terms.2 + 1);
+        }
         let t = &l.cfg.train;
         let mut logged = None;
         if l.step.is_multiple_of(t.log_every.max(1)) || l.step == stop {
             let n = self.acc.2.max(1);
             let secs = self.window.elapsed().as_secs_f64().max(1e-9);
+            let tn = self.terms.2;
             let m = Metrics {
                 step: l.step,
                 epoch,
                 loss: self.acc.0 / n as f64,
+                l_act: (tn > 0).then(|| self.terms.0 / tn as f64),
+                l_lat: (tn > 0).then(|| self.terms.1 / tn as f64),
                 lr,
                 grad_norm: self.acc.1 / n as f64,
                 samples_per_s: (n * t.batch_size) as f64 / secs,
@@ -428,6 +601,7 @@ impl Logger {
             };
             writeln!(self.file, "{}", serde_json::to_string(&m)?)?;
             self.acc = (0.0, 0.0, 0);
+            self.terms = (0.0, 0.0, 0);
             self.window = Instant::now();
             self.lines.push(m.clone());
             logged = Some(m);
@@ -449,7 +623,8 @@ pub struct Trainer<'a> {
 
 impl<'a> Trainer<'a> {
     pub fn new(cfg: TrainConfig, ds: &'a LeRobotDataset, out: &Path) -> anyhow::Result<Self> {
-        let learner = Learner::new(cfg.clone(), &ds.root.join("meta/stats.json"), out)?;
+        let mut learner = Learner::new(cfg.clone(), &ds.root.join("meta/stats.json"), out)?;
+        learner.attach_dataset(ds)?;
         let mut source = BatchSource::new(&cfg, ds)?;
         // Same data order as an uninterrupted run.
         source.seek(learner.step)?;

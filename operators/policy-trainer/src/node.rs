@@ -32,6 +32,16 @@ pub fn decode_batch(b: &Bundle, p: &MetadataParameters) -> anyhow::Result<(usize
     if state.iter().chain(actions.iter()).any(|v| !v.is_finite()) {
         bail!("batch {index}: non-finite state or action values");
     }
+    // Frame indices (stage 2); absent from loaders that do not send them.
+    let frames = match b.get::<i64>("frames") {
+        Ok((fs, f)) => {
+            if fs.first() != Some(&n) || f.iter().any(|x| *x < 0) {
+                bail!("batch bundle: entry 'frames' {fs:?} does not hold {n} frame indices");
+            }
+            f.iter().map(|x| *x as usize).collect()
+        }
+        Err(_) => Vec::new(),
+    };
     Ok((
         index.max(0) as usize,
         RawBatch {
@@ -40,6 +50,7 @@ pub fn decode_batch(b: &Bundle, p: &MetadataParameters) -> anyhow::Result<(usize
             state: state.into_owned(),
             actions: actions.into_owned(),
             instructions,
+            frames,
         },
     ))
 }
@@ -83,7 +94,10 @@ impl Operator for TrainerNode {
             cfg.train.steps = s.parse().map_err(|_| anyhow::anyhow!("env STEPS = {s:?}: expected a positive integer"))?;
         }
         let prefetch: usize = env_parse(env, "PREFETCH", 2, "a positive integer")?;
-        let learner = Learner::new(cfg, &data.join("meta/stats.json"), &out)?;
+        let mut learner = Learner::new(cfg, &data.join("meta/stats.json"), &out)?;
+        if learner.cfg.stage2.is_some() {
+            learner.attach_dataset(&unimpa_datasets::LeRobotDataset::open(&data)?)?;
+        }
         let log = Logger::open(&learner)?;
         let stop = learner.cfg.train.steps;
         let requested = learner.step;
