@@ -392,10 +392,11 @@ fn vjepa_pretraining_graph_equals_the_cli_run() {
 
 /// Stage 1 at `tiny` on two recorded demonstrations with a real V-JEPA
 /// feature cache: the training graph gives the CLI's weights and builds the
-/// bank; then one closed-loop episode where the nn-copy action prior (no
-/// policy) drives the arm through the real deploy graph.
+/// bank; stage 2 trains a unimpa-tiny policy on the priors; then one
+/// closed-loop episode each through the UniMPA deploy graph and the nn-copy
+/// graph (the action prior alone drives the arm).
 #[test]
-fn stage1_memory_graph_equals_the_cli_and_nn_copy_closes_the_loop() {
+fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_close_the_loop() {
     require_dora();
     let work = tempfile::tempdir().unwrap();
     let w = work.path();
@@ -409,7 +410,7 @@ fn stage1_memory_graph_equals_the_cli_and_nn_copy_closes_the_loop() {
     let cfg = w.join("memory-tiny.yml");
     std::fs::write(
         &cfg,
-        "model: {preset: tiny, feature_dim: 64, chunk: 10, history: 10}\n\
+        "model: {preset: tiny, feature_dim: 64, chunk: 4, history: 10}\n\
          data: {views: [observation.images.corner4, observation.images.gripper], holdout_every: 0}\n\
          train: {steps: 6, lanes: 2, window: 4, lr: 1.0e-3, log_every: 2, save_every: 3}\n",
     )
@@ -449,11 +450,57 @@ fn stage1_memory_graph_equals_the_cli_and_nn_copy_closes_the_loop() {
     let cb = unimpa_model::bank::Bank::open(&bank).unwrap();
     assert!(gb.len() > 10 && gb.entries == cb.entries, "banks differ");
 
+    // Stage 2 on the same data: priors (own episode left out), a unimpa-tiny
+    // policy with L_lat and the biased source, then one episode through the
+    // UniMPA deploy graph (World Expert + action prior + biased flow).
+    let priors = w.join("priors.safetensors");
+    unimpa(
+        &["memory", "priors", "--run"],
+        &[&cli_run, Path::new("--bank"), &bank, Path::new("--data"), &data, Path::new("--out"), &priors],
+    );
+    let pcfg = w.join("unimpa-tiny.yml");
+    std::fs::write(
+        &pcfg,
+        format!(
+            "model: {{preset: unimpa-tiny}}\n\
+             train: {{steps: 6, batch_size: 2, lr: 1.0e-3, log_every: 2, checkpoint_every: 6}}\n\
+             stage2: {{lambda_lat: 1.0, horizon: 2, prior: {}, lambda_p: 1.0}}\n",
+            priors.display()
+        ),
+    )
+    .unwrap();
+    let policy = w.join("policy");
+    unimpa(&["train", "--config"], &[&pcfg, Path::new("--data"), &data, Path::new("--out"), &policy]);
+    let metrics = std::fs::read_to_string(policy.join("metrics.jsonl")).unwrap();
+    assert!(metrics.contains("\"l_lat\""), "{metrics}");
+    let json = w.join("eval-unimpa.json");
+    let out = unimpa(
+        &["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "12", "--graph"],
+        &[
+            &root().join("graphs/deploy/metaworld.yml"),
+            Path::new("--checkpoint"),
+            &policy,
+            Path::new("--set"),
+            Path::new(&format!("MEMORY={}", cli_run.display())),
+            Path::new("--set"),
+            Path::new(&format!("BANK={}", bank.display())),
+            Path::new("--json"),
+            &json,
+        ],
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("| reach"));
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!((1..=12).contains(&v["episodes"][0]["steps"].as_u64().unwrap()), "{v}");
+
     let json = w.join("eval.json");
     let out = unimpa(
         &["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "20", "--graph"],
         &[
             &root().join("graphs/deploy/metaworld-nn-copy.yml"),
+            Path::new("--set"),
+            Path::new("CHUNK=4"),
+            Path::new("--set"),
+            Path::new("REPLAN_STEPS=4"),
             Path::new("--set"),
             Path::new(&format!("MEMORY={}", cli_run.display())),
             Path::new("--set"),

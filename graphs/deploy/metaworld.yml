@@ -1,0 +1,75 @@
+# Closed loop in Meta-World with UniMPA (World Expert + prototype-biased flow), latent/pixel heads and
+# visual retrieval off as in the paper:
+#   sim -> vlm-prefix -> flow-denoiser (World Expert once per plan, then 10 cached Euler steps
+#          from eps + lambda_p * P_a) <- action-prior (action history -> Action-Visual bank -> P_a)
+#       -> chunk-broker -> sim
+#   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
+# Differs from metaworld-baseline.yml only by the action-prior node and the denoiser's PRIOR/LAMBDA_P.
+nodes:
+  - id: sim
+    path: ../../nodes/metaworld-sim/metaworld_sim.py
+    inputs:
+      action: broker/action
+    outputs: [image_corner4, image_gripper, state, obs_full, instruction, episode]
+    env:
+      TASKS: reach,push,pick-place,drawer-open,button-press-topdown
+      EPISODES_PER_TASK: 10
+      SEED: 1            # held-out initial conditions (the demonstrations use SEED 0)
+      MAX_STEPS: 200
+      IMAGE_SIZE: 128
+      STOP_ON_SUCCESS: 1
+      RESULTS: ""
+
+  - id: vlm-prefix
+    path: ../../target/debug/vlm-prefix
+    inputs:
+      image_main: {source: sim/image_corner4, queue_size: 16, queue_policy: backpressure}
+      image_wrist: {source: sim/image_gripper, queue_size: 16, queue_policy: backpressure}
+      instruction: {source: sim/instruction, queue_size: 16, queue_policy: backpressure}
+      state: {source: sim/state, queue_size: 16, queue_policy: backpressure}
+      plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
+    outputs: [prefix]
+    shared_memory_pool_size: 128MB
+    env:
+      CHECKPOINT: ../../checkpoints/unimpa-small
+      IMAGE_SIZE: 128
+
+  - id: action-prior
+    path: ../../target/debug/action-prior
+    inputs:
+      action: {source: broker/action, queue_size: 64, queue_policy: backpressure}
+      plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
+    outputs: [prior, action_chunk]
+    env:
+      MEMORY: ../../checkpoints/memory-small
+      BANK: ../../checkpoints/memory-small/bank.umb
+      VARIANT: biased-flow
+      RETRIEVAL: coarse-to-fine
+      CHUNK: 10
+      ACTION_DIM: 4
+
+  - id: flow-denoiser
+    path: ../../target/debug/flow-denoiser
+    inputs:
+      prefix: vlm-prefix/prefix
+      prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
+    outputs: [action_chunk]
+    env:
+      CHECKPOINT: ../../checkpoints/unimpa-small
+      CHUNK: 10
+      NOISE_SEED: 0
+      PRIOR: bias
+      LAMBDA_P: 1.0
+
+  - id: broker
+    path: ../../target/debug/chunk-broker
+    inputs:
+      action_chunk: flow-denoiser/action_chunk
+      state: sim/state
+      episode: sim/episode
+    outputs: [action, plan_request]
+    env:
+      CHUNK: 10
+      REPLAN_STEPS: 5
+      NORM: mean_std
+      STATS: ../../checkpoints/unimpa-small/stats.json
