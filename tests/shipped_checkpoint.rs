@@ -94,3 +94,23 @@ fn shipped_memory_loads_and_its_report_beats_the_untrained_bank() {
         assert!(dir.join("eval").join(f).exists(), "{f}");
     }
 }
+
+/// The committed `checkpoints/unimpa-small`: stage 2 of `configs/train/unimpa-small.yml`
+/// to the last step (World Expert + L_lat + prior-biased source), both loss terms fell.
+#[test]
+fn shipped_unimpa_checkpoint_loads_and_matches_the_documented_config() {
+    let dir = root().join("checkpoints/unimpa-small");
+    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
+    let documented = TrainConfig::from_file(&root().join("configs/train/unimpa-small.yml")).unwrap();
+    assert_eq!(run.cfg, documented, "checkpoints/unimpa-small was not trained with configs/train/unimpa-small.yml");
+    assert_eq!(run.step, documented.train.steps);
+    assert!(run.policy.has_world());
+    let lines: Vec<policy_trainer::Metrics> =
+        std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.last().unwrap().step, run.step);
+    let (a0, a1) = (lines[0].l_act.unwrap(), lines.last().unwrap().l_act.unwrap());
+    let (l0, l1) = (lines[0].l_lat.unwrap(), lines.last().unwrap().l_lat.unwrap());
+    assert!(a1 < a0 / 5.0 && l1 < l0 / 5.0, "L_act {a0} -> {a1}, L_lat {l0} -> {l1}");
+    let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["episodes"].as_array().unwrap().len(), 50);
+}

@@ -65,8 +65,14 @@ pub fn model_info(preset: &str, keys: bool) -> anyhow::Result<()> {
     ] {
         println!("  {name:<28} {:>14}", count(&p));
     }
-    println!("  {:<28} {:>14}", "action/time/state heads", total - count("paligemma_with_expert"));
-    println!("prefix {} tokens, action block {} tokens", cfg.prefix_len(), cfg.suffix_len());
+    let world = count("world_queries") + count("latent_head");
+    if cfg.world.is_some() {
+        println!("  {:<28} {:>14}", "World Expert", count("paligemma_with_expert.world_expert"));
+        println!("  {:<28} {:>14}", "world queries + latent head", world);
+    }
+    println!("  {:<28} {:>14}", "action/time/state heads", total - count("paligemma_with_expert") - world);
+    let world_tokens = cfg.world.as_ref().map_or(String::new(), |w| format!(", {} world tokens", w.tokens));
+    println!("prefix {} tokens{world_tokens}, action block {} tokens", cfg.prefix_len(), cfg.suffix_len());
     if keys {
         for (n, s) in &params {
             println!("{n} {s:?}");
