@@ -33,6 +33,7 @@ pub mod mamba;
 pub mod memory;
 pub mod multistream;
 pub mod nn;
+pub mod pixel;
 pub mod policy;
 pub mod preprocess;
 pub mod retrieval;
