@@ -266,7 +266,12 @@ impl KeyIndex {
         self.similarities_batch(qs).iter().map(|s| self.weights_from(s, mode)).collect()
     }
 
-    fn weights_from(&self, sims: &[f32], mode: Mode) -> Result<Vec<(usize, f32)>, String> {
+    /// The weights of [`KeyIndex::retrieve`] from similarities already computed
+    /// with [`KeyIndex::similarities`] (callers that also report them pay for one pass).
+    pub fn weights_from(&self, sims: &[f32], mode: Mode) -> Result<Vec<(usize, f32)>, String> {
+        if sims.len() != self.len() || sims.is_empty() {
+            return Err(format!("{} similarities for a bank of {} entries", sims.len(), self.len()));
+        }
         let best = Self::best(sims).ok_or("no entries")?;
         let range = match mode {
             Mode::Nearest => return Ok(vec![(best, 1.0)]),

@@ -164,9 +164,11 @@ impl ActionPrior {
         let h = Tensor::from_vec(self.history(episode, step), (1, m, d), &dev)?;
         let q = self.mem.model.encoders.action_key(&h)?.flatten_all()?.to_vec1::<f32>()?;
         let mode = if self.variant == Variant::NnCopy { Mode::Nearest } else { self.mode };
-        let w = self.bank.retrieve(Direction::Action, &q, mode)?;
+        // One pass over the bank: the similarities give both the weights and the reported score.
+        let keys = self.bank.keys(Direction::Action);
+        let sims = keys.similarities(&q);
+        let w = keys.weights_from(&sims, mode).map_err(anyhow::Error::msg)?;
         let best = w.iter().max_by(|a, b| a.1.total_cmp(&b.1)).map(|x| x.0).context("empty retrieval")?;
-        let sims = self.bank.keys(Direction::Action).similarities(&q);
         let similarity = sims.get(best).copied().unwrap_or(0.0);
         let mut values = if self.variant == Variant::NnCopy {
             let mut chunk = self.bank.entries[best].chunk.clone();

@@ -208,12 +208,12 @@ pub struct Learner {
     pub last_terms: Option<(f64, f64)>,
 }
 
-/// What stage 2 reads per frame: V-JEPA features of the model's views, the
-/// end of each frame's episode, and the normalised priors.
+/// What stage 2 reads per frame: the V-JEPA feature cache (and which of its
+/// views the model's views are), the end of each frame's episode, and the
+/// normalised priors.
 struct Stage2Data {
-    /// `[frames, V, N_v, d_f]`.
-    features: Vec<f32>,
-    per_frame: usize,
+    cache: vjepa_encoder::cache::FeatureCache,
+    views: Vec<usize>,
     episode_end: Vec<usize>,
     priors: Option<Vec<f32>>,
 }
@@ -254,13 +254,6 @@ impl Learner {
             bail!("key 'model.world.latent_views' = {}: data.views has {}", w.latent_views, idx.len());
         }
         let n = ds.num_frames();
-        let per_frame = idx.len() * w.latent_tokens * w.latent_dim;
-        let mut features = Vec::with_capacity(n * per_frame);
-        for f in 0..n {
-            for &v in &idx {
-                features.extend_from_slice(cache.view(f, v).context("feature cache frame")?);
-            }
-        }
         let mut episode_end = vec![0; n];
         for e in &ds.episodes {
             episode_end[e.from..e.to].iter_mut().for_each(|x| *x = e.to);
@@ -291,7 +284,7 @@ impl Learner {
             }
         };
         tracing::info!(features = %origin, prior = ?s2.prior, horizon = s2.horizon, "stage 2 data attached");
-        self.stage2 = Some(Stage2Data { features, per_frame, episode_end, priors });
+        self.stage2 = Some(Stage2Data { cache, views: idx, episode_end, priors });
         Ok(())
     }
 
@@ -496,12 +489,15 @@ impl Learner {
                 raw.batch
             );
         }
-        let (mut fut, mut pri) = (Vec::with_capacity(raw.batch * sd.per_frame), Vec::new());
+        let per_frame = sd.views.len() * w.latent_tokens * w.latent_dim;
+        let (mut fut, mut pri) = (Vec::with_capacity(raw.batch * per_frame), Vec::new());
         let kd = m.chunk * m.action_dim;
         for &f in &raw.frames {
             let Some(&end) = sd.episode_end.get(f) else { bail!("stage 2: frame {f} is not in the dataset") };
             let g = (f + s2.horizon).min(end.saturating_sub(1));
-            fut.extend_from_slice(&sd.features[g * sd.per_frame..(g + 1) * sd.per_frame]);
+            for &v in &sd.views {
+                fut.extend_from_slice(sd.cache.view(g, v).context("stage 2: feature cache frame out of range")?);
+            }
             if let Some(p) = &sd.priors {
                 pri.extend_from_slice(&p[f * kd..(f + 1) * kd]);
             }

@@ -58,8 +58,9 @@ impl VisualMemory {
         for v in 0..c.views {
             let f = Tensor::from_slice(&features[v * per..(v + 1) * per], (c.feature_tokens, c.feature_dim), &Device::Cpu)?;
             let q = self.mem.model.encoders.visual_key(v, &f)?.to_vec1::<f32>()?;
-            let w = self.bank.retrieve(Direction::Visual(v), &q, self.mode)?;
-            let sims = self.bank.keys(Direction::Visual(v)).similarities(&q);
+            let keys = self.bank.keys(Direction::Visual(v));
+            let sims = keys.similarities(&q);
+            let w = keys.weights_from(&sims, self.mode).map_err(anyhow::Error::msg)?;
             best.push(w.iter().map(|(j, _)| sims[*j]).fold(f32::NEG_INFINITY, f32::max));
             values.extend(self.bank.pool(Direction::Visual(v), &w));
         }
