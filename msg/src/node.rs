@@ -479,3 +479,21 @@ mod tests {
         assert_eq!(&*got.get::<f32>("k").unwrap().1, &k);
     }
 }
+
+/// For nodes without inputs that run a long job (the trainers): sends `line`
+/// on text port `port`, then drains the event stream without blocking.
+/// Returns true once dora asked the node to stop.
+pub fn publish_line_and_poll_stop(node: &mut DoraNode, events: &mut dora_node_api::EventStream, port: &str, line: &str) -> bool {
+    if let Err(e) = node.send_output(DataId::from(port.to_string()), MetadataParameters::new(), encode_text(&[line])) {
+        tracing::error!("send {port}: {e}");
+    }
+    let mut stop = false;
+    while let Ok(ev) = events.try_recv() {
+        match ev {
+            Event::Stop(_) => stop = true,
+            Event::Error(e) => tracing::error!("dora: {e}"),
+            _ => {}
+        }
+    }
+    stop
+}

@@ -8,10 +8,8 @@
 //! dir; resumes), `STEPS` (optional override of `train.steps`).
 
 use crate::{ClipFrames, PretrainConfig, Pretrainer};
-use arrow::array::{ArrayRef, StringArray};
-use dora_node_api::{dora_core::config::DataId, DoraNode, Event, MetadataParameters};
-use std::sync::Arc;
-use unimpa_msg::node::{env_parse, env_path};
+use dora_node_api::DoraNode;
+use unimpa_msg::node::{env_parse, env_path, publish_line_and_poll_stop};
 use unimpa_msg::{NodeSchema, PortSpec};
 
 pub fn schema() -> NodeSchema {
@@ -41,18 +39,7 @@ pub fn main() -> anyhow::Result<()> {
     let (mut node, mut events) = DoraNode::init_from_env().map_err(|e| anyhow::anyhow!("dora init: {e}"))?;
     let mut stopped = false;
     p.run(&frames, None, |m| {
-        let line = serde_json::to_string(m).unwrap_or_default();
-        let arr: ArrayRef = Arc::new(StringArray::from(vec![line]));
-        if let Err(e) = node.send_output(DataId::from("metrics".to_string()), MetadataParameters::new(), arr) {
-            tracing::error!("send metrics: {e}");
-        }
-        while let Ok(ev) = events.try_recv() {
-            match ev {
-                Event::Stop(_) => stopped = true,
-                Event::Error(e) => tracing::error!("dora: {e}"),
-                _ => {}
-            }
-        }
+        stopped |= publish_line_and_poll_stop(&mut node, &mut events, "metrics", &serde_json::to_string(m).unwrap_or_default());
         !stopped
     })?;
     tracing::info!(step = p.step, stopped, dir = %out.display(), "vjepa-pretrainer done");
