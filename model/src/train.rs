@@ -201,3 +201,28 @@ pub fn assign_vars(vm: &VarMap, map: &HashMap<String, Tensor>, origin: &str) -> 
     }
     Ok(())
 }
+
+/// The step of a resumable run from `<ck>/state.json` (`None`: nothing to
+/// resume); a run started with another config is refused, naming `run`.
+pub fn read_resume_step(ck: &Path, config: &serde_json::Value, run: &Path) -> anyhow::Result<Option<usize>> {
+    let state = ck.join("state.json");
+    if !state.exists() {
+        return Ok(None);
+    }
+    let st: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&state)?).map_err(|e| anyhow::anyhow!("{}: {e}", state.display()))?;
+    let step = st["step"].as_u64().with_context(|| format!("{}: no 'step'", state.display()))? as usize;
+    if st.get("config") != Some(config) {
+        bail!("{}: the run was started with another config (see its config.yml); use a new --out", run.display());
+    }
+    Ok(Some(step))
+}
+
+/// Writes `<ck>/state.json` (step + config) atomically, after the weights it describes.
+pub fn write_resume_state(ck: &Path, step: usize, config: serde_json::Value) -> anyhow::Result<()> {
+    let state = serde_json::json!({"step": step, "config": config});
+    let tmp = ck.join("state.json.tmp");
+    std::fs::write(&tmp, serde_json::to_string_pretty(&state)?)?;
+    std::fs::rename(&tmp, ck.join("state.json"))?;
+    Ok(())
+}

@@ -486,16 +486,9 @@ impl MemoryTrainer {
 
     fn resume(&mut self) -> anyhow::Result<()> {
         let ck = self.out.join(files::CHECKPOINT_DIR);
-        let state = ck.join("state.json");
-        if !state.exists() {
+        let Some(step) = unimpa_model::train::read_resume_step(&ck, &serde_json::to_value(&self.cfg)?, &self.out)? else {
             return Ok(());
-        }
-        let st: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&state)?).map_err(|e| anyhow::anyhow!("{}: {e}", state.display()))?;
-        let step = st["step"].as_u64().with_context(|| format!("{}: no 'step'", state.display()))? as usize;
-        if st.get("config").cloned().unwrap_or_default() != serde_json::to_value(&self.cfg)? {
-            bail!("{}: the run was started with another config (see its config.yml); use a new --out", self.out.display());
-        }
+        };
         let w = self.out.join(files::WEIGHTS);
         let (t, _) = load_safetensors(&w, &self.dev)?;
         unimpa_model::train::assign_vars(&self.vm, &t, &w.display().to_string())?;
@@ -614,9 +607,7 @@ impl MemoryTrainer {
         let ck = self.out.join(files::CHECKPOINT_DIR);
         std::fs::create_dir_all(&ck)?;
         save_safetensors(&ck.join("optimizer.safetensors"), &self.opt.state(), HashMap::new())?;
-        let st = serde_json::json!({"step": self.step, "config": self.cfg});
-        std::fs::write(ck.join("state.json"), serde_json::to_string_pretty(&st)?)?;
-        Ok(())
+        unimpa_model::train::write_resume_state(&ck, self.step, serde_json::to_value(&self.cfg)?)
     }
 
     fn plot(&self) -> anyhow::Result<()> {

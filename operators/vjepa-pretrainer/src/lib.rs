@@ -315,17 +315,9 @@ impl Pretrainer {
 
     fn resume(&mut self) -> anyhow::Result<()> {
         let ck = self.out.join(files::CHECKPOINT_DIR);
-        let state = ck.join("state.json");
-        if !state.exists() {
+        let Some(step) = unimpa_model::train::read_resume_step(&ck, &serde_json::to_value(&self.cfg)?, &self.out)? else {
             return Ok(());
-        }
-        let st: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(&state)?).map_err(|e| anyhow::anyhow!("{}: {e}", state.display()))?;
-        let step = st["step"].as_u64().with_context(|| format!("{}: no 'step'", state.display()))? as usize;
-        let saved = st.get("config").cloned().unwrap_or_default();
-        if saved != serde_json::to_value(&self.cfg)? {
-            bail!("{}: the run was started with another config (see its config.yml); use a new --out", self.out.display());
-        }
+        };
         let online = ck.join("online.safetensors");
         let (w, _) = load_safetensors(&online, &self.dev)?;
         unimpa_model::train::assign_vars(&self.online, &w, &online.display().to_string())?;
@@ -397,11 +389,7 @@ impl Pretrainer {
         save_safetensors(&ck.join("online.safetensors"), &dump(&self.online), HashMap::new())?;
         save_safetensors(&ck.join("target.safetensors"), &dump(&self.target_vm), HashMap::new())?;
         save_safetensors(&ck.join("optimizer.safetensors"), &self.opt.state(), HashMap::new())?;
-        let state = serde_json::json!({"step": self.step, "config": serde_json::to_value(&self.cfg)?});
-        let tmp = ck.join("state.json.tmp");
-        std::fs::write(&tmp, serde_json::to_string_pretty(&state)?)?;
-        std::fs::rename(&tmp, ck.join("state.json"))?;
-        Ok(())
+        unimpa_model::train::write_resume_state(&ck, self.step, serde_json::to_value(&self.cfg)?)
     }
 
     pub fn plot(&self) -> anyhow::Result<()> {
