@@ -474,23 +474,35 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     let metrics = std::fs::read_to_string(policy.join("metrics.jsonl")).unwrap();
     assert!(metrics.contains("\"l_lat\""), "{metrics}");
     let json = w.join("eval-unimpa.json");
+    let graph = root().join("graphs/deploy/metaworld.yml");
+    let sets = [format!("MEMORY={}", cli_run.display()), format!("BANK={}", bank.display())];
+    fn unimpa_graph<'a>(graph: &'a Path, policy: &'a Path, sets: &'a [String; 2], out: &'a Path) -> Vec<&'a Path> {
+        let mut v = vec![graph, Path::new("--checkpoint"), policy];
+        for s in sets {
+            v.extend([Path::new("--set"), Path::new(s.as_str())]);
+        }
+        v.extend([Path::new("--json"), out]);
+        v
+    }
     let out = unimpa(
         &["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "12", "--graph"],
-        &[
-            &root().join("graphs/deploy/metaworld.yml"),
-            Path::new("--checkpoint"),
-            &policy,
-            Path::new("--set"),
-            Path::new(&format!("MEMORY={}", cli_run.display())),
-            Path::new("--set"),
-            Path::new(&format!("BANK={}", bank.display())),
-            Path::new("--json"),
-            &json,
-        ],
+        &unimpa_graph(&graph, &policy, &sets, &json),
     );
     assert!(String::from_utf8_lossy(&out.stdout).contains("| reach"));
     let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
     assert!((1..=12).contains(&v["episodes"][0]["steps"].as_u64().unwrap()), "{v}");
+    // The same graph's per-step latency through dora and in one process (world-expert node included).
+    let bench = w.join("bench-step.json");
+    unimpa(
+        &["bench", "step", "--task", "reach", "--episodes", "1", "--max-steps", "8", "--graph"],
+        &unimpa_graph(&graph, &policy, &sets, &bench),
+    );
+    let b: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&bench).unwrap()).unwrap();
+    let plan = &b["rows"][1];
+    assert_eq!(plan["steps"], "plan steps", "{b}");
+    // reach succeeds or runs 8 steps; with REPLAN_STEPS 5 at least one step planned on each side.
+    assert!(plan["dora"]["steps"].as_u64().unwrap() >= 1 && plan["dora"]["steps"] == plan["in_process"]["steps"], "{b}");
+    assert!(plan["in_process"]["mean_ms"].as_f64().unwrap() > 0.0 && plan["dora"]["mean_ms"].as_f64().unwrap() > 0.0, "{b}");
 
     let json = w.join("eval.json");
     let out = unimpa(

@@ -51,7 +51,10 @@ fn read_rows(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
 }
 
-pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
+/// Writes the graph `unimpa eval` runs (paths absolute, the checkpoint's
+/// shapes, the run's tasks/episodes/seed, `--set` overrides) to
+/// `work/eval.yml`; returns its path and the canonical checkpoint.
+pub fn derive_eval_graph(a: &EvalArgs, work: &Path, results: &Path) -> anyhow::Result<(PathBuf, Option<PathBuf>)> {
     let ckpt = match &a.checkpoint {
         Some(c) => Some(c.canonicalize().with_context(|| format!("--checkpoint {}", c.display()))?),
         None => None,
@@ -68,9 +71,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     }
     let text = std::fs::read_to_string(&a.graph).with_context(|| a.graph.display().to_string())?;
     let dir = a.graph.parent().map(Path::to_path_buf).unwrap_or_default();
-    let work = std::env::temp_dir().join(format!("unimpa-eval-{}", std::process::id()));
-    std::fs::create_dir_all(&work)?;
-    let results = work.join("results.jsonl");
+    std::fs::create_dir_all(work)?;
     let mut overrides: Vec<(String, String)> = vec![
         ("TASKS".into(), tasks.join(",")),
         ("EPISODES_PER_TASK".into(), a.episodes.to_string()),
@@ -103,9 +104,16 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     let derived = graph::derive_graph(&text, &dir, &dora::bin_dirs(), &overrides).map_err(|e| anyhow::anyhow!(e))?;
     let gpath = work.join("eval.yml");
     std::fs::write(&gpath, derived)?;
+    Ok((gpath, ckpt))
+}
+
+pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
+    let work = std::env::temp_dir().join(format!("unimpa-eval-{}", std::process::id()));
+    let results = work.join("results.jsonl");
+    let (gpath, ckpt) = derive_eval_graph(a, &work, &results)?;
+    let total = a.tasks.split(',').filter(|t| !t.trim().is_empty()).count() * a.episodes;
     let log = work.join("dora.log");
     tracing::info!(graph = %gpath.display(), log = %log.display(), checkpoint = ?ckpt, "starting closed-loop evaluation");
-    let total = tasks.len() * a.episodes;
     let bar = ProgressBar::new(total as u64);
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes {msg}")

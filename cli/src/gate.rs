@@ -14,6 +14,19 @@ pub struct StatsArgs<'a> {
     pub horizon: usize,
     pub th: Thresholds,
     pub json: Option<&'a Path>,
+    /// Writes `gate-<task>-ep<i>.png` (one trajectory per task) here.
+    pub plot: Option<&'a Path>,
+}
+
+/// The gate's evidence along one trajectory (paper Fig. gate).
+struct Trace {
+    episode: usize,
+    task: String,
+    /// r_lat / eta_lat, max|dp| / eta_p, max|dg| / eta_g, m_t per frame.
+    lat: Vec<f32>,
+    pos: Vec<f32>,
+    grip: Vec<f32>,
+    m: Vec<bool>,
 }
 
 pub fn stats(a: &StatsArgs) -> anyhow::Result<()> {
@@ -35,7 +48,11 @@ pub fn stats(a: &StatsArgs) -> anyhow::Result<()> {
     let (mut rl, mut dp, mut dr, mut dg) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut fired = [0usize; 4]; // latent, action, either, frames
     let mut per_term = [0usize; 3];
+    let mut traces: Vec<Trace> = Vec::new();
     for e in &ds.episodes {
+        let task = e.tasks.first().cloned().unwrap_or_default();
+        let keep = a.plot.is_some() && !traces.iter().any(|tr| tr.task == task);
+        let mut tr = Trace { episode: e.episode_index, task, lat: vec![], pos: vec![], grip: vec![], m: vec![] };
         for t in e.from..e.to {
             let fut = (t + a.horizon).min(e.to - 1);
             let (f, fh) = (cache.view(t, vi).context("cache frame")?, cache.view(fut, vi).context("cache frame")?);
@@ -58,6 +75,29 @@ pub fn stats(a: &StatsArgs) -> anyhow::Result<()> {
             per_term[0] += usize::from(dec.b_p);
             per_term[1] += usize::from(dec.b_r);
             per_term[2] += usize::from(dec.b_g);
+            if keep {
+                tr.lat.push(r / a.th.eta_lat.max(1e-9));
+                tr.pos.push(m.max_dp / a.th.eta_p.max(1e-9));
+                tr.grip.push(m.max_dg / a.th.eta_g.max(1e-9));
+                tr.m.push(dec.m);
+            }
+        }
+        if keep {
+            traces.push(tr);
+        }
+    }
+    if let Some(dir) = a.plot {
+        std::fs::create_dir_all(dir).with_context(|| dir.display().to_string())?;
+        for tr in &traces {
+            let slug: String = tr.task.chars().map(|c| if c.is_ascii_alphanumeric() { c } else { '-' }).take(40).collect();
+            let path = dir.join(format!("gate-{slug}-ep{}.png", tr.episode));
+            plot_trace(&path, tr)?;
+            println!(
+                "wrote {} ({} of {} frames gated; blue r_lat, red translation, green gripper, each / threshold; shaded m_t = 1)",
+                path.display(),
+                tr.m.iter().filter(|m| **m).count(),
+                tr.m.len()
+            );
         }
     }
     let n = fired[3].max(1) as f64;
@@ -101,5 +141,43 @@ pub fn stats(a: &StatsArgs) -> anyhow::Result<()> {
         });
         std::fs::write(p, serde_json::to_string_pretty(&j)?).with_context(|| p.display().to_string())?;
     }
+    Ok(())
+}
+
+/// Evidence along one trajectory (x: frame t), each divided by its threshold
+/// so the black line at 1 is the firing line: r_lat / eta_lat (blue),
+/// max|dp| / eta_p (red), max|dg| / eta_g (green); frames where the gate
+/// fires (m_t = 1) are shaded orange. Values above 6 are cut at the top.
+fn plot_trace(path: &Path, tr: &Trace) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("plotting {}: {e}", path.display());
+    let root = BitMapBackend::new(path, (900, 360)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let n = tr.m.len().max(2);
+    let top = tr.lat.iter().chain(&tr.pos).chain(&tr.grip).copied().filter(|v| v.is_finite()).fold(1.5f32, f32::max).min(6.0);
+    // The plotters build here has no font backend: no text, the legend is in the doc comment.
+    let mut chart =
+        ChartBuilder::on(&root).margin(12).build_cartesian_2d(0f32..n as f32, 0f32..top * 1.05).map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_label_formatter(&|_| String::new())
+        .y_label_formatter(&|_| String::new())
+        .draw()
+        .map_err(|e| err(&e))?;
+    chart
+        .draw_series(
+            tr.m.iter()
+                .enumerate()
+                .filter(|(_, m)| **m)
+                .map(|(i, _)| Rectangle::new([(i as f32, 0.0), (i as f32 + 1.0, top * 1.05)], RGBColor(255, 225, 170).filled())),
+        )
+        .map_err(|e| err(&e))?;
+    chart.draw_series(LineSeries::new([(0.0, 1.0), (n as f32, 1.0)], BLACK.stroke_width(1))).map_err(|e| err(&e))?;
+    for (v, c) in [(&tr.lat, BLUE), (&tr.pos, RED), (&tr.grip, GREEN)] {
+        chart
+            .draw_series(LineSeries::new(v.iter().enumerate().map(|(i, y)| (i as f32 + 0.5, y.min(top))), c.stroke_width(2)))
+            .map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
     Ok(())
 }

@@ -145,6 +145,9 @@ enum GateCmd {
         eta_g: f32,
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Write one gate-along-trajectory figure per task into this directory.
+        #[arg(long)]
+        plot: Option<PathBuf>,
     },
 }
 
@@ -296,6 +299,25 @@ enum BenchCmd {
         #[arg(long, default_value_t = 11)]
         reps: usize,
     },
+    /// Per-control-step latency of a deploy graph through dora vs its operators called in one process.
+    Step {
+        #[arg(long, default_value = "graphs/deploy/metaworld.yml")]
+        graph: PathBuf,
+        /// Run directory; default: the graph's CHECKPOINT.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        #[arg(long, default_value = "button-press-topdown")]
+        task: String,
+        #[arg(long, default_value_t = 2)]
+        episodes: usize,
+        #[arg(long, default_value_t = 60)]
+        max_steps: usize,
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Env override for every node that has the key (as for `unimpa eval`).
+        #[arg(long)]
+        set: Vec<String>,
+    },
     /// Cached 10-step sampling vs one uncached forward vs naive recompute.
     Denoise {
         #[arg(long, default_value = "small")]
@@ -403,9 +425,10 @@ fn main() -> anyhow::Result<()> {
         Cmd::Memory { cmd: MemoryCmd::Bank { run, data, out, all, no_temporal, episode_offset } } => {
             unimpa::memory::bank(&run, &data, &out, all, no_temporal, episode_offset)
         }
-        Cmd::Gate { cmd: GateCmd::Stats { data, view, chunk, horizon, eta_lat, eta_p, eta_r, eta_g, json } } => {
+        Cmd::Gate { cmd: GateCmd::Stats { data, view, chunk, horizon, eta_lat, eta_p, eta_r, eta_g, json, plot } } => {
             let th = unimpa_model::trigger::Thresholds { eta_lat, eta_p, eta_r, eta_g, eta_q: 0.0 };
-            unimpa::gate::stats(&unimpa::gate::StatsArgs { data: &data, view: &view, chunk, horizon, th, json: json.as_deref() })
+            let (json, plot) = (json.as_deref(), plot.as_deref());
+            unimpa::gate::stats(&unimpa::gate::StatsArgs { data: &data, view: &view, chunk, horizon, th, json, plot })
         }
         Cmd::Memory { cmd: MemoryCmd::Priors { run, bank, data, out } } => {
             unimpa::memory::priors(&run, &bank, &data, out.as_deref())
@@ -436,6 +459,10 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Model { cmd: ModelCmd::Info { preset, keys } } => policy::model_info(&preset, keys),
         Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
+        Cmd::Bench { cmd: BenchCmd::Step { graph, checkpoint, task, episodes, max_steps, json, set } } => {
+            let a = unimpa::bench_step::BenchStepArgs { graph, checkpoint, task, episodes, max_steps, json, set };
+            unimpa::bench_step::bench_step(&a)
+        }
         Cmd::Data { cmd: DataCmd::Info { dir, json } } => {
             let ds = unimpa_datasets::LeRobotDataset::open(&dir)?;
             if json {

@@ -17,5 +17,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         action_prior::ActionPriorNode::schema(),
         visual_memory::VisualMemoryNode::schema(),
         trigger_gate::TriggerGate::schema(),
+        world_expert::WorldExpert::schema(),
     ]
 }

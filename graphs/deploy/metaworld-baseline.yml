@@ -17,6 +17,7 @@ nodes:
       IMAGE_SIZE: 128
       STOP_ON_SUCCESS: 1
       RESULTS: ""
+      TIMINGS: ""         # per-step latency file (unimpa bench step)
 
   - id: vlm-prefix
     path: ../../target/debug/vlm-prefix

@@ -1,10 +1,12 @@
 # Closed loop in Meta-World with UniMPA (World Expert + prototype-biased flow), latent/pixel heads and
 # visual retrieval off as in the paper:
-#   sim -> vlm-prefix -> flow-denoiser (World Expert once per plan, then 10 cached Euler steps
-#          from eps + lambda_p * P_a) <- action-prior (action history -> Action-Visual bank -> P_a)
+#   sim -> vlm-prefix -> world-expert (once per plan: Z_tr + world K/V)
+#       -> flow-denoiser (10 Euler steps reading prefix + world K/V, from eps + lambda_p * P_a)
+#          <- action-prior (action history -> Action-Visual bank -> P_a)
 #       -> chunk-broker -> sim
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
-# Differs from metaworld-baseline.yml only by the action-prior node and the denoiser's PRIOR/LAMBDA_P.
+# Differs from metaworld-baseline.yml only by the world-expert and action-prior nodes and the
+# denoiser's WORLD/PRIOR/LAMBDA_P.
 nodes:
   - id: sim
     path: ../../nodes/metaworld-sim/metaworld_sim.py
@@ -19,6 +21,7 @@ nodes:
       IMAGE_SIZE: 128
       STOP_ON_SUCCESS: 1
       RESULTS: ""
+      TIMINGS: ""         # per-step latency file (unimpa bench step)
 
   - id: vlm-prefix
     path: ../../target/debug/vlm-prefix
@@ -33,6 +36,15 @@ nodes:
     env:
       CHECKPOINT: ../../checkpoints/unimpa-small
       IMAGE_SIZE: 128
+
+  - id: world-expert
+    path: ../../target/debug/world-expert
+    inputs:
+      prefix: vlm-prefix/prefix
+    outputs: [world]
+    shared_memory_pool_size: 32MB
+    env:
+      CHECKPOINT: ../../checkpoints/unimpa-small
 
   - id: action-prior
     path: ../../target/debug/action-prior
@@ -52,12 +64,14 @@ nodes:
     path: ../../target/debug/flow-denoiser
     inputs:
       prefix: vlm-prefix/prefix
+      world: world-expert/world
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
       CHECKPOINT: ../../checkpoints/unimpa-small
       CHUNK: 10
       NOISE_SEED: 0
+      WORLD: input
       PRIOR: bias
       LAMBDA_P: 1.0
 

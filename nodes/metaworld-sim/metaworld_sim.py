@@ -156,12 +156,13 @@ class SimConfig:
     stop_on_success: bool = True
     render: bool = True
     results: str = ""
+    timings: str = ""
     mujoco_gl: str = "egl"
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "SimConfig":
         """Parse and validate TASKS, EPISODES_PER_TASK, SEED, MAX_STEPS,
-        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS and MUJOCO_GL."""
+        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS and MUJOCO_GL."""
         env = os.environ if env is None else env
         raw_tasks = env.get("TASKS", "").strip() or DEFAULT_TASKS
         tasks = tuple(t.strip() for t in raw_tasks.split(","))
@@ -200,6 +201,7 @@ class SimConfig:
             stop_on_success=_flag_var(env, "STOP_ON_SUCCESS", True),
             render=render,
             results=env.get("RESULTS", "").strip(),
+            timings=env.get("TIMINGS", "").strip(),
             mujoco_gl=gl,
         )
 
@@ -518,6 +520,15 @@ class SimNode:
             path = Path(self.config.results)
             path.parent.mkdir(parents=True, exist_ok=True)
             self._results_file = path.open("w", encoding="utf-8")
+        # TIMINGS: per control step, the time from the observation's last
+        # message leaving this node to the action for it arriving (the
+        # policy's latency as the robot sees it; `unimpa bench step`).
+        self._timings_file = None
+        self._obs_sent: tuple[int, int, float] | None = None
+        if self.config.timings:
+            path = Path(self.config.timings)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self._timings_file = path.open("w", encoding="utf-8")
 
     def _meta(self, step: int | None = None, **extra: Any) -> dict[str, Any]:
         meta = {
@@ -536,6 +547,15 @@ class SimNode:
         for port, array in self.sim.observation().items():
             meta = self._meta(**tensor_metadata(array))
             self.send(port, pa.array(array.ravel()), meta)
+        self._obs_sent = (int(self.sim.episode), int(self.sim.t), time.perf_counter())
+
+    def _record_latency(self) -> None:
+        if self._timings_file is None or self._obs_sent is None:
+            return
+        episode, step, sent = self._obs_sent
+        self._obs_sent = None
+        row = {"episode": episode, "step": step, "latency_ms": 1e3 * (time.perf_counter() - sent)}
+        self._timings_file.write(json.dumps(row) + "\n")
 
     def _reset(self, episode: int) -> None:
         self.sim.reset(episode)
@@ -602,6 +622,7 @@ class SimNode:
         except InputError as exc:
             _log(f"error: {exc}; message dropped")
             return
+        self._record_latency()
         for action in actions:
             result = self.sim.step(action)
             if result.first_success:
@@ -616,6 +637,9 @@ class SimNode:
         if self._results_file is not None:
             self._results_file.close()
             self._results_file = None
+        if self._timings_file is not None:
+            self._timings_file.close()
+            self._timings_file = None
         self.sim.close()
 
 

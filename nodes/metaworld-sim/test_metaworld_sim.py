@@ -220,6 +220,21 @@ def test_seeding(sim):
     seeded.close()
 
 
+def test_timings_record_one_latency_per_control_step(tmp_path):
+    timings = tmp_path / "timings.jsonl"
+    env = dict(BASE_ENV, RENDER="0", MAX_STEPS="3", EPISODES_PER_TASK="1", TASKS="reach")
+    cfg = ms.SimConfig.from_env(dict(env, TIMINGS=str(timings)))
+    node = ms.SimNode(ms.MetaWorldSim(cfg), lambda *a: None)
+    node.start()
+    for _ in range(3):
+        node.on_input("action", pa.array([0.0] * 4, pa.float32()), {"episode": 0})
+    node.on_input("action", pa.array([0.0] * 4, pa.float32()), {"episode": 0})  # after the run: ignored
+    node.close()
+    rows = [json.loads(line) for line in timings.read_text().splitlines()]
+    assert [(r["episode"], r["step"]) for r in rows] == [(0, 0), (0, 1), (0, 2)]
+    assert all(0.0 <= r["latency_ms"] < 60_000 for r in rows)
+
+
 def test_max_steps_ends_episode():
     cfg = ms.SimConfig.from_env(dict(BASE_ENV, RENDER="0", MAX_STEPS="3"))
     s = ms.MetaWorldSim(cfg)

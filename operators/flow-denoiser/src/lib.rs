@@ -19,9 +19,17 @@
 //! next prefix arrives is denoised from plain noise (logged). A prior node
 //! that dies leaves the plan waiting: the broker then holds its last safe
 //! action (the watchdog of the deployment issue turns that into a stop).
+//!
+//! World Expert (UniMPA checkpoints): with `WORLD=input` the world tokens'
+//! K/V come from the `world-expert` node (one message per plan, paired like
+//! the prior) and are appended to the prefix cache; with `WORLD=local`
+//! (default) this node runs the World Expert itself once per plan. Either
+//! way the Euler steps read prefix + world K/V and only recompute the
+//! action tokens.
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
+use std::collections::BTreeMap;
 use unimpa_datasets::{NormMode, Normalizer};
 use unimpa_model::run::{load_run, LoadedRun};
 use unimpa_model::KvCache;
@@ -30,14 +38,17 @@ use unimpa_msg::meta::{carry_ids, get_int, get_str};
 use unimpa_msg::node::{env_parse, env_path};
 use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec, TensorMsg};
 
-/// A decoded prefix waiting for its prior.
-struct Waiting {
-    episode: i64,
-    step: i64,
-    cache: KvCache,
-    state: Tensor,
-    meta: MetadataParameters,
+/// What has arrived for one plan (episode, step): the decoded prefix, the
+/// World Expert's K/V (`WORLD=input`) and the prior (`PRIOR=bias`).
+#[derive(Default)]
+struct Plan {
+    prefix: Option<(KvCache, Tensor, MetadataParameters)>,
+    world: Option<KvCache>,
+    prior: Option<Vec<f32>>,
 }
+
+/// Plans kept waiting for their parts at most (older ones are dropped).
+const MAX_PLANS: usize = 8;
 
 pub struct FlowDenoiser {
     run: LoadedRun,
@@ -45,13 +56,17 @@ pub struct FlowDenoiser {
     pub chunks: usize,
     /// Chunks that started from a prototype-biased source.
     pub biased: usize,
+    /// Chunks that read world K/V from the `world-expert` node.
+    pub world_from_input: usize,
     dev: Device,
     /// `Some(lambda_p)` with `PRIOR=bias`.
     lambda_p: Option<f32>,
     action_norm: Option<Normalizer>,
-    waiting: Option<Waiting>,
-    /// Normalised priors by (episode, step), newest last.
-    priors: Vec<((i64, i64), Vec<f32>)>,
+    /// `WORLD=input`: world K/V come from the `world-expert` node instead of being computed here.
+    world_input: bool,
+    plans: BTreeMap<(i64, i64), Plan>,
+    /// The newest plan whose prefix has arrived; parts for older plans are late.
+    newest: Option<(i64, i64)>,
 }
 
 impl FlowDenoiser {
@@ -59,7 +74,19 @@ impl FlowDenoiser {
         let dev = Device::Cpu;
         let run = load_run(checkpoint, &dev)?;
         tracing::info!(checkpoint = %checkpoint.display(), preset = %run.cfg.model.preset, step = run.step, "flow-denoiser loaded");
-        Ok(Self { run, seed, chunks: 0, biased: 0, dev, lambda_p: None, action_norm: None, waiting: None, priors: Vec::new() })
+        Ok(Self {
+            run,
+            seed,
+            chunks: 0,
+            biased: 0,
+            world_from_input: 0,
+            dev,
+            lambda_p: None,
+            action_norm: None,
+            world_input: false,
+            plans: BTreeMap::new(),
+            newest: None,
+        })
     }
 
     /// Turns on prototype-biased flow with strength `lambda_p`; priors arrive
@@ -75,13 +102,24 @@ impl FlowDenoiser {
         Ok(self)
     }
 
-    /// The chunk for one prefix: [K, D] normalised actions.
+    /// World K/V from the `world-expert` node's `world` port (a UniMPA checkpoint only).
+    pub fn with_world_input(mut self) -> anyhow::Result<Self> {
+        if !self.run.policy.has_world() {
+            bail!("env WORLD = input: preset {} has no World Expert (use WORLD=local or drop it)", self.run.cfg.model.preset);
+        }
+        self.world_input = true;
+        Ok(self)
+    }
+
+    /// The chunk for one prefix: [K, D] normalised actions (World Expert run here).
     pub fn denoise(&self, prefix: &unimpa_msg::bundle::Bundle, episode: i64, step: i64) -> anyhow::Result<Vec<f32>> {
         let (cache, state) = vlm_prefix::decode_prefix(prefix, &self.run.cfg.model, &self.dev)?;
+        let (_, cache) = self.run.policy.world_step(&cache)?;
         self.denoise_from(&cache, &state, episode, step, None)
     }
 
-    /// Euler integration from `x_1 = eps (+ lambda_p P_a)`; `prior` normalised `[K * D]`.
+    /// Euler integration from `x_1 = eps (+ lambda_p P_a)` reading `cache`
+    /// (prefix, plus world K/V for UniMPA) every step; `prior` normalised `[K * D]`.
     fn denoise_from(
         &self,
         cache: &KvCache,
@@ -97,36 +135,71 @@ impl FlowDenoiser {
             x1.iter_mut().zip(p).for_each(|(x, p)| *x += l * p);
         }
         let noise = Tensor::from_vec(x1, (1, m.chunk, m.action_dim), &self.dev)?;
-        // UniMPA: the World Expert runs once per plan on the prefix cache and
-        // its K/V join the cache every Euler step reads (baseline: unchanged).
-        let (_, cache) = self.run.policy.world_step(cache)?;
-        let a = self.run.policy.sample(&cache, state, &noise)?;
+        let a = self.run.policy.sample(cache, state, &noise)?;
         let v = a.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|x| !x.is_finite()) {
             bail!("denoised chunk for episode {episode} step {step} is not finite; not sent");
         }
         Ok(v)
     }
+
+    fn complete(&self, p: &Plan) -> bool {
+        p.prefix.is_some() && (!self.world_input || p.world.is_some()) && (self.lambda_p.is_none() || p.prior.is_some())
+    }
+
+    /// Denoises one plan; a missing prior means plain noise, missing world K/V are computed here.
+    fn emit(&mut self, key: (i64, i64), plan: Plan, out: &mut Outputs) -> anyhow::Result<()> {
+        let Some((prefix, state, meta)) = plan.prefix else { return Ok(()) };
+        let (e, t) = key;
+        if self.lambda_p.is_some() && plan.prior.is_none() {
+            tracing::warn!(episode = e, step = t, "no prior came for this plan before the next one; denoising from plain noise");
+        }
+        let cache = match (&plan.world, self.world_input) {
+            (Some(w), _) => {
+                self.world_from_input += 1;
+                world_expert::attach_world(&prefix, w)?
+            }
+            (None, input) => {
+                if input {
+                    tracing::warn!(episode = e, step = t, "no world K/V came for this plan; running the World Expert here");
+                }
+                // UniMPA: the World Expert runs once per plan on the prefix cache
+                // and its K/V join the cache every Euler step reads (baseline: unchanged).
+                self.run.policy.world_step(&prefix)?.1
+            }
+        };
+        let v = self.denoise_from(&cache, &state, e, t, plan.prior.as_deref())?;
+        let m = &self.run.cfg.model;
+        out.tensor("action_chunk", &TensorMsg::from_vec(&[m.chunk, m.action_dim], v)?, &meta)?;
+        self.chunks += 1;
+        self.biased += usize::from(plan.prior.is_some());
+        Ok(())
+    }
+
+    /// Stores a world/prior part for `key`, refusing parts of plans already denoised.
+    fn part(&mut self, port: &str, key: (i64, i64)) -> anyhow::Result<&mut Plan> {
+        if self.newest.is_some_and(|n| key < n) {
+            bail!("port '{port}': episode {} step {} is older than the newest plan; dropped as late", key.0, key.1);
+        }
+        while self.plans.len() >= MAX_PLANS && !self.plans.contains_key(&key) {
+            self.plans.pop_first();
+        }
+        Ok(self.plans.entry(key).or_default())
+    }
+
+    fn try_complete(&mut self, key: (i64, i64), out: &mut Outputs) -> anyhow::Result<()> {
+        if self.plans.get(&key).is_some_and(|p| self.complete(p)) {
+            let plan = self.plans.remove(&key).context("plan")?;
+            self.emit(key, plan, out)?;
+        }
+        Ok(())
+    }
 }
 
-impl FlowDenoiser {
-    #[allow(clippy::too_many_arguments)]
-    fn emit(
-        &mut self,
-        cache: &KvCache,
-        state: &Tensor,
-        e: i64,
-        t: i64,
-        prior: Option<&[f32]>,
-        meta: &MetadataParameters,
-        out: &mut Outputs,
-    ) -> anyhow::Result<()> {
-        let v = self.denoise_from(cache, state, e, t, prior)?;
-        let m = &self.run.cfg.model;
-        out.tensor("action_chunk", &TensorMsg::from_vec(&[m.chunk, m.action_dim], v)?, meta)?;
-        self.chunks += 1;
-        self.biased += usize::from(prior.is_some());
-        Ok(())
+fn ids(p: &MetadataParameters, port: &str) -> anyhow::Result<(i64, i64)> {
+    match (get_int(p, port, "episode")?, get_int(p, port, "step")?) {
+        (Some(e), Some(t)) => Ok((e, t)),
+        _ => bail!("port '{port}': missing metadata 'episode'/'step'"),
     }
 }
 
@@ -136,6 +209,12 @@ impl Operator for FlowDenoiser {
             .param("K", Some("CHUNK"), Some(10))
             .param("D", Some("ACTION_DIM"), Some(4))
             .input("prefix", PortSpec::tensor(DType::Bundle, &[]).describe("vlm-prefix output (k.{l}, v.{l}, valid, state)"))
+            .input(
+                "world",
+                PortSpec::tensor(DType::Bundle, &[])
+                    .optional()
+                    .describe("world-expert output (z_tr, k.{l}, v.{l}); used with env WORLD=input"),
+            )
             .input(
                 "prior",
                 PortSpec::tensor(DType::Float32, &[Dim::Sym("K".into()), Dim::Sym("D".into())])
@@ -164,6 +243,11 @@ impl Operator for FlowDenoiser {
             }
             other => bail!("env PRIOR = {other:?}: expected off or bias"),
         }
+        match env("WORLD").unwrap_or_default().as_str() {
+            "" | "local" => {}
+            "input" => me = me.with_world_input()?,
+            other => bail!("env WORLD = {other:?}: expected local (World Expert run in this node) or input (from world-expert)"),
+        }
         let m = &me.run.cfg.model;
         if (b["K"], b["D"]) != (m.chunk, m.action_dim) {
             bail!(
@@ -181,34 +265,32 @@ impl Operator for FlowDenoiser {
         let p = input.params;
         match (input.port, &input.payload) {
             ("prefix", Payload::Bundle(b)) => {
-                let (Some(e), Some(t)) = (get_int(p, "prefix", "episode")?, get_int(p, "prefix", "step")?) else {
-                    bail!("port 'prefix': missing metadata 'episode'/'step'");
-                };
+                let key = ids(p, "prefix")?;
                 let (cache, state) = vlm_prefix::decode_prefix(b, &self.run.cfg.model, &self.dev)?;
                 let mut meta = MetadataParameters::new();
                 carry_ids(p, &mut meta);
-                if self.lambda_p.is_none() {
-                    return self.emit(&cache, &state, e, t, None, &meta, out);
+                // Plans older than this one will not get their missing parts: denoise them now.
+                let stale: Vec<_> = self.plans.range(..key).map(|(k, _)| *k).collect();
+                for k in stale {
+                    if let Some(plan) = self.plans.remove(&k) {
+                        self.emit(k, plan, out)?;
+                    }
                 }
-                if let Some(i) = self.priors.iter().position(|(k, _)| *k == (e, t)) {
-                    let (_, prior) = self.priors.remove(i);
-                    return self.emit(&cache, &state, e, t, Some(&prior), &meta, out);
+                self.newest = Some(self.newest.map_or(key, |n| n.max(key)));
+                self.part("prefix", key)?.prefix = Some((cache, state, meta));
+                self.try_complete(key, out)
+            }
+            ("world", Payload::Bundle(b)) => {
+                let key = ids(p, "world")?;
+                if !self.world_input {
+                    bail!("port 'world': world K/V arrived but env WORLD is not 'input'; dropped");
                 }
-                if let Some(w) = self.waiting.take() {
-                    tracing::warn!(
-                        episode = w.episode,
-                        step = w.step,
-                        "no prior came for this plan before the next one; denoising from plain noise"
-                    );
-                    self.emit(&w.cache, &w.state, w.episode, w.step, None, &w.meta, out)?;
-                }
-                self.waiting = Some(Waiting { episode: e, step: t, cache, state, meta });
-                Ok(())
+                let w = world_expert::decode_world(b, &self.run.cfg.model, &self.dev)?;
+                self.part("world", key)?.world = Some(w.kv);
+                self.try_complete(key, out)
             }
             ("prior", Payload::Tensor(tm)) => {
-                let (Some(e), Some(t)) = (get_int(p, "prior", "episode")?, get_int(p, "prior", "step")?) else {
-                    bail!("port 'prior': missing metadata 'episode'/'step'");
-                };
+                let key = ids(p, "prior")?;
                 let (Some(norm), Some(_)) = (&self.action_norm, self.lambda_p) else {
                     bail!("port 'prior': a prior arrived but env PRIOR is not 'bias'; dropped");
                 };
@@ -217,23 +299,13 @@ impl Operator for FlowDenoiser {
                 }
                 let mut v = tm.values::<f32>()?.into_owned();
                 if v.iter().any(|x| !x.is_finite()) {
-                    bail!("port 'prior': non-finite values for episode {e} step {t}; dropped");
+                    bail!("port 'prior': non-finite values for episode {} step {}; dropped", key.0, key.1);
                 }
                 for row in v.chunks_exact_mut(norm.dim()) {
                     norm.normalize(row);
                 }
-                match self.waiting.take() {
-                    Some(w) if (w.episode, w.step) == (e, t) => self.emit(&w.cache, &w.state, e, t, Some(&v), &w.meta, out),
-                    other => {
-                        self.waiting = other;
-                        self.priors.retain(|(k, _)| k.0 == e && k.1 < t);
-                        self.priors.push(((e, t), v));
-                        if self.priors.len() > 4 {
-                            self.priors.remove(0);
-                        }
-                        Ok(())
-                    }
-                }
+                self.part("prior", key)?.prior = Some(v);
+                self.try_complete(key, out)
             }
             (port, payload) => bail!("port '{port}': unexpected {} payload", payload.kind()),
         }
@@ -405,5 +477,80 @@ mod tests {
         // The step-8 plan is still waiting; its valid prior completes it.
         assert_eq!(chunk_of(&disp.handle("prior", prior_arr(), &p8t)).len(), 16);
         assert_eq!((disp.op.chunks, disp.op.biased), (4, 3));
+    }
+
+    /// A bundle output as the array a receiving node gets.
+    fn raw(out: &[(String, Outgoing)]) -> (MetadataParameters, arrow::array::ArrayRef) {
+        match &out[0].1 {
+            Outgoing::Raw(m, b) => (m.clone(), Arc::new(UInt8Array::from(b.clone()))),
+            Outgoing::Array(m, a) => (m.clone(), a.clone()),
+        }
+    }
+
+    fn unimpa_env(dir: &std::path::Path, world: &str) -> impl Fn(&str) -> Option<String> {
+        let path = dir.to_string_lossy().to_string();
+        let world = world.to_string();
+        move |k: &str| match k {
+            "CHECKPOINT" => Some(path.clone()),
+            "CHUNK" => Some("4".into()),
+            "WORLD" => Some(world.clone()),
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn world_kv_from_the_world_expert_node_give_the_in_process_chunk() {
+        let d = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_train_config();
+        cfg.model = unimpa_model::PolicyConfig::preset("unimpa-tiny").unwrap();
+        init_run(d.path(), &cfg, 3, &unit_stats_json(&[("observation.state", 4), ("action", 4)])).unwrap();
+        let mut local = Dispatcher::<FlowDenoiser>::new(&unimpa_env(d.path(), "local")).unwrap();
+        let mut input = Dispatcher::<FlowDenoiser>::new(&unimpa_env(d.path(), "input")).unwrap();
+        let path = d.path().to_string_lossy().to_string();
+        let mut world =
+            Dispatcher::<world_expert::WorldExpert>::new(&move |k: &str| (k == "CHECKPOINT").then(|| path.clone())).unwrap();
+        let (buf, p) = prefix_bytes(&local.op, [0.1, 0.2, -0.3, 0.0]);
+        let prefix = || Arc::new(UInt8Array::from(buf.clone())) as arrow::array::ArrayRef;
+        let want = chunk_of(&local.handle("prefix", prefix(), &p));
+        let w = world.handle("prefix", prefix(), &p);
+        let (wmeta, warr) = &raw(&w);
+        // Prefix first, then world; and world first, then prefix: the local chunk either way.
+        assert!(input.handle("prefix", prefix(), &p).is_empty());
+        let a = chunk_of(&input.handle("world", warr.clone(), wmeta));
+        assert!(a.iter().zip(&want).all(|(x, y)| (x - y).abs() <= 1e-5), "{a:?} vs {want:?}");
+        let mut p8 = p.clone();
+        p8.insert("step".into(), Parameter::Integer(8));
+        let w8 = world.handle("prefix", prefix(), &p8);
+        let (wm8, wa8) = &raw(&w8);
+        assert!(input.handle("world", wa8.clone(), wm8).is_empty());
+        let b = chunk_of(&input.handle("prefix", prefix(), &p8));
+        assert_eq!(b.len(), 16);
+        assert_eq!(input.op.world_from_input, 2);
+        // The world tokens matter: a chunk without them differs.
+        let (cache, state) =
+            vlm_prefix::decode_prefix(&Bundle::decode("prefix", prefix(), &p).unwrap(), &input.op.run.cfg.model, &Device::Cpu)
+                .unwrap();
+        let no_world = input.op.denoise_from(&cache, &state, 2, 7, None).unwrap();
+        assert!(no_world.iter().zip(&want).any(|(x, y)| (x - y).abs() > 1e-4), "world K/V must change the chunk");
+        // A plan whose world message is lost is completed here when the next plan arrives.
+        let mut p9 = p.clone();
+        p9.insert("step".into(), Parameter::Integer(9));
+        let mut p10 = p.clone();
+        p10.insert("step".into(), Parameter::Integer(10));
+        assert!(input.handle("prefix", prefix(), &p9).is_empty());
+        let c9 = chunk_of(&input.handle("prefix", prefix(), &p10));
+        let (_, Outgoing::Array(_, l9)) = &local.handle("prefix", prefix(), &p9)[0] else { panic!() };
+        assert_eq!(c9, l9.as_any().downcast_ref::<Float32Array>().unwrap().values().to_vec());
+        // A late world message (step 9 is done) and a world message to a WORLD=local node are dropped.
+        let w9 = world.handle("prefix", prefix(), &p9);
+        let (wm9, wa9) = &raw(&w9);
+        assert!(input.handle("world", wa9.clone(), wm9).is_empty());
+        assert!(local.handle("world", wa9.clone(), wm9).is_empty());
+        assert_eq!(input.counters.failed.values().sum::<u64>() + input.counters.rejected.values().sum::<u64>(), 1);
+        // WORLD=input on a baseline checkpoint is a config error naming the key.
+        let d2 = tempfile::tempdir().unwrap();
+        init_run(d2.path(), &tiny_train_config(), 3, &unit_stats_json(&[("observation.state", 4), ("action", 4)])).unwrap();
+        let err = Dispatcher::<FlowDenoiser>::new(&unimpa_env(d2.path(), "input")).err().unwrap().to_string();
+        assert!(err.contains("WORLD"), "{err}");
     }
 }

@@ -40,11 +40,7 @@ pub fn encode_prefix<'a>(
         bail!("prefix message carries one observation, the cache has batch {}", cache.batch());
     }
     store.clear();
-    for (l, (k, v)) in cache.layers.iter().enumerate() {
-        for (name, t) in [("k", k), ("v", v)] {
-            store.push((format!("{name}.{l}"), t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?));
-        }
-    }
+    push_layers(cache, store)?;
     *valid = cache.valid.iter().map(|&b| u8::from(b)).collect();
     let mut b = BundleBuilder::new();
     for (name, shape, vals) in store.iter() {
@@ -53,6 +49,17 @@ pub fn encode_prefix<'a>(
     b.push("valid", &[valid.len()], valid.as_slice())?;
     b.push("state", &[state.len()], state)?;
     Ok(b)
+}
+
+/// Appends every layer's K/V of `cache` as bundle entries `k.{l}`, `v.{l}`
+/// (shared by the prefix and the world messages).
+pub fn push_layers(cache: &KvCache, store: &mut Vec<(String, Vec<usize>, Vec<f32>)>) -> anyhow::Result<()> {
+    for (l, (k, v)) in cache.layers.iter().enumerate() {
+        for (name, t) in [("k", k), ("v", v)] {
+            store.push((format!("{name}.{l}"), t.dims().to_vec(), t.flatten_all()?.to_vec1::<f32>()?));
+        }
+    }
+    Ok(())
 }
 
 /// Reads a prefix bundle back into a [`KvCache`] + state for `cfg`; every
