@@ -462,10 +462,13 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     std::fs::write(
         &pcfg,
         format!(
-            "model: {{preset: unimpa-tiny}}\n\
+            "model: {{preset: unimpa-tiny, world: {{pixel: {{world_width: 24, world_tokens: 4, memory_dim: 16, width: 16, layers: 1, heads: 2, image_size: 16, patch_size: 4}}}}}}\n\
              train: {{steps: 6, batch_size: 2, lr: 1.0e-3, log_every: 2, checkpoint_every: 6}}\n\
-             stage2: {{lambda_lat: 1.0, horizon: 2, prior: {}, lambda_p: 1.0}}\n",
-            priors.display()
+             stage2: {{lambda_lat: 1.0, horizon: 2, prior: {}, lambda_p: 1.0, lambda_pix: 1.0, memory: {}, bank: {},\n\
+                      gate: {{variant: dense, thresholds: {{eta_lat: 0.05, eta_p: 0.5, eta_r: 0.8, eta_g: 0.5}}}}}}\n",
+            priors.display(),
+            cli_run.display(),
+            bank.display()
         ),
     )
     .unwrap();
@@ -473,6 +476,20 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     unimpa(&["train", "--config"], &[&pcfg, Path::new("--data"), &data, Path::new("--out"), &policy]);
     let metrics = std::fs::read_to_string(policy.join("metrics.jsonl")).unwrap();
     assert!(metrics.contains("\"l_lat\""), "{metrics}");
+    // L_pix on every frame (dense gate), with the pixel head's memory retrieved from the stage-1 bank.
+    let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
+    assert_eq!(last["gate_rate"].as_f64(), Some(1.0), "{metrics}");
+    assert!(last["l_pix"].as_f64().is_some_and(|l| l > 0.0 && l < 1.0), "{metrics}");
+    assert!(last["retrieval_sim"].as_f64().is_some_and(|s| (-1.0..=1.0).contains(&s)), "{metrics}");
+    // The predicted-vs-true future figure at the gate's frames (dense gate: every frame).
+    let fig = w.join("future.png");
+    let out = unimpa(
+        &["model", "future", "--episode", "0", "--rows", "3", "--run"],
+        &[&policy, Path::new("--data"), &data, Path::new("--out"), &fig],
+    );
+    assert!(String::from_utf8_lossy(&out.stdout).contains("gate open on"), "{}", String::from_utf8_lossy(&out.stdout));
+    let (fw, fh, _) = unimpa_msg::image::decode_png(&std::fs::read(&fig).unwrap()).unwrap();
+    assert_eq!((fw, fh), (3 * 32 + 8, 3 * (32 + 4)));
     let json = w.join("eval-unimpa.json");
     let graph = root().join("graphs/deploy/metaworld.yml");
     let sets = [format!("MEMORY={}", cli_run.display()), format!("BANK={}", bank.display())];

@@ -277,6 +277,19 @@ enum ModelCmd {
         #[arg(long)]
         keys: bool,
     },
+    /// Predicted vs true future frames at the gate's frames of one demonstration (a stage-2 run with a pixel head).
+    Future {
+        #[arg(long)]
+        run: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        #[arg(long, default_value_t = 20)]
+        episode: usize,
+        #[arg(long, default_value_t = 6)]
+        rows: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 #[derive(Subcommand)]
@@ -458,6 +471,9 @@ fn main() -> anyhow::Result<()> {
             vjepa::probe(&m.model, m.config.as_deref(), &data, &view, &state, json.as_deref())
         }
         Cmd::Model { cmd: ModelCmd::Info { preset, keys } } => policy::model_info(&preset, keys),
+        Cmd::Model { cmd: ModelCmd::Future { run, data, episode, rows, out } } => {
+            unimpa::future::future(&run, &data, episode, rows, &out)
+        }
         Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
         Cmd::Bench { cmd: BenchCmd::Step { graph, checkpoint, task, episodes, max_steps, json, set } } => {
             let a = unimpa::bench_step::BenchStepArgs { graph, checkpoint, task, episodes, max_steps, json, set };

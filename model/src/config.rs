@@ -85,6 +85,10 @@ pub struct WorldConfig {
     pub latent_views: usize,
     pub latent_tokens: usize,
     pub latent_dim: usize,
+    /// The memory-grounded pixel future head (`pixel_head.*`; paper: 64 query
+    /// tokens, 4 layers, 8 heads, 32x32 patches of 256x256). None = no L_pix.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pixel: Option<crate::pixel::PixelConfig>,
 }
 
 /// The pi0.5-style policy: vision tower + Gemma backbone (the VLM prefix)
@@ -181,6 +185,9 @@ impl PolicyConfig {
                 latent_views: c.views,
                 latent_tokens: tokens,
                 latent_dim: dim,
+                // Loadable at the paper's sizes; the CPU configs add `world.pixel` themselves
+                // (configs/train/unimpa-small-pix.yml) so `unimpa-small` stays the shipped run's model.
+                pixel: (base_name == "paper").then(crate::pixel::PixelConfig::paper),
             });
             return Ok(c);
         }
@@ -288,6 +295,30 @@ impl PolicyConfig {
                     "key 'world': tokens ({}) must be >= 1 and equal latent_tokens ({}); latent_views ({}) and latent_dim ({}) >= 1",
                     w.tokens, w.latent_tokens, w.latent_views, w.latent_dim
                 );
+            }
+            if let Some(p) = &w.pixel {
+                if (p.world_width, p.world_tokens) != (e.width, w.tokens) {
+                    anyhow::bail!(
+                        "keys 'world.pixel.world_width/world_tokens' = {}/{}: expected the World Expert's width {} and tokens {}",
+                        p.world_width,
+                        p.world_tokens,
+                        e.width,
+                        w.tokens
+                    );
+                }
+                if p.patch_size == 0
+                    || !p.image_size.is_multiple_of(p.patch_size)
+                    || p.heads == 0
+                    || !p.width.is_multiple_of(p.heads)
+                {
+                    anyhow::bail!(
+                        "key 'world.pixel': image_size {} must be a multiple of patch_size {}, width {} of heads {}",
+                        p.image_size,
+                        p.patch_size,
+                        p.width,
+                        p.heads
+                    );
+                }
             }
         }
         for (k, n) in

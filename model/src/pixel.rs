@@ -43,6 +43,17 @@ impl PixelConfig {
         }
     }
 
+    /// CPU size for `unimpa-small` with the `small` memory: 64 query tokens
+    /// (8x8 patches of a 64x64 frame, the memory's resolution), 2 layers, 4 heads.
+    pub fn small() -> Self {
+        Self { world_width: 64, world_tokens: 16, memory_dim: 64, width: 64, layers: 2, heads: 4, image_size: 64, patch_size: 8 }
+    }
+
+    /// Test size for `unimpa-tiny` with the `tiny` memory.
+    pub fn tiny() -> Self {
+        Self { world_width: 24, world_tokens: 4, memory_dim: 16, width: 16, layers: 1, heads: 2, image_size: 16, patch_size: 4 }
+    }
+
     pub fn queries(&self) -> usize {
         let g = self.image_size / self.patch_size.max(1);
         g * g
@@ -127,6 +138,41 @@ impl PixelHead {
         }
         self.out.forward(&self.norm.forward(&x)?)
     }
+}
+
+/// `[3, S, S]` pixels in [-1, 1] -> `[T_v, 3 p^2]` patches in [0, 1] (row-major grid, CHW per patch).
+pub fn patchify(px: &[f32], s: usize, p: usize) -> Vec<f32> {
+    let g = s / p;
+    let mut out = Vec::with_capacity(px.len());
+    for gy in 0..g {
+        for gx in 0..g {
+            for c in 0..3 {
+                for y in 0..p {
+                    let row = c * s * s + (gy * p + y) * s + gx * p;
+                    out.extend(px[row..row + p].iter().map(|v| (v + 1.0) * 0.5));
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Inverse of [`patchify`]: `[T_v, 3 p^2]` -> RGB8 `[S, S, 3]` (clamped).
+pub fn unpatchify_rgb8(patches: &[f32], s: usize, p: usize) -> Vec<u8> {
+    let g = s / p;
+    let mut out = vec![0u8; s * s * 3];
+    for (ti, patch) in patches.chunks_exact(3 * p * p).enumerate() {
+        let (gy, gx) = (ti / g, ti % g);
+        for c in 0..3 {
+            for y in 0..p {
+                for x in 0..p {
+                    let v = patch[c * p * p + y * p + x];
+                    out[((gy * p + y) * s + gx * p + x) * 3 + c] = (v * 255.0).round().clamp(0.0, 255.0) as u8;
+                }
+            }
+        }
+    }
+    out
 }
 
 /// L_pix = mean over frames of `m_t * L1(pred, target)`: `pred`/`target`

@@ -75,6 +75,18 @@ pub struct Policy {
 struct WorldParts {
     queries: Tensor,
     latent_head: Vec<crate::memory::Mlp>,
+    pixel: Option<crate::pixel::PixelHead>,
+}
+
+/// Stage-2 terms of one forward (see [`Policy::unimpa_terms`]).
+pub struct Stage2Terms {
+    /// Eq. action_flow_loss.
+    pub l_act: Tensor,
+    /// L_lat, when future features were given.
+    pub l_lat: Option<Tensor>,
+    /// Z_tr [B, N_w, w] and h_lat(Z_tr) = F_hat [B, V, N_v, d_f] (UniMPA only).
+    pub z_tr: Option<Tensor>,
+    pub f_hat: Option<Tensor>,
 }
 
 impl Policy {
@@ -104,6 +116,7 @@ impl Policy {
                 latent_head: (0..w.latent_views)
                     .map(|v| crate::memory::Mlp::new(ww, ww, w.latent_dim, vb.pp(format!("latent_head.{v}"))))
                     .collect::<Result<_>>()?,
+                pixel: w.pixel.as_ref().map(|p| crate::pixel::PixelHead::new(p, vb.pp("pixel_head"))).transpose()?,
             });
         }
         let max_pos = cfg.prefix_len() + cfg.world.as_ref().map_or(0, |w| w.tokens) + cfg.suffix_len() + 64;
@@ -174,6 +187,19 @@ impl Policy {
         let Some(w) = &self.world else { candle_core::bail!("latent head: this policy has no World Expert") };
         let per_view = w.latent_head.iter().map(|h| h.forward(z_tr)).collect::<Result<Vec<_>>>()?;
         Tensor::stack(&per_view, 1)
+    }
+
+    pub fn has_pixel(&self) -> bool {
+        self.world.as_ref().is_some_and(|w| w.pixel.is_some())
+    }
+
+    /// h_pix (Memory-Grounded Pixel Future Calibration): Z_tr [B, N_w, w] and the
+    /// retrieved visual values u_bar_v [B, T_v, d_m] -> patches of I_{t+Delta} [B, Q, 3 p^2].
+    pub fn pixel(&self, z_tr: &Tensor, u_bar: &Tensor) -> Result<Tensor> {
+        let Some(p) = self.world.as_ref().and_then(|w| w.pixel.as_ref()) else {
+            candle_core::bail!("pixel head: this policy has none (key 'model.world.pixel')")
+        };
+        p.forward(z_tr, u_bar)
     }
 
     /// Prefix tokens: image tokens of every view, instruction, (pi0.5) state tokens.
@@ -327,16 +353,34 @@ impl Policy {
         rho: &Tensor,
         future: Option<&Tensor>,
     ) -> Result<(Tensor, Option<Tensor>)> {
+        let t = self.unimpa_terms(obs, actions, noise, rho, future)?;
+        Ok((t.l_act, t.l_lat))
+    }
+
+    /// [`unimpa_loss`](Self::unimpa_loss) plus Z_tr and F_hat, which the pixel
+    /// head and the trigger gate read.
+    pub fn unimpa_terms(
+        &self,
+        obs: &Observation,
+        actions: &Tensor,
+        noise: &Tensor,
+        rho: &Tensor,
+        future: Option<&Tensor>,
+    ) -> Result<Stage2Terms> {
         let r = rho.reshape((rho.dim(0)?, 1, 1))?;
         let x = (noise.broadcast_mul(&r)? + actions.broadcast_mul(&(r.neg()? + 1.0)?)?)?;
         let u = (noise - actions)?;
         let (v, z) = self.forward_full(obs, &x, rho)?;
         let l_act = (v - u)?.sqr()?.mean_all()?;
-        let l_lat = match (future, z) {
-            (Some(f), Some(z)) => Some((self.latent(&z)? - f.detach())?.sqr()?.mean_all()?),
+        let f_hat = match &z {
+            Some(z) if future.is_some() => Some(self.latent(z)?),
+            _ => None,
+        };
+        let l_lat = match (future, &f_hat) {
+            (Some(f), Some(fh)) => Some((fh - f.detach())?.sqr()?.mean_all()?),
             (Some(_), None) => candle_core::bail!("L_lat needs a World Expert (a unimpa-* preset)"),
             (None, _) => None,
         };
-        Ok((l_act, l_lat))
+        Ok(Stage2Terms { l_act, l_lat, z_tr: z, f_hat })
     }
 }

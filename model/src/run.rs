@@ -124,6 +124,30 @@ pub struct Stage2Config {
     pub prior: Option<std::path::PathBuf>,
     #[serde(default = "default_lambda")]
     pub lambda_p: f64,
+    /// L_pix weight (Memory-Grounded Pixel Future Calibration; paper 1.0); 0 = off.
+    /// Needs `model.world.pixel`, `memory` and `bank`.
+    #[serde(default)]
+    pub lambda_pix: f64,
+    /// Stage-1 memory run and its bank: the pixel head's memory u_bar_v is
+    /// retrieved with q_v = g_v(F_hat) of the main view (Eq. visual_memory_query),
+    /// the sample's own episode left out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub memory: Option<std::path::PathBuf>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub bank: Option<std::path::PathBuf>,
+    /// The trigger gate m_t that selects the frames L_pix trains on.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate: Option<GateConfig>,
+}
+
+/// Trigger gate of stage 2 (paper Eqs. latent_transition_score .. binary_trigger_gate).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GateConfig {
+    /// latent-action (default), latent-only, action-only, dense, {random: {rate}}.
+    #[serde(default)]
+    pub variant: crate::trigger::GateVariant,
+    pub thresholds: crate::trigger::Thresholds,
 }
 
 fn default_lambda() -> f64 {
@@ -183,8 +207,16 @@ impl TrainConfig {
             if self.model.world.is_none() {
                 anyhow::bail!("key 'stage2' needs a model with a World Expert (key 'model.preset': unimpa-tiny / unimpa-small / unimpa-paper)");
             }
-            if !(s2.lambda_lat.is_finite() && s2.lambda_lat >= 0.0 && s2.lambda_p.is_finite() && s2.lambda_p >= 0.0) {
-                anyhow::bail!("keys 'stage2.lambda_lat' / 'stage2.lambda_p' must be numbers >= 0");
+            if ![s2.lambda_lat, s2.lambda_p, s2.lambda_pix].iter().all(|l| l.is_finite() && *l >= 0.0) {
+                anyhow::bail!("keys 'stage2.lambda_lat' / 'stage2.lambda_p' / 'stage2.lambda_pix' must be numbers >= 0");
+            }
+            if s2.lambda_pix > 0.0 {
+                if self.model.world.as_ref().and_then(|w| w.pixel.as_ref()).is_none() {
+                    anyhow::bail!("key 'stage2.lambda_pix' > 0 needs a pixel head (key 'model.world.pixel')");
+                }
+                if s2.memory.is_none() || s2.bank.is_none() || s2.gate.is_none() {
+                    anyhow::bail!("key 'stage2.lambda_pix' > 0 needs 'stage2.memory', 'stage2.bank' and 'stage2.gate'");
+                }
             }
         }
         Ok(())

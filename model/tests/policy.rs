@@ -393,3 +393,76 @@ fn world_expert_config_sizes_and_errors() {
     let y = serde_yaml::to_string(&PolicyConfig::preset("small").unwrap()).unwrap();
     assert!(!y.contains("world"));
 }
+
+#[test]
+fn pixel_head_in_the_policy_trains_through_l_pix_and_a_closed_gate_passes_nothing() {
+    use unimpa_model::pixel::{patchify, pixel_loss, unpatchify_rgb8, PixelConfig};
+    let mut cfg = PolicyConfig::preset("unimpa-tiny").unwrap();
+    let pc = PixelConfig::tiny();
+    cfg.world.as_mut().unwrap().pixel = Some(pc.clone());
+    cfg.validate().unwrap();
+    let (vm, p) = build(&cfg, 31);
+    assert!(p.has_pixel());
+    let names: Vec<String> = train::sorted_vars(&vm).into_iter().map(|(n, _)| n).collect();
+    assert!(names.iter().any(|n| n.starts_with("pixel_head.layers.0.cross_attn")), "{names:?}");
+    let o = obs(&cfg, 2, 32);
+    let rho = Tensor::from_vec(vec![0.4f32, 0.9], 2, &Device::Cpu).unwrap();
+    let (noise, actions) = (randn((2, cfg.chunk, cfg.action_dim), 6), randn((2, cfg.chunk, cfg.action_dim), 7));
+    let w = cfg.world.clone().unwrap();
+    let future = randn((2 * w.latent_views, w.latent_tokens, w.latent_dim), 8)
+        .reshape((2, w.latent_views, w.latent_tokens, w.latent_dim))
+        .unwrap();
+    let t = p.unimpa_terms(&o, &actions, &noise, &rho, Some(&future)).unwrap();
+    let (z, f_hat) = (t.z_tr.unwrap(), t.f_hat.unwrap());
+    assert_eq!(f_hat.dims(), &[2, w.latent_views, w.latent_tokens, w.latent_dim]);
+    // The same L_lat as unimpa_loss.
+    let (_, l_lat) = p.unimpa_loss(&o, &actions, &noise, &rho, Some(&future)).unwrap();
+    assert_eq!(t.l_lat.unwrap().to_scalar::<f32>().unwrap(), l_lat.unwrap().to_scalar::<f32>().unwrap());
+    let u_bar = randn((2, 16, pc.memory_dim), 9);
+    let pred = p.pixel(&z, &u_bar).unwrap();
+    assert_eq!(pred.dims(), &[2, pc.queries(), pc.patch_dim()]);
+    let target = Tensor::rand(0f32, 1f32, (2, pc.queries(), pc.patch_dim()), &Device::Cpu).unwrap();
+    let head = |n: &str| n.starts_with("pixel_head.");
+    let grad_sum = |g: &candle_core::backprop::GradStore, pred_name: &dyn Fn(&str) -> bool| -> f32 {
+        train::sorted_vars(&vm)
+            .into_iter()
+            .filter(|(n, _)| pred_name(n))
+            .filter_map(|(_, v)| g.get(v.as_tensor()).map(|t| t.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap()))
+            .sum()
+    };
+    // Gate open on sample 0 only: the pixel head and the World Expert get gradients;
+    // the gate closed on both: L_pix is 0 and passes none.
+    let open = Tensor::from_vec(vec![1f32, 0.0], 2, &Device::Cpu).unwrap();
+    let l = pixel_loss(&pred, &target, &open).unwrap();
+    let g = l.backward().unwrap();
+    assert!(grad_sum(&g, &head) > 0.0);
+    assert!(grad_sum(&g, &|n: &str| n.contains("world_expert")) > 0.0, "L_pix must reach the World Expert through Z_tr");
+    assert_eq!(grad_sum(&g, &|n: &str| n.starts_with("action_out_proj")), 0.0);
+    let closed = Tensor::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap();
+    let l0 = pixel_loss(&p.pixel(&z, &u_bar).unwrap(), &target, &closed).unwrap();
+    assert_eq!(l0.to_scalar::<f32>().unwrap(), 0.0);
+    assert_eq!(grad_sum(&l0.backward().unwrap(), &head), 0.0);
+    // Sample 0's loss is the mean L1 over its patches, halved by the batch mean.
+    let want = (&pred - &target).unwrap().abs().unwrap().get(0).unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap() / 2.0;
+    assert!((l.to_scalar::<f32>().unwrap() - want).abs() < 1e-6);
+    // A few steps on L_pix alone fit a fixed target.
+    let mut opt = train::AdamW::new(&vm, 0.9, 0.95, 1e-8, 0.0).unwrap();
+    let both = Tensor::ones(2, candle_core::DType::F32, &Device::Cpu).unwrap();
+    let loss = |p: &Policy| {
+        let t = p.unimpa_terms(&o, &actions, &noise, &rho, Some(&future)).unwrap();
+        pixel_loss(&p.pixel(&t.z_tr.unwrap(), &u_bar).unwrap(), &target, &both).unwrap()
+    };
+    let first = loss(&p).to_scalar::<f32>().unwrap();
+    for _ in 0..30 {
+        let g = loss(&p).backward().unwrap();
+        opt.step(&g, 3e-3, Some(1.0)).unwrap();
+    }
+    let last = loss(&p).to_scalar::<f32>().unwrap();
+    assert!(last < 0.7 * first, "L_pix {first} -> {last}");
+    // The patch layout round-trips an image.
+    let s = 8;
+    let rgb: Vec<u8> = (0..s * s * 3).map(|i| (i * 7 % 256) as u8).collect();
+    let chw: Vec<f32> =
+        (0..3).flat_map(|c| (0..s * s).map(move |j| (c, j))).map(|(c, j)| f32::from(rgb[j * 3 + c]) / 127.5 - 1.0).collect();
+    assert_eq!(unpatchify_rgb8(&patchify(&chw, s, 4), s, 4), rgb);
+}

@@ -163,40 +163,7 @@ pub struct MemoryData {
     holdout_every: usize,
 }
 
-/// `[3, S, S]` pixels in [-1, 1] -> `[T_v, 3 p^2]` patches in [0, 1] (row-major grid, CHW per patch).
-pub fn patchify(px: &[f32], s: usize, p: usize) -> Vec<f32> {
-    let g = s / p;
-    let mut out = Vec::with_capacity(px.len());
-    for gy in 0..g {
-        for gx in 0..g {
-            for c in 0..3 {
-                for y in 0..p {
-                    let row = c * s * s + (gy * p + y) * s + gx * p;
-                    out.extend(px[row..row + p].iter().map(|v| (v + 1.0) * 0.5));
-                }
-            }
-        }
-    }
-    out
-}
-
-/// Inverse of [`patchify`]: `[T_v, 3 p^2]` -> RGB8 `[S, S, 3]` (clamped).
-pub fn unpatchify_rgb8(patches: &[f32], s: usize, p: usize) -> Vec<u8> {
-    let g = s / p;
-    let mut out = vec![0u8; s * s * 3];
-    for (ti, patch) in patches.chunks_exact(3 * p * p).enumerate() {
-        let (gy, gx) = (ti / g, ti % g);
-        for c in 0..3 {
-            for y in 0..p {
-                for x in 0..p {
-                    let v = patch[c * p * p + y * p + x];
-                    out[((gy * p + y) * s + gx * p + x) * 3 + c] = (v * 255.0).round().clamp(0.0, 255.0) as u8;
-                }
-            }
-        }
-    }
-    out
-}
+pub use unimpa_model::pixel::{patchify, unpatchify_rgb8};
 
 impl MemoryData {
     pub fn build(ds: &LeRobotDataset, cache: &FeatureCache, cfg: &MemoryConfig, data: &DataSection) -> anyhow::Result<Self> {

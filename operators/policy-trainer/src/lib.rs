@@ -48,6 +48,14 @@ pub struct Metrics {
     pub l_act: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub l_lat: Option<f64>,
+    /// Stage 2 with the pixel head: L_pix, the gate's firing rate m_t and the
+    /// mean best similarity of the visual retrieval (means over the window).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub l_pix: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gate_rate: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub retrieval_sim: Option<f64>,
     pub lr: f64,
     pub grad_norm: f64,
     pub samples_per_s: f64,
@@ -191,6 +199,44 @@ impl<'a> BatchSource<'a> {
     }
 }
 
+/// The visual side of the memory bank for L_pix (implemented by the
+/// `visual-memory` operator's `VisualMemory`): one sample's predicted
+/// main-view features -> the retrieved visual values u_bar_v.
+pub trait VisualRetrieval {
+    /// `f_hat` `[N_v * d_f]`, the sample's own episode (left out of the
+    /// retrieval) -> (values `[T_v * d_m]`, best cosine similarity).
+    fn retrieve_main(&self, f_hat: &[f32], own_episode: u64) -> anyhow::Result<(Vec<f32>, f32)>;
+    /// `(T_v, d_m)` of the values.
+    fn value_shape(&self) -> (usize, usize);
+    /// The dataset feature of the memory's first (main) view.
+    fn main_view(&self) -> &str;
+}
+
+/// What L_pix reads besides the stage-2 data: the visual memory, the main
+/// view at the pixel head's resolution, raw actions for a_{t-1}, episodes.
+struct PixelData {
+    memory: Box<dyn VisualRetrieval>,
+    /// `[frames, P, P, 3]` RGB8 of the main view.
+    frames: Vec<u8>,
+    /// `[frames, D]` raw actions.
+    actions: Vec<f32>,
+    episode_of: Vec<u64>,
+    episode_start: Vec<usize>,
+    space: unimpa_model::trigger::ActionSpace,
+}
+
+/// The inputs of one batch's L_pix.
+pub struct PixelInputs {
+    /// u_bar_v [B, T_v, d_m]
+    pub values: Tensor,
+    /// patches of I_{t+Delta} in [0, 1], [B, Q, 3 p^2]
+    pub target: Tensor,
+    /// m_t [B] in {0, 1}
+    pub gate: Tensor,
+    pub fired: Vec<bool>,
+    pub best_sim: Vec<f32>,
+}
+
 /// The model, optimiser and run directory: one [`RawBatch`] per step.
 pub struct Learner {
     pub cfg: TrainConfig,
@@ -204,8 +250,11 @@ pub struct Learner {
     out: PathBuf,
     dev: Device,
     stage2: Option<Stage2Data>,
+    pixel: Option<PixelData>,
     /// (L_act, L_lat) of the last step (stage 2).
     pub last_terms: Option<(f64, f64)>,
+    /// (L_pix, gate firing rate, mean best retrieval similarity) of the last step.
+    pub last_pixel: Option<(f64, f64, f64)>,
 }
 
 /// What stage 2 reads per frame: the V-JEPA feature cache (and which of its
@@ -288,6 +337,49 @@ impl Learner {
         Ok(())
     }
 
+    /// L_pix: attaches the visual memory (after [`attach_dataset`](Self::attach_dataset))
+    /// and decodes the main view once at the pixel head's resolution.
+    pub fn attach_visual_memory(&mut self, ds: &LeRobotDataset, memory: Box<dyn VisualRetrieval>) -> anyhow::Result<()> {
+        let m = &self.cfg.model;
+        let Some(p) = m.world.as_ref().and_then(|w| w.pixel.clone()) else { bail!("key 'model.world.pixel': none, so no L_pix") };
+        let main = &self.cfg.data.views[0];
+        if memory.main_view() != main {
+            bail!("the memory's main view is '{}', the policy's (data.views[0]) '{main}'", memory.main_view());
+        }
+        let (tv, dm) = memory.value_shape();
+        if dm != p.memory_dim {
+            bail!("key 'model.world.pixel.memory_dim' = {}: the memory's values have d_m = {dm}", p.memory_dim);
+        }
+        if tv == 0 {
+            bail!("the memory's values have no tokens");
+        }
+        let t0 = Instant::now();
+        let size = p.image_size;
+        let mut frames = Vec::with_capacity(ds.num_frames() * size * size * 3);
+        for i in 0..ds.num_frames() {
+            let (w, h, rgb) = ds.image(main, i)?;
+            frames.extend(resize_rgb8(&rgb, w, h, size).map_err(|e| anyhow::anyhow!("{main} frame {i}: {e}"))?);
+        }
+        let (d, actions) = ds.column(&self.cfg.data.action).with_context(|| format!("no '{}' column", self.cfg.data.action))?;
+        let space = match d {
+            4 => unimpa_model::trigger::ActionSpace::metaworld(),
+            7 => unimpa_model::trigger::ActionSpace::libero(),
+            14 => unimpa_model::trigger::ActionSpace::bimanual_joints(),
+            other => bail!("action dim {other}: no built-in action space for the trigger gate (4, 7 or 14)"),
+        };
+        let n = ds.num_frames();
+        let (mut episode_of, mut episode_start) = (vec![0u64; n], vec![0usize; n]);
+        for e in &ds.episodes {
+            for f in e.from..e.to {
+                episode_of[f] = e.episode_index as u64;
+                episode_start[f] = e.from;
+            }
+        }
+        tracing::info!(frames = n, size, secs = t0.elapsed().as_secs_f64(), "pixel targets decoded; visual memory attached");
+        self.pixel = Some(PixelData { memory, frames, actions: actions.to_vec(), episode_of, episode_start, space });
+        Ok(())
+    }
+
     /// Prepares (or resumes) the run in `out`; `stats_json` is the dataset's `meta/stats.json`.
     pub fn new(cfg: TrainConfig, stats_json: &Path, out: &Path) -> anyhow::Result<Self> {
         let dev = Device::Cpu;
@@ -325,7 +417,9 @@ impl Learner {
             out: out.to_path_buf(),
             dev,
             stage2: None,
+            pixel: None,
             last_terms: None,
+            last_pixel: None,
         };
         me.prepare_dir(stats_json)?;
         Ok(me)
@@ -454,10 +548,24 @@ impl Learner {
                 if let Some(p) = prior {
                     noise = (noise + (p * s2.lambda_p)?)?;
                 }
-                let (l_act, l_lat) = self.policy.unimpa_loss(&obs, &actions, &noise, &rho, Some(&future))?;
-                let l_lat = l_lat.context("stage 2: the model gave no latent prediction")?;
-                self.last_terms = Some((l_act.to_scalar::<f32>()? as f64, l_lat.to_scalar::<f32>()? as f64));
-                (l_act + (l_lat * s2.lambda_lat)?)?
+                let t2 = self.policy.unimpa_terms(&obs, &actions, &noise, &rho, Some(&future))?;
+                let l_lat = t2.l_lat.context("stage 2: the model gave no latent prediction")?;
+                self.last_terms = Some((t2.l_act.to_scalar::<f32>()? as f64, l_lat.to_scalar::<f32>()? as f64));
+                let mut loss = (t2.l_act + (l_lat * s2.lambda_lat)?)?;
+                if s2.lambda_pix > 0.0 {
+                    let (Some(z), Some(fh)) = (&t2.z_tr, &t2.f_hat) else { bail!("stage 2: no Z_tr / F_hat for L_pix") };
+                    let px = self.pixel_inputs(raw, fh)?;
+                    let pred = self.policy.pixel(z, &px.values)?;
+                    let l_pix = unimpa_model::pixel::pixel_loss(&pred, &px.target, &px.gate)?;
+                    let b = px.fired.len().max(1) as f64;
+                    self.last_pixel = Some((
+                        l_pix.to_scalar::<f32>()? as f64,
+                        px.fired.iter().filter(|m| **m).count() as f64 / b,
+                        px.best_sim.iter().map(|s| f64::from(*s)).sum::<f64>() / b,
+                    ));
+                    loss = (loss + (l_pix * s2.lambda_pix)?)?;
+                }
+                loss
             }
             (None, Some(_)) => bail!("stage 2: call Learner::attach_dataset before training"),
             _ => self.policy.flow_loss(&obs, &actions, &noise, &rho)?,
@@ -470,6 +578,64 @@ impl Learner {
         let gn = self.opt.step(&grads, lr, clip)?;
         self.step += 1;
         Ok((lv, gn, lr))
+    }
+
+    /// L_pix inputs of a batch from the latent head's prediction `f_hat`
+    /// [B, V, N_v, d_f] (detached: retrieval and the gate pass no gradient):
+    /// per sample, u_bar_v retrieved with g_v(F_hat_main) (own episode left
+    /// out), the gate m_t from r_lat(F_hat_main, F_main) and the chunk's
+    /// motion from a_{t-1} (raw units), and the main view's frame at
+    /// t + Delta as patches in [0, 1].
+    pub fn pixel_inputs(&self, raw: &RawBatch, f_hat: &Tensor) -> anyhow::Result<PixelInputs> {
+        use unimpa_model::trigger::{chunk_motion, decide, latent_score};
+        let (Some(sd), Some(s2), Some(pd)) = (&self.stage2, &self.cfg.stage2, &self.pixel) else {
+            bail!("stage 2: L_pix needs the visual memory (Learner::attach_visual_memory; `unimpa train` attaches stage2.memory/bank)")
+        };
+        let m = &self.cfg.model;
+        let Some(p) = m.world.as_ref().and_then(|w| w.pixel.as_ref()) else { bail!("no pixel head") };
+        let Some(gate) = &s2.gate else { bail!("key 'stage2.gate' is needed for L_pix") };
+        let (b, _, nv, df) = f_hat.dims4()?;
+        let fh = f_hat.detach().narrow(1, 0, 1)?.flatten_all()?.to_vec1::<f32>()?;
+        let per = nv * df;
+        let (k, d) = (m.chunk, m.action_dim);
+        let (size, ps) = (p.image_size, p.patch_size);
+        let (tv, dm) = pd.memory.value_shape();
+        let mut rng = Rng::derive(self.cfg.train.seed, self.step as u64, 2);
+        let (mut values, mut target) = (Vec::with_capacity(b * tv * dm), Vec::with_capacity(b * p.queries() * p.patch_dim()));
+        let (mut fired, mut best_sim) = (Vec::with_capacity(b), Vec::with_capacity(b));
+        for (i, &f) in raw.frames.iter().enumerate().take(b) {
+            let q = &fh[i * per..(i + 1) * per];
+            let (v, best) = pd.memory.retrieve_main(q, pd.episode_of[f])?;
+            if v.len() != tv * dm {
+                bail!("visual memory returned {} values, expected {tv} x {dm}", v.len());
+            }
+            values.extend(v);
+            best_sim.push(best);
+            let cur = sd.cache.view(f, sd.views[0]).context("stage 2: feature cache frame out of range")?;
+            let r = latent_score(q, cur, 1e-6);
+            let p0 = if f == pd.episode_start[f] { f } else { f - 1 };
+            let motion = chunk_motion(&pd.space, &pd.actions[p0 * d..(p0 + 1) * d], &raw.actions[i * k * d..(i + 1) * k * d], d)
+                .map_err(anyhow::Error::msg)?;
+            fired.push(decide(gate.variant, &gate.thresholds, r, &motion, rng.uniform() as f32).m);
+            let g = (f + s2.horizon).min(sd.episode_end[f].saturating_sub(1));
+            let rgb = &pd.frames[g * size * size * 3..(g + 1) * size * size * 3];
+            let mut chw = vec![0f32; 3 * size * size];
+            for (j, px) in rgb.chunks_exact(3).enumerate() {
+                for c in 0..3 {
+                    chw[c * size * size + j] = f32::from(px[c]) / 127.5 - 1.0;
+                }
+            }
+            target.extend(unimpa_model::pixel::patchify(&chw, size, ps));
+        }
+        let dev = &self.dev;
+        let gate_t: Vec<f32> = fired.iter().map(|m| f32::from(u8::from(*m))).collect();
+        Ok(PixelInputs {
+            values: Tensor::from_vec(values, (b, tv, dm), dev)?,
+            target: Tensor::from_vec(target, (b, p.queries(), p.patch_dim()), dev)?,
+            gate: Tensor::from_vec(gate_t, b, dev)?,
+            fired,
+            best_sim,
+        })
     }
 
     /// Stage-2 tensors of a batch: future features `[B, V, N_v, d_f]` of the
@@ -530,9 +696,25 @@ impl Learner {
 
     pub fn plot(&self) -> anyhow::Result<()> {
         let text = std::fs::read_to_string(self.out.join(files::METRICS)).unwrap_or_default();
-        let pts: Vec<(f64, f64)> =
-            text.lines().filter_map(|l| serde_json::from_str::<Metrics>(l).ok()).map(|m| (m.step as f64, m.loss)).collect();
-        plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)
+        let lines: Vec<Metrics> = text.lines().filter_map(|l| serde_json::from_str::<Metrics>(l).ok()).collect();
+        let pts: Vec<(f64, f64)> = lines.iter().map(|m| (m.step as f64, m.loss)).collect();
+        plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)?;
+        if self.cfg.stage2.is_some() {
+            // terms.png: L_act (blue), L_lat (red), L_pix (green), gate firing rate (orange).
+            let series = |f: fn(&Metrics) -> Option<f64>| -> Vec<(f64, f64)> {
+                lines.iter().filter_map(|m| f(m).map(|v| (m.step as f64, v))).collect()
+            };
+            plot::curves(
+                &self.out.join("terms.png"),
+                &[
+                    (series(|m| m.l_act), plotters::style::BLUE),
+                    (series(|m| m.l_lat), plotters::style::RED),
+                    (series(|m| m.l_pix), plotters::style::GREEN),
+                    (series(|m| m.gate_rate), plotters::style::RGBColor(255, 150, 0)),
+                ],
+            )?;
+        }
+        Ok(())
     }
 }
 
@@ -543,6 +725,7 @@ pub struct Logger {
     window: Instant,
     acc: (f64, f64, usize),
     terms: (f64, f64, usize),
+    pixel: ([f64; 3], usize),
     pub lines: Vec<Metrics>,
 }
 
@@ -560,6 +743,7 @@ impl Logger {
             window: Instant::now(),
             acc: (0.0, 0.0, 0),
             terms: (0.0, 0.0, 0),
+            pixel: ([0.0; 3], 0),
             lines: Vec::new(),
         })
     }
@@ -578,6 +762,11 @@ impl Logger {
         if let Some((a, l)) = l.last_terms {
             self.terms = (self.terms.0 + a, self.terms.1 + l, self.terms.2 + 1);
         }
+        if let Some((p, g, r)) = l.last_pixel {
+            let s = &mut self.pixel;
+            s.0 = [s.0[0] + p, s.0[1] + g, s.0[2] + r];
+            s.1 += 1;
+        }
         let t = &l.cfg.train;
         let mut logged = None;
         if l.step.is_multiple_of(t.log_every.max(1)) || l.step == stop {
@@ -590,6 +779,9 @@ impl Logger {
                 loss: self.acc.0 / n as f64,
                 l_act: (tn > 0).then(|| self.terms.0 / tn as f64),
                 l_lat: (tn > 0).then(|| self.terms.1 / tn as f64),
+                l_pix: (self.pixel.1 > 0).then(|| self.pixel.0[0] / self.pixel.1 as f64),
+                gate_rate: (self.pixel.1 > 0).then(|| self.pixel.0[1] / self.pixel.1 as f64),
+                retrieval_sim: (self.pixel.1 > 0).then(|| self.pixel.0[2] / self.pixel.1 as f64),
                 lr,
                 grad_norm: self.acc.1 / n as f64,
                 samples_per_s: (n * t.batch_size) as f64 / secs,
@@ -598,6 +790,7 @@ impl Logger {
             writeln!(self.file, "{}", serde_json::to_string(&m)?)?;
             self.acc = (0.0, 0.0, 0);
             self.terms = (0.0, 0.0, 0);
+            self.pixel = ([0.0; 3], 0);
             self.window = Instant::now();
             self.lines.push(m.clone());
             logged = Some(m);

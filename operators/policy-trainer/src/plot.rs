@@ -7,13 +7,25 @@ use plotters::prelude::*;
 use std::path::Path;
 
 pub fn loss_curve(path: &Path, pts: &[(f64, f64)]) -> anyhow::Result<()> {
-    let pts: Vec<(f64, f64)> = pts.iter().copied().filter(|(_, l)| l.is_finite() && *l > 0.0).collect();
-    if pts.len() < 2 {
+    curves(path, &[(pts.to_vec(), BLUE)])
+}
+
+/// Several series on one log-scale chart (e.g. stage 2's L_act blue, L_lat
+/// red, L_pix green); non-positive values are left out.
+pub fn curves(path: &Path, series: &[(Vec<(f64, f64)>, RGBColor)]) -> anyhow::Result<()> {
+    let series: Vec<(Vec<(f64, f64)>, RGBColor)> = series
+        .iter()
+        .map(|(p, c)| (p.iter().copied().filter(|(_, l)| l.is_finite() && *l > 0.0).collect::<Vec<_>>(), *c))
+        .filter(|(p, _)| p.len() >= 2)
+        .collect();
+    let all: Vec<(f64, f64)> = series.iter().flat_map(|(p, _)| p.iter().copied()).collect();
+    if all.is_empty() {
         return Ok(());
     }
-    let (x0, x1) = (pts[0].0, pts[pts.len() - 1].0.max(pts[0].0 + 1.0));
-    let lo = pts.iter().map(|p| p.1).fold(f64::INFINITY, f64::min) * 0.9;
-    let hi = pts.iter().map(|p| p.1).fold(0.0, f64::max) * 1.1;
+    let x0 = all.iter().map(|p| p.0).fold(f64::INFINITY, f64::min);
+    let x1 = all.iter().map(|p| p.0).fold(f64::NEG_INFINITY, f64::max).max(x0 + 1.0);
+    let lo = all.iter().map(|p| p.1).fold(f64::INFINITY, f64::min) * 0.9;
+    let hi = all.iter().map(|p| p.1).fold(0.0, f64::max) * 1.1;
     let root = BitMapBackend::new(path, (800, 480)).into_drawing_area();
     let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("plotting {}: {e}", path.display());
     root.fill(&WHITE).map_err(|e| err(&e))?;
@@ -26,7 +38,9 @@ pub fn loss_curve(path: &Path, pts: &[(f64, f64)]) -> anyhow::Result<()> {
         .y_label_formatter(&|_| String::new())
         .draw()
         .map_err(|e| err(&e))?;
-    chart.draw_series(LineSeries::new(pts.iter().copied(), &BLUE)).map_err(|e| err(&e))?;
-    root.present().map_err(|e| err(&e)).with_context(|| "writing the loss plot")?;
+    for (pts, c) in &series {
+        chart.draw_series(LineSeries::new(pts.iter().copied(), c)).map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e)).with_context(|| "writing the plot")?;
     Ok(())
 }

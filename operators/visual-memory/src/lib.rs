@@ -66,6 +66,45 @@ impl VisualMemory {
         }
         Ok((values, best))
     }
+
+    /// One view's values for features `[N_v * d_f]`, the episode `exclude`
+    /// left out (stage-2 training: a frame never retrieves its own episode)
+    /// -> (values `[T_v * d_m]`, best similarity among the selected entries).
+    pub fn retrieve_view_excluding(&self, v: usize, features: &[f32], exclude: u64) -> anyhow::Result<(Vec<f32>, f32)> {
+        let c = &self.mem.cfg;
+        if v >= c.views || features.len() != c.feature_tokens * c.feature_dim {
+            bail!("view {v} query: {} values, expected [N_v={}, d_f={}]", features.len(), c.feature_tokens, c.feature_dim);
+        }
+        if let Some(bad) = features.iter().find(|x| !x.is_finite()) {
+            bail!("query holds a non-finite value ({bad})");
+        }
+        let f = Tensor::from_slice(features, (c.feature_tokens, c.feature_dim), &Device::Cpu)?;
+        let q = self.mem.model.encoders.visual_key(v, &f)?.to_vec1::<f32>()?;
+        let w = self.bank.retrieve_excluding(Direction::Visual(v), &q, self.mode, exclude)?;
+        let keys = self.bank.keys(Direction::Visual(v));
+        let d = keys.dim();
+        // Keys and q are unit vectors: the similarity is the dot product.
+        let best = w
+            .iter()
+            .map(|(j, _)| keys.keys()[j * d..(j + 1) * d].iter().zip(&q).map(|(a, b)| a * b).sum::<f32>())
+            .fold(f32::NEG_INFINITY, f32::max);
+        Ok((self.bank.pool(Direction::Visual(v), &w), best))
+    }
+}
+
+/// The pixel head's memory in stage-2 training (`unimpa train` with `stage2.lambda_pix`).
+impl policy_trainer::VisualRetrieval for VisualMemory {
+    fn retrieve_main(&self, f_hat: &[f32], own_episode: u64) -> anyhow::Result<(Vec<f32>, f32)> {
+        self.retrieve_view_excluding(0, f_hat, own_episode)
+    }
+
+    fn value_shape(&self) -> (usize, usize) {
+        (self.mem.cfg.visual_tokens(), self.mem.cfg.d_m)
+    }
+
+    fn main_view(&self) -> &str {
+        self.mem.views.first().map_or("", String::as_str)
+    }
 }
 
 pub struct VisualMemoryNode {
