@@ -476,6 +476,33 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     unimpa(&["train", "--config"], &[&pcfg, Path::new("--data"), &data, Path::new("--out"), &policy]);
     let metrics = std::fs::read_to_string(policy.join("metrics.jsonl")).unwrap();
     assert!(metrics.contains("\"l_lat\""), "{metrics}");
+    // The stage-2 training graph gives the CLI's tensors (L_pix included).
+    let graph_policy = w.join("graph-policy");
+    dora_run(
+        &root().join("graphs/train/stage2.yml"),
+        w,
+        &[
+            ("CONFIG", pcfg.display().to_string()),
+            ("DATA", data.display().to_string()),
+            ("OUT", graph_policy.display().to_string()),
+        ],
+        Duration::from_secs(120),
+    );
+    let weights = |d: &Path| {
+        let (t, _) =
+            unimpa_model::train::load_safetensors(&d.join("checkpoint/model.safetensors"), &candle_core::Device::Cpu).unwrap();
+        let mut v: Vec<(String, Vec<u32>)> = t
+            .into_iter()
+            .map(|(k, t)| (k, t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|x| x.to_bits()).collect()))
+            .collect();
+        v.sort();
+        v
+    };
+    let (gw, cw) = (weights(&graph_policy), weights(&policy));
+    assert!(
+        gw.iter().any(|(k, _)| k.starts_with("pixel_head.")) && gw == cw,
+        "the stage-2 graph and the CLI trained different weights"
+    );
     // L_pix on every frame (dense gate), with the pixel head's memory retrieved from the stage-1 bank.
     let last: serde_json::Value = serde_json::from_str(metrics.lines().last().unwrap()).unwrap();
     assert_eq!(last["gate_rate"].as_f64(), Some(1.0), "{metrics}");

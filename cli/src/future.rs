@@ -28,7 +28,7 @@ pub fn future(run: &Path, data: &Path, episode: usize, rows: usize, out: &Path) 
     let p =
         m.world.as_ref().and_then(|w| w.pixel.clone()).context("the run's model has no pixel head (key 'model.world.pixel')")?;
     let gate = s2.gate.as_ref().context("the run has no 'stage2.gate'")?;
-    let vm = crate::policy::stage2_visual_memory(s2)?;
+    let vm = policy_trainer::stage2_visual_memory(s2)?;
     let ds = unimpa_datasets::LeRobotDataset::open(data)?;
     let e = ds
         .episodes

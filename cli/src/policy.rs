@@ -16,14 +16,7 @@ pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until
         cfg.train.steps = s;
     }
     let ds = unimpa_datasets::LeRobotDataset::open(data)?;
-    let memory = match cfg.stage2.as_ref().filter(|s| s.lambda_pix > 0.0) {
-        Some(s2) => Some(stage2_visual_memory(s2)?),
-        None => None,
-    };
     let mut t = policy_trainer::Trainer::new(cfg, &ds, out)?;
-    if let Some(vm) = memory {
-        t.learner.attach_visual_memory(&ds, Box::new(vm))?;
-    }
     let start_step = t.learner.step;
     let t0 = Instant::now();
     let metrics = t.run(until)?;
@@ -44,21 +37,6 @@ pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until
         out.display()
     );
     Ok(())
-}
-
-/// The pixel head's memory in stage 2: the stage-1 bank's visual side
-/// (`stage2.memory` / `stage2.bank`), coarse-to-fine at the memory's tau.
-pub fn stage2_visual_memory(s2: &unimpa_model::run::Stage2Config) -> anyhow::Result<visual_memory::VisualMemory> {
-    let (Some(mem), Some(bank)) = (&s2.memory, &s2.bank) else {
-        anyhow::bail!("keys 'stage2.memory' and 'stage2.bank' are needed for the pixel head's memory")
-    };
-    let lm = memory_trainer::LoadedMemory::load(mem, &Device::Cpu).with_context(|| format!("stage2.memory {}", mem.display()))?;
-    let bk = unimpa_model::bank::Bank::open(bank).with_context(|| format!("stage2.bank {}", bank.display()))?;
-    let mode = unimpa_model::retrieval::Mode::CoarseToFine {
-        tau: lm.cfg.tau as f32,
-        window: unimpa_model::retrieval::Window::Causal(lm.cfg.causal_history),
-    };
-    visual_memory::VisualMemory::new(lm, bk, mode)
 }
 
 fn preset_or_file(preset: &str) -> anyhow::Result<PolicyConfig> {

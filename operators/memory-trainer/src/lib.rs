@@ -584,7 +584,7 @@ impl MemoryTrainer {
             .filter_map(|l| serde_json::from_str::<Stage1Metrics>(l).ok())
             .map(|m| (m.step as f64, m.loss as f64))
             .collect();
-        policy_trainer::plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)
+        unimpa_plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)
     }
 
     /// Trains to `train.steps` (or `until`), logging every `log_every` steps to

@@ -35,7 +35,7 @@ use unimpa_model::{train, Observation, Policy, Rng};
 
 pub mod node;
 
-pub mod plot;
+pub use unimpa_plot as plot;
 
 /// One logged line of `metrics.jsonl`.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
@@ -212,6 +212,36 @@ pub trait VisualRetrieval {
     fn main_view(&self) -> &str;
 }
 
+/// The pixel head's memory in stage-2 training (`unimpa train` with `stage2.lambda_pix`).
+impl VisualRetrieval for visual_memory::VisualMemory {
+    fn retrieve_main(&self, f_hat: &[f32], own_episode: u64) -> anyhow::Result<(Vec<f32>, f32)> {
+        self.retrieve_view_excluding(0, f_hat, own_episode)
+    }
+
+    fn value_shape(&self) -> (usize, usize) {
+        (self.mem.cfg.visual_tokens(), self.mem.cfg.d_m)
+    }
+
+    fn main_view(&self) -> &str {
+        self.mem.views.first().map_or("", String::as_str)
+    }
+}
+
+/// The pixel head's memory named by `stage2.memory` / `stage2.bank`: the
+/// stage-1 bank's visual side, coarse-to-fine at the memory's tau.
+pub fn stage2_visual_memory(s2: &unimpa_model::run::Stage2Config) -> anyhow::Result<visual_memory::VisualMemory> {
+    let (Some(mem), Some(bank)) = (&s2.memory, &s2.bank) else {
+        bail!("keys 'stage2.memory' and 'stage2.bank' are needed for the pixel head's memory")
+    };
+    let lm = memory_trainer::LoadedMemory::load(mem, &Device::Cpu).with_context(|| format!("stage2.memory {}", mem.display()))?;
+    let bk = unimpa_model::bank::Bank::open(bank).with_context(|| format!("stage2.bank {}", bank.display()))?;
+    let mode = unimpa_model::retrieval::Mode::CoarseToFine {
+        tau: lm.cfg.tau as f32,
+        window: unimpa_model::retrieval::Window::Causal(lm.cfg.causal_history),
+    };
+    visual_memory::VisualMemory::new(lm, bk, mode)
+}
+
 /// What L_pix reads besides the stage-2 data: the visual memory, the main
 /// view at the pixel head's resolution, raw actions for a_{t-1}, episodes.
 struct PixelData {
@@ -334,11 +364,15 @@ impl Learner {
         };
         tracing::info!(features = %origin, prior = ?s2.prior, horizon = s2.horizon, "stage 2 data attached");
         self.stage2 = Some(Stage2Data { cache, views: idx, episode_end, priors });
+        if s2.lambda_pix > 0.0 {
+            self.attach_visual_memory(ds, Box::new(stage2_visual_memory(&s2)?))?;
+        }
         Ok(())
     }
 
-    /// L_pix: attaches the visual memory (after [`attach_dataset`](Self::attach_dataset))
-    /// and decodes the main view once at the pixel head's resolution.
+    /// L_pix: attaches the visual memory ([`attach_dataset`](Self::attach_dataset)
+    /// does it from `stage2.memory`/`bank`; tests may pass their own) and
+    /// decodes the main view once at the pixel head's resolution.
     pub fn attach_visual_memory(&mut self, ds: &LeRobotDataset, memory: Box<dyn VisualRetrieval>) -> anyhow::Result<()> {
         let m = &self.cfg.model;
         let Some(p) = m.world.as_ref().and_then(|w| w.pixel.clone()) else { bail!("key 'model.world.pixel': none, so no L_pix") };
@@ -589,7 +623,7 @@ impl Learner {
     pub fn pixel_inputs(&self, raw: &RawBatch, f_hat: &Tensor) -> anyhow::Result<PixelInputs> {
         use unimpa_model::trigger::{chunk_motion, decide, latent_score};
         let (Some(sd), Some(s2), Some(pd)) = (&self.stage2, &self.cfg.stage2, &self.pixel) else {
-            bail!("stage 2: L_pix needs the visual memory (Learner::attach_visual_memory; `unimpa train` attaches stage2.memory/bank)")
+            bail!("stage 2: L_pix needs the visual memory (Learner::attach_dataset attaches stage2.memory/bank)")
         };
         let m = &self.cfg.model;
         let Some(p) = m.world.as_ref().and_then(|w| w.pixel.as_ref()) else { bail!("no pixel head") };
@@ -707,10 +741,10 @@ impl Learner {
             plot::curves(
                 &self.out.join("terms.png"),
                 &[
-                    (series(|m| m.l_act), plotters::style::BLUE),
-                    (series(|m| m.l_lat), plotters::style::RED),
-                    (series(|m| m.l_pix), plotters::style::GREEN),
-                    (series(|m| m.gate_rate), plotters::style::RGBColor(255, 150, 0)),
+                    (series(|m| m.l_act), plot::BLUE),
+                    (series(|m| m.l_lat), plot::RED),
+                    (series(|m| m.l_pix), plot::GREEN),
+                    (series(|m| m.gate_rate), plot::RGBColor(255, 150, 0)),
                 ],
             )?;
         }

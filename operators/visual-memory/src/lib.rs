@@ -92,21 +92,6 @@ impl VisualMemory {
     }
 }
 
-/// The pixel head's memory in stage-2 training (`unimpa train` with `stage2.lambda_pix`).
-impl policy_trainer::VisualRetrieval for VisualMemory {
-    fn retrieve_main(&self, f_hat: &[f32], own_episode: u64) -> anyhow::Result<(Vec<f32>, f32)> {
-        self.retrieve_view_excluding(0, f_hat, own_episode)
-    }
-
-    fn value_shape(&self) -> (usize, usize) {
-        (self.mem.cfg.visual_tokens(), self.mem.cfg.d_m)
-    }
-
-    fn main_view(&self) -> &str {
-        self.mem.views.first().map_or("", String::as_str)
-    }
-}
-
 pub struct VisualMemoryNode {
     pub vm: VisualMemory,
     pub answered: usize,

@@ -71,15 +71,12 @@ fn stored_frames_are_found_and_bad_queries_dropped() {
 /// similarity is the best among the retrieved entries.
 #[test]
 fn training_retrieval_leaves_the_own_episode_out() {
-    use policy_trainer::VisualRetrieval;
     let tmp = tempfile::tempdir().unwrap();
     let t = memory_trainer::testing::tiny_memory(tmp.path(), 4, 10).unwrap();
     let mem = memory_trainer::LoadedMemory::load(&t.run, &Device::Cpu).unwrap();
     let bank = unimpa_model::bank::Bank::open(&t.bank).unwrap();
     let mode = unimpa_model::retrieval::Mode::CoarseToFine { tau: 0.1, window: unimpa_model::retrieval::Window::Causal(8) };
     let vm = visual_memory::VisualMemory::new(mem, bank, mode).unwrap();
-    assert_eq!(vm.value_shape(), (16, 16));
-    assert_eq!(vm.main_view(), vm.mem.views[0]);
     let (ep, step) = (t.train[2], 5);
     let (features, _) = t.data.frame_inputs(ep, step);
     let main = &features[..256];
@@ -89,7 +86,7 @@ fn training_retrieval_leaves_the_own_episode_out() {
     let w_all = vm.bank.retrieve(Direction::Visual(0), &q, vm.mode).unwrap();
     let found = vm.bank.entries[w_all.last().unwrap().0].episode;
     // ... left out, nothing of that episode is pooled.
-    let (vals, best) = vm.retrieve_main(main, found).unwrap();
+    let (vals, best) = vm.retrieve_view_excluding(0, main, found).unwrap();
     assert_eq!(vals.len(), 16 * 16);
     let w = vm.bank.retrieve_excluding(Direction::Visual(0), &q, vm.mode, found).unwrap();
     assert!(!w.is_empty() && w.iter().all(|(j, _)| vm.bank.entries[*j].episode != found));
@@ -100,5 +97,5 @@ fn training_retrieval_leaves_the_own_episode_out() {
     // A NaN query is refused with a message.
     let mut nan = main.to_vec();
     nan[3] = f32::NAN;
-    assert!(vm.retrieve_main(&nan, found).unwrap_err().to_string().contains("non-finite"));
+    assert!(vm.retrieve_view_excluding(0, &nan, found).unwrap_err().to_string().contains("non-finite"));
 }

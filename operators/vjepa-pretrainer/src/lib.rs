@@ -399,7 +399,7 @@ impl Pretrainer {
             .filter_map(|l| serde_json::from_str::<PretrainMetrics>(l).ok())
             .map(|m| (m.step as f64, m.loss))
             .collect();
-        policy_trainer::plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)
+        unimpa_plot::loss_curve(&self.out.join(files::LOSS_PLOT), &pts)
     }
 
     /// Trains up to `until` (default: `train.steps`), logging, checkpointing

@@ -1,9 +1,10 @@
-//! PNG of the loss curve (log-scale loss over steps) with plotters' bitmap backend.
+//! PNGs of training curves (log-scale loss over steps) with plotters' bitmap backend.
 //! No font backend is compiled in, so the axes carry no text: the numbers
 //! are in `metrics.jsonl` beside the image.
 
 use anyhow::Context;
 use plotters::prelude::*;
+pub use plotters::style::{RGBColor, BLUE, GREEN, RED};
 use std::path::Path;
 
 pub fn loss_curve(path: &Path, pts: &[(f64, f64)]) -> anyhow::Result<()> {
