@@ -519,8 +519,14 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     assert_eq!((fw, fh), (3 * 32 + 8, 3 * (32 + 4)));
     let json = w.join("eval-unimpa.json");
     let graph = root().join("graphs/deploy/metaworld.yml");
-    let sets = [format!("MEMORY={}", cli_run.display()), format!("BANK={}", bank.display())];
-    fn unimpa_graph<'a>(graph: &'a Path, policy: &'a Path, sets: &'a [String; 2], out: &'a Path) -> Vec<&'a Path> {
+    // GROW=1: the memory writer loads the encoders and appends a successful rollout to this test's bank.
+    let sets = [
+        format!("MEMORY={}", cli_run.display()),
+        format!("BANK={}", bank.display()),
+        "GROW=1".to_string(),
+        format!("VJEPA={}", fx.display()),
+    ];
+    fn unimpa_graph<'a>(graph: &'a Path, policy: &'a Path, sets: &'a [String], out: &'a Path) -> Vec<&'a Path> {
         let mut v = vec![graph, Path::new("--checkpoint"), policy];
         for s in sets {
             v.extend([Path::new("--set"), Path::new(s.as_str())]);

@@ -63,6 +63,7 @@ fn instantiate(bin: &str, env: &BTreeMap<String, String>) -> anyhow::Result<Opti
         "action-prior" => b::<action_prior::ActionPriorNode>(&f),
         "visual-memory" => b::<visual_memory::VisualMemoryNode>(&f),
         "chunk-broker" => b::<chunk_broker::ChunkBroker>(&f),
+        "memory-writer" => b::<memory_writer::MemoryWriterNode>(&f),
         _ => Ok(None),
     }
 }

@@ -18,5 +18,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         visual_memory::VisualMemoryNode::schema(),
         trigger_gate::TriggerGate::schema(),
         world_expert::WorldExpert::schema(),
+        memory_writer::MemoryWriterNode::schema(),
     ]
 }

@@ -4,6 +4,8 @@
 #       -> flow-denoiser (10 Euler steps reading prefix + world K/V, from eps + lambda_p * P_a)
 #          <- action-prior (action history -> Action-Visual bank -> P_a)
 #       -> chunk-broker -> sim
+#   memory-writer: online memory growth, off unless GROW=1 (`--set GROW=1`): each successful
+#   rollout is appended to BANK (so point BANK at a copy to keep the shipped bank as it is).
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
 # Differs from metaworld-baseline.yml only by the world-expert and action-prior nodes and the
 # denoiser's WORLD/PRIOR/LAMBDA_P.
@@ -58,6 +60,21 @@ nodes:
       VARIANT: biased-flow
       RETRIEVAL: coarse-to-fine
       CHUNK: 10
+      ACTION_DIM: 4
+
+  - id: memory-writer
+    path: ../../target/debug/memory-writer
+    inputs:
+      image_main: {source: sim/image_corner4, queue_size: 16, queue_policy: backpressure}
+      image_wrist: {source: sim/image_gripper, queue_size: 16, queue_policy: backpressure}
+      action: {source: broker/action, queue_size: 64, queue_policy: backpressure}
+      episode: {source: sim/episode, queue_size: 16, queue_policy: backpressure}
+    env:
+      GROW: 0
+      MEMORY: ../../checkpoints/memory-small
+      BANK: ../../checkpoints/memory-small/bank.umb
+      VJEPA: ../../checkpoints/vjepa-small/model
+      IMAGE_SIZE: 128
       ACTION_DIM: 4
 
   - id: flow-denoiser

@@ -381,6 +381,23 @@ impl Bank {
     }
 
     /// Episode ids in bank order.
+    /// Re-reads the file when another process (the deployment's memory
+    /// writer) appended to it since it was loaded; true when it did. A torn
+    /// tail of an append in progress is left out, as on any load.
+    pub fn reload_if_grown(&mut self) -> anyhow::Result<bool> {
+        let len = std::fs::metadata(&self.path).with_context(|| format!("bank {}", self.path.display()))?.len();
+        if len <= self.committed_len {
+            return Ok(false);
+        }
+        let fresh = Bank::open(&self.path)?;
+        if fresh.header != self.header {
+            bail!("bank {}: its header changed while it was open (another bank written over it?)", self.path.display());
+        }
+        let grown = fresh.entries.len() > self.entries.len();
+        *self = fresh;
+        Ok(grown)
+    }
+
     pub fn episode_ids(&self) -> Vec<u64> {
         self.action.episodes().iter().map(|e| e.0).collect()
     }

@@ -120,6 +120,15 @@ impl ActionPrior {
         if self.episode != Some(episode) {
             self.episode = Some(episode);
             self.history.clear();
+            // Online memory growth: the memory writer may have appended the last rollout.
+            let before = self.bank.len();
+            match self.bank.reload_if_grown() {
+                Ok(true) => {
+                    tracing::info!(episode, entries = self.bank.len(), added = self.bank.len() - before, "bank grew; reloaded")
+                }
+                Ok(false) => {}
+                Err(e) => tracing::warn!(episode, "bank reload failed, keeping the loaded entries: {e:#}"),
+            }
         }
         match self.history.last() {
             Some((s, _)) if *s >= step => {

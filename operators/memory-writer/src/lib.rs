@@ -1,0 +1,290 @@
+//! `memory-writer`: online memory growth at deployment (paper Sec. 3.2,
+//! "asynchronous memory construction"; behind the flag `GROW=1`).
+//!
+//! The node buffers the running rollout: the camera views of every step
+//! (`image_main`, `image_wrist`, as the sim sends them) and the action the
+//! broker executed at that step (`action`, raw units). When the sim reports
+//! the episode `done` with `success = true`, the rollout goes through the
+//! frozen encoders exactly like a demonstration: V-JEPA features of every
+//! view (pooled to the memory's N_v tokens), 32x32-style patches at the
+//! memory's resolution, the normalised action history H_t, the stateful
+//! Mamba values frame by frame (memory-trainer's `OnlineWriter`), and each
+//! entry with its executed chunk A_t is appended to the bank file (one
+//! fsynced write per entry batch; a crash loses at most the rollout being
+//! written). Bank episode ids are `EPISODE_OFFSET + sim episode`, so grown
+//! entries never collide with the demonstrations'. Failed rollouts are
+//! dropped. The `action-prior` re-opens the bank when a new episode starts
+//! and the file has grown, so later episodes retrieve the new entries.
+//!
+//! With `GROW=0` (the default) the node loads nothing and drops its inputs.
+
+use anyhow::{bail, Context};
+use candle_core::Device;
+use memory_trainer::{LoadedMemory, OnlineWriter};
+use std::collections::BTreeMap;
+use unimpa_model::bank::Bank;
+use unimpa_model::pixel::patchify;
+use unimpa_model::preprocess::rgb8_to_pixels;
+use unimpa_msg::meta::{get_int, get_str};
+use unimpa_msg::node::{env_parse, env_path};
+use unimpa_msg::{Bindings, DType, Dim, Input, NodeSchema, Operator, Outputs, Parameter, Payload, PortSpec};
+
+/// Camera ports in the memory's view order.
+pub const VIEW_PORTS: [&str; 2] = ["image_main", "image_wrist"];
+
+/// One buffered step: the views (width, height, rgb8) and the executed action.
+#[derive(Default)]
+struct Step {
+    images: Vec<Option<(usize, usize, Vec<u8>)>>,
+    action: Option<Vec<f32>>,
+}
+
+/// The frozen encoders and the bank they grow.
+pub struct MemoryWriter {
+    pub mem: LoadedMemory,
+    pub enc: vjepa_encoder::FrozenEncoder,
+    pub bank: Bank,
+    pub offset: u64,
+    /// Rollouts appended / entries appended so far.
+    pub rollouts: usize,
+    pub entries: usize,
+}
+
+impl MemoryWriter {
+    pub fn new(mem: LoadedMemory, enc: vjepa_encoder::FrozenEncoder, bank: Bank, offset: u64) -> anyhow::Result<Self> {
+        if bank.header.encoders != mem.id {
+            bail!("bank {} was built by encoders {}, the memory run has {}", bank.path.display(), bank.header.encoders, mem.id);
+        }
+        let c = &mem.cfg;
+        if (enc.tokens, enc.feature_dim()) != (c.feature_tokens, c.feature_dim) {
+            bail!(
+                "the V-JEPA encoder gives {} tokens x {} dims, the memory reads {} x {} (use the encoder of its feature cache)",
+                enc.tokens,
+                enc.feature_dim(),
+                c.feature_tokens,
+                c.feature_dim
+            );
+        }
+        if c.views > VIEW_PORTS.len() {
+            bail!("the memory has {} views; this node has ports for {}", c.views, VIEW_PORTS.len());
+        }
+        Ok(Self { mem, enc, bank, offset, rollouts: 0, entries: 0 })
+    }
+
+    /// Encodes one finished rollout (`frames[t]` = the views at step t, `actions[t]`
+    /// the action executed there, raw units) and appends it as bank episode `id`.
+    pub fn write_rollout(
+        &mut self,
+        id: u64,
+        frames: &[Vec<(usize, usize, &[u8])>],
+        actions: &[Vec<f32>],
+    ) -> anyhow::Result<usize> {
+        let c = self.mem.cfg.clone();
+        if frames.is_empty() || frames.len() != actions.len() {
+            bail!("rollout {id}: {} frames and {} actions", frames.len(), actions.len());
+        }
+        if self.bank.episode_ids().contains(&id) {
+            bail!("rollout {id}: the bank already has an episode with this id (EPISODE_OFFSET too small?)");
+        }
+        let (m, d) = (c.history, c.action_dim);
+        let per_view = c.feature_tokens * c.feature_dim;
+        let mut normed: Vec<Vec<f32>> = actions.to_vec();
+        for a in normed.iter_mut() {
+            if a.len() != d || a.iter().any(|x| !x.is_finite()) {
+                bail!("rollout {id}: an action is not {d} finite values");
+            }
+            self.mem.norm.normalize(a);
+        }
+        let mut w = OnlineWriter::new(id);
+        let mut appended = 0;
+        for (t, views) in frames.iter().enumerate() {
+            if views.len() != c.views {
+                bail!("rollout {id} step {t}: {} views, the memory has {}", views.len(), c.views);
+            }
+            let feats = self.enc.encode_rgb8(views)?.flatten_all()?.to_vec1::<f32>()?;
+            if feats.len() != c.views * per_view {
+                bail!("rollout {id} step {t}: {} feature values, expected {}", feats.len(), c.views * per_view);
+            }
+            let mut patches = Vec::with_capacity(c.views * c.visual_tokens() * c.patch_dim());
+            for (v, (wd, ht, rgb)) in views.iter().enumerate() {
+                let px = rgb8_to_pixels(rgb, *wd, *ht, c.image_size).map_err(|e| anyhow::anyhow!("{}: {e}", VIEW_PORTS[v]))?;
+                patches.extend(patchify(&px, c.image_size, c.patch_size));
+            }
+            // H_t: the M actions before t (normalised), zeros before the start.
+            let mut hist = vec![0f32; m * d];
+            for i in 0..m {
+                if let Some(s) = (t + i).checked_sub(m) {
+                    hist[i * d..(i + 1) * d].copy_from_slice(&normed[s]);
+                }
+            }
+            w.push_frame(&self.mem, &feats, &patches, &hist)?;
+            appended += w.push_action(&self.mem, &actions[t], &mut self.bank)?;
+        }
+        appended += w.finish(&self.mem, &mut self.bank)?;
+        self.rollouts += 1;
+        self.entries += appended;
+        Ok(appended)
+    }
+}
+
+pub struct MemoryWriterNode {
+    /// None with GROW=0.
+    pub writer: Option<MemoryWriter>,
+    views: usize,
+    episode: Option<i64>,
+    steps: BTreeMap<i64, Step>,
+}
+
+impl MemoryWriterNode {
+    fn slot(&mut self, e: i64, t: i64) -> Option<&mut Step> {
+        if self.episode != Some(e) {
+            self.episode = Some(e);
+            self.steps.clear();
+        }
+        let views = self.views;
+        Some(self.steps.entry(t).or_insert_with(|| Step { images: vec![None; views], action: None }))
+    }
+
+    fn on_done(&mut self, e: i64, success: bool) -> anyhow::Result<()> {
+        let steps = std::mem::take(&mut self.steps);
+        let Some(w) = self.writer.as_mut() else { return Ok(()) };
+        if self.episode != Some(e) || !success {
+            tracing::info!(episode = e, success, "rollout not added to the memory");
+            return Ok(());
+        }
+        // The executed prefix: steps with every view and an action, from step 0 without gaps.
+        let mut frames = Vec::new();
+        let mut actions = Vec::new();
+        for (i, (t, s)) in steps.iter().enumerate() {
+            let (Some(a), true) = (&s.action, s.images.iter().all(Option::is_some)) else { break };
+            if *t != i as i64 {
+                break;
+            }
+            frames.push(s.images.iter().flatten().map(|(w, h, rgb)| (*w, *h, rgb.as_slice())).collect::<Vec<_>>());
+            actions.push(a.clone());
+        }
+        if frames.len() < steps.len() {
+            tracing::warn!(
+                episode = e,
+                kept = frames.len(),
+                buffered = steps.len(),
+                "rollout has gaps; only its complete prefix is added"
+            );
+        }
+        if frames.is_empty() {
+            bail!("episode {e}: success, but no complete step was buffered (are image and action ports connected?)");
+        }
+        let t0 = std::time::Instant::now();
+        let n = w.write_rollout(w.offset + e as u64, &frames, &actions)?;
+        tracing::info!(
+            episode = e,
+            bank_episode = w.offset + e as u64,
+            entries = n,
+            bank_entries = w.bank.len(),
+            secs = t0.elapsed().as_secs_f64(),
+            "successful rollout appended to the memory bank"
+        );
+        Ok(())
+    }
+}
+
+impl Operator for MemoryWriterNode {
+    fn schema() -> NodeSchema {
+        let s = || Dim::Sym("S".into());
+        NodeSchema::new(
+            "memory-writer",
+            "finished successful rollouts -> frozen encoders -> appended to the memory bank (GROW=1)",
+        )
+        .param("S", Some("IMAGE_SIZE"), Some(128))
+        .param("D", Some("ACTION_DIM"), Some(4))
+        .input("image_main", PortSpec::image(s(), s()).describe("main camera view, metadata episode/step"))
+        .input("image_wrist", PortSpec::image(s(), s()).optional().describe("wrist camera view"))
+        .input(
+            "action",
+            PortSpec::tensor(DType::Float32, &[Dim::Sym("D".into())])
+                .describe("executed action (raw units), metadata episode/step"),
+        )
+        .input("episode", PortSpec::text().describe("sim episode events: done (metadata success) ends a rollout"))
+    }
+
+    fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
+        let grow: u8 = env_parse(env, "GROW", 0, "0 (off) or 1 (append successful rollouts)")?;
+        let mut me = Self { writer: None, views: 0, episode: None, steps: BTreeMap::new() };
+        match grow {
+            0 => {
+                tracing::info!("online memory growth off (GROW=0): inputs are dropped");
+                return Ok(me);
+            }
+            1 => {}
+            other => bail!("env GROW = {other}: expected 0 or 1"),
+        }
+        let run = env_path(env, "MEMORY", "a stage-1 run directory (`unimpa train memory --out`)")?;
+        let bank = env_path(env, "BANK", "the bank file to grow (`unimpa memory bank --out`)")?;
+        let vjepa = env_path(env, "VJEPA", "the V-JEPA model of the memory's feature cache")?;
+        let mem = LoadedMemory::load(&run, &Device::Cpu).with_context(|| format!("env MEMORY={}", run.display()))?;
+        let enc = vjepa_encoder::FrozenEncoder::load(&vjepa, env("VJEPA_CONFIG").as_deref(), mem.cfg.feature_tokens)
+            .with_context(|| format!("env VJEPA={}", vjepa.display()))?;
+        let bank = Bank::open(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
+        let offset: u64 = env_parse(env, "EPISODE_OFFSET", 1_000_000, "a non-negative integer")?;
+        if mem.cfg.action_dim != b["D"] {
+            bail!("env ACTION_DIM = {}: the memory has action_dim {}", b["D"], mem.cfg.action_dim);
+        }
+        me.views = mem.cfg.views;
+        me.writer = Some(MemoryWriter::new(mem, enc, bank, offset)?);
+        Ok(me)
+    }
+
+    fn on_input(&mut self, input: Input<'_>, _out: &mut Outputs) -> anyhow::Result<()> {
+        if self.writer.is_none() {
+            return Ok(());
+        }
+        let p = input.params;
+        let ids = |port: &str| -> anyhow::Result<(i64, i64)> {
+            match (get_int(p, port, "episode")?, get_int(p, port, "step")?) {
+                (Some(e), Some(t)) => Ok((e, t)),
+                _ => bail!("port '{port}': missing metadata 'episode'/'step'"),
+            }
+        };
+        match (input.port, &input.payload) {
+            ("episode", Payload::Text(_)) => {
+                let e = get_int(p, "episode", "episode")?.context("port 'episode': missing metadata 'episode'")?;
+                match get_str(p, "episode", "event")? {
+                    Some("done") => {
+                        let success = matches!(p.get("success"), Some(Parameter::Bool(true)));
+                        self.on_done(e, success)
+                    }
+                    Some("reset") => {
+                        self.episode = Some(e);
+                        self.steps.clear();
+                        Ok(())
+                    }
+                    _ => Ok(()),
+                }
+            }
+            ("action", Payload::Tensor(t)) => {
+                let (e, s) = ids("action")?;
+                let v = t.values::<f32>()?.into_owned();
+                if v.iter().any(|x| !x.is_finite()) {
+                    bail!("port 'action': non-finite values at episode {e} step {s}; dropped");
+                }
+                if let Some(slot) = self.slot(e, s) {
+                    slot.action = Some(v);
+                }
+                Ok(())
+            }
+            (port, Payload::Image(img)) => {
+                let Some(v) = VIEW_PORTS.iter().position(|x| *x == port) else { bail!("port '{port}': not a camera port") };
+                if v >= self.views {
+                    return Ok(());
+                }
+                let (e, s) = ids(port)?;
+                let rgb = img.rgb().to_vec();
+                if let Some(slot) = self.slot(e, s) {
+                    slot.images[v] = Some((img.width, img.height, rgb));
+                }
+                Ok(())
+            }
+            (port, payload) => bail!("port '{port}': unexpected {} payload", payload.kind()),
+        }
+    }
+}
