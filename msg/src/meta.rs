@@ -26,6 +26,18 @@ pub fn get_int(params: &MetadataParameters, port: &str, key: &'static str) -> Re
     }
 }
 
+/// The `episode` and `step` every per-step message carries (both required).
+pub fn episode_step(params: &MetadataParameters, port: &str) -> Result<(i64, i64), MsgError> {
+    let need = |key: &'static str| -> Result<i64, MsgError> {
+        get_int(params, port, key)?.ok_or(MsgError::MissingMetadata {
+            port: port.to_string(),
+            key,
+            hint: "per-step messages carry the sim's episode and step",
+        })
+    };
+    Ok((need("episode")?, need("step")?))
+}
+
 /// Reads a string parameter; `Ok(None)` when absent.
 pub fn get_str<'a>(params: &'a MetadataParameters, port: &str, key: &'static str) -> Result<Option<&'a str>, MsgError> {
     match params.get(key) {

@@ -25,7 +25,7 @@ use candle_core::{Device, Tensor};
 use memory_trainer::LoadedMemory;
 use unimpa_model::bank::{Bank, Direction};
 use unimpa_model::retrieval::{Mode, Window};
-use unimpa_msg::meta::{carry_ids, get_int};
+use unimpa_msg::meta::{carry_ids, episode_step};
 use unimpa_msg::node::{env_parse, env_path};
 use unimpa_msg::{
     Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Parameter, Payload, PortSpec, TensorMsg,
@@ -260,12 +260,7 @@ impl Operator for ActionPriorNode {
 
     fn on_input(&mut self, input: Input<'_>, out: &mut Outputs) -> anyhow::Result<()> {
         let p = input.params;
-        let ids = |port: &str| -> anyhow::Result<(i64, i64)> {
-            match (get_int(p, port, "episode")?, get_int(p, port, "step")?) {
-                (Some(e), Some(t)) => Ok((e, t)),
-                _ => bail!("port '{port}': missing metadata 'episode'/'step'"),
-            }
-        };
+        let ids = |port: &str| episode_step(p, port);
         match (input.port, &input.payload) {
             ("action", Payload::Tensor(t)) => {
                 let (e, s) = ids("action")?;

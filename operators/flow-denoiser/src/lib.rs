@@ -34,7 +34,7 @@ use unimpa_datasets::{NormMode, Normalizer};
 use unimpa_model::run::{load_run, LoadedRun};
 use unimpa_model::KvCache;
 use unimpa_model::Rng;
-use unimpa_msg::meta::{carry_ids, get_int, get_str};
+use unimpa_msg::meta::{carry_ids, episode_step, get_str};
 use unimpa_msg::node::{env_parse, env_path};
 use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec, TensorMsg};
 
@@ -197,10 +197,7 @@ impl FlowDenoiser {
 }
 
 fn ids(p: &MetadataParameters, port: &str) -> anyhow::Result<(i64, i64)> {
-    match (get_int(p, port, "episode")?, get_int(p, port, "step")?) {
-        (Some(e), Some(t)) => Ok((e, t)),
-        _ => bail!("port '{port}': missing metadata 'episode'/'step'"),
-    }
+    Ok(episode_step(p, port)?)
 }
 
 impl Operator for FlowDenoiser {
@@ -319,6 +316,7 @@ mod tests {
     use std::sync::Arc;
     use unimpa_model::run::{init_run, tiny_train_config, unit_stats_json};
     use unimpa_msg::bundle::{Bundle, BundleBuilder};
+    use unimpa_msg::meta::get_int;
     use unimpa_msg::node::Outgoing;
     use unimpa_msg::{Dispatcher, Parameter};
 

@@ -25,7 +25,7 @@ use std::collections::BTreeMap;
 use unimpa_model::bank::Bank;
 use unimpa_model::pixel::patchify;
 use unimpa_model::preprocess::rgb8_to_pixels;
-use unimpa_msg::meta::{get_int, get_str};
+use unimpa_msg::meta::{episode_step, get_int, get_str};
 use unimpa_msg::node::{env_parse, env_path};
 use unimpa_msg::{Bindings, DType, Dim, Input, NodeSchema, Operator, Outputs, Parameter, Payload, PortSpec};
 
@@ -239,12 +239,7 @@ impl Operator for MemoryWriterNode {
             return Ok(());
         }
         let p = input.params;
-        let ids = |port: &str| -> anyhow::Result<(i64, i64)> {
-            match (get_int(p, port, "episode")?, get_int(p, port, "step")?) {
-                (Some(e), Some(t)) => Ok((e, t)),
-                _ => bail!("port '{port}': missing metadata 'episode'/'step'"),
-            }
-        };
+        let ids = |port: &str| episode_step(p, port);
         match (input.port, &input.payload) {
             ("episode", Payload::Text(_)) => {
                 let e = get_int(p, "episode", "episode")?.context("port 'episode': missing metadata 'episode'")?;

@@ -19,7 +19,7 @@ use unimpa_model::policy::WORLD_BLOCK;
 use unimpa_model::run::{load_run, LoadedRun};
 use unimpa_model::PolicyConfig;
 use unimpa_msg::bundle::{Bundle, BundleBuilder};
-use unimpa_msg::meta::{carry_ids, get_int};
+use unimpa_msg::meta::{carry_ids, episode_step};
 use unimpa_msg::node::env_path;
 use unimpa_msg::{Bindings, DType, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec};
 
@@ -149,9 +149,7 @@ impl Operator for WorldExpert {
         let p = input.params;
         match (input.port, &input.payload) {
             ("prefix", Payload::Bundle(b)) => {
-                if get_int(p, "prefix", "episode")?.is_none() || get_int(p, "prefix", "step")?.is_none() {
-                    bail!("port 'prefix': missing metadata 'episode'/'step'");
-                }
+                episode_step(p, "prefix")?;
                 let (cache, _state) = vlm_prefix::decode_prefix(b, &self.run.cfg.model, &self.dev)?;
                 let w = self.step(&cache)?;
                 let mut meta = MetadataParameters::new();
@@ -173,6 +171,7 @@ mod tests {
     use std::sync::Arc;
     use unimpa_model::run::{init_run, tiny_train_config, unit_stats_json};
     use unimpa_model::Rng;
+    use unimpa_msg::meta::get_int;
     use unimpa_msg::node::Outgoing;
     use unimpa_msg::{Dispatcher, Parameter};
 
