@@ -64,6 +64,7 @@ fn instantiate(bin: &str, env: &BTreeMap<String, String>) -> anyhow::Result<Opti
         "visual-memory" => b::<visual_memory::VisualMemoryNode>(&f),
         "chunk-broker" => b::<chunk_broker::ChunkBroker>(&f),
         "memory-writer" => b::<memory_writer::MemoryWriterNode>(&f),
+        "safety-envelope" => b::<safety_envelope::SafetyNode>(&f),
         _ => Ok(None),
     }
 }

@@ -19,5 +19,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         trigger_gate::TriggerGate::schema(),
         world_expert::WorldExpert::schema(),
         memory_writer::MemoryWriterNode::schema(),
+        safety_envelope::SafetyNode::schema(),
     ]
 }

@@ -13,7 +13,7 @@ nodes:
   - id: sim
     path: ../../nodes/metaworld-sim/metaworld_sim.py
     inputs:
-      action: broker/action
+      action: safety/action
     outputs: [image_corner4, image_gripper, state, obs_full, instruction, episode]
     env:
       TASKS: reach,push,pick-place,drawer-open,button-press-topdown
@@ -51,7 +51,7 @@ nodes:
   - id: action-prior
     path: ../../target/debug/action-prior
     inputs:
-      action: {source: broker/action, queue_size: 64, queue_policy: backpressure}
+      action: {source: safety/action, queue_size: 64, queue_policy: backpressure}
       plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
     outputs: [prior, action_chunk]
     env:
@@ -67,7 +67,7 @@ nodes:
     inputs:
       image_main: {source: sim/image_corner4, queue_size: 16, queue_policy: backpressure}
       image_wrist: {source: sim/image_gripper, queue_size: 16, queue_policy: backpressure}
-      action: {source: broker/action, queue_size: 64, queue_policy: backpressure}
+      action: {source: safety/action, queue_size: 64, queue_policy: backpressure}
       episode: {source: sim/episode, queue_size: 16, queue_policy: backpressure}
     env:
       GROW: 0
@@ -104,3 +104,19 @@ nodes:
       REPLAN_STEPS: 5
       NORM: mean_std
       STATS: ../../checkpoints/unimpa-small/stats.json
+
+  # The last stage before the robot: limits, holds on non-finite input, clamp events
+  # (operators/safety-envelope). The sim waits for every action, so no watchdog here;
+  # on a robot set DEADLINE_MS to ~2 control periods and a tick timer.
+  - id: safety
+    path: ../../target/debug/safety-envelope
+    inputs:
+      action: broker/action
+      state: sim/state
+    outputs: [action, event]
+    env:
+      ACTION_DIM: 4
+      STATE_DIM: 4
+      ACTION_LOW: -1
+      ACTION_HIGH: 1
+      DEADLINE_MS: 0

@@ -316,6 +316,9 @@ pub fn decode_for(
     params: &MetadataParameters,
     bindings: &Bindings,
 ) -> Result<Payload, MsgError> {
+    if spec.timer {
+        return Ok(Payload::Text(Vec::new()));
+    }
     match spec.dtype {
         DType::Utf8 => Ok(Payload::Text(decode_text(port, &array)?)),
         DType::Bundle => Ok(Payload::Bundle(Bundle::decode(port, array, params)?)),

@@ -67,13 +67,33 @@ pub struct PortSpec {
     /// Accept NaN/inf (default: rejected).
     #[serde(default, skip_serializing_if = "is_false")]
     pub allow_nonfinite: bool,
+    /// Inputs only: a dora timer (`dora/timer/millis/N`); the payload is ignored.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub timer: bool,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub description: Option<String>,
 }
 
 impl PortSpec {
     pub fn tensor(dtype: DType, shape: &[Dim]) -> Self {
-        Self { dtype, shape: shape.to_vec(), encoding: None, required: true, allow_nonfinite: false, description: None }
+        Self {
+            dtype,
+            shape: shape.to_vec(),
+            encoding: None,
+            required: true,
+            allow_nonfinite: false,
+            timer: false,
+            description: None,
+        }
+    }
+    /// A tick from a dora timer (`source: dora/timer/millis/N`), delivered as empty text.
+    pub fn timer() -> Self {
+        Self { timer: true, ..Self::text() }
+    }
+    /// Let NaN/inf through to the node (for nodes that must see and handle them).
+    pub fn nonfinite(mut self) -> Self {
+        self.allow_nonfinite = true;
+        self
     }
     pub fn image(height: Dim, width: Dim) -> Self {
         Self { encoding: Some("rgb8".into()), ..Self::tensor(DType::Uint8, &[height, width, Dim::Fixed(3)]) }
