@@ -19,10 +19,19 @@ if [ ! -x .venv/bin/python ]; then
   echo "== python venv (.venv)"
   python3 -m venv .venv
 fi
-if ! .venv/bin/python -c "import dora, metaworld, mujoco, pyarrow, pandas, PIL, pytest" 2>/dev/null; then
+if ! .venv/bin/python -c "import dora, metaworld, mujoco, pyarrow, pandas, PIL, pytest, websockets, msgpack" 2>/dev/null; then
   echo "== pip install -r nodes/requirements.txt"
   .venv/bin/pip install -q --upgrade pip
   .venv/bin/pip install -q -r nodes/requirements.txt
+fi
+
+# A second environment plays a robot that knows nothing of dora (tests of the
+# openpi path): the real openpi-client, which pins numpy < 2, plus Meta-World.
+if ! .venv-robot/bin/python -c "import openpi_client, metaworld, mujoco" 2>/dev/null; then
+  echo "== robot-side venv (.venv-robot): pip install -r nodes/robot-requirements.txt"
+  python3 -m venv .venv-robot
+  .venv-robot/bin/pip install -q --upgrade pip
+  .venv-robot/bin/pip install -q -r nodes/robot-requirements.txt
 fi
 
 # Build outputs may live in a cache outside the clone (CI keeps it between runs):

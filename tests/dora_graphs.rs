@@ -578,3 +578,72 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     let steps = v["episodes"][0]["steps"].as_u64().unwrap();
     assert!((1..=20).contains(&steps), "{v}");
 }
+
+/// The robot-side Python (openpi-client + Meta-World, numpy < 2 as openpi-client pins it),
+/// a separate environment from the graph's: `scripts/setup.sh` makes `.venv-robot`.
+fn robot_python() -> PathBuf {
+    std::env::var_os("UNIMPA_ROBOT_PYTHON").map(PathBuf::from).unwrap_or_else(|| root().join(".venv-robot/bin/python"))
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
+}
+
+/// The policy graph behind openpi's websocket protocol: the real
+/// `openpi-client` (PyPI 0.1.2) in a separate process steps Meta-World and
+/// executes the chunks it gets; the shipped baseline solves the episode.
+#[test]
+fn openpi_client_drives_an_episode_through_the_policy_server() {
+    require_dora();
+    let py = robot_python();
+    assert!(py.is_file(), "{} missing: run `bash scripts/setup.sh` (it makes .venv-robot with openpi-client)", py.display());
+    let work = tempfile::tempdir().unwrap();
+    let port = free_port();
+    let graph = root().join("graphs/deploy/openpi-server.yml");
+    let text = std::fs::read_to_string(&graph).unwrap();
+    let ov = vec![("PORT".to_string(), port.to_string()), ("EXIT_AFTER".to_string(), "1".to_string())];
+    let derived = derive_graph(&text, graph.parent().unwrap(), &[bin_dir()], &ov).unwrap();
+    let g = work.path().join("graph.yml");
+    std::fs::write(&g, derived).unwrap();
+    let log = std::fs::File::create(work.path().join("dora.log")).unwrap();
+    let mut dora = Command::new("dora")
+        .arg("run")
+        .arg(&g)
+        .current_dir(work.path())
+        .stdin(Stdio::null())
+        .stdout(log.try_clone().unwrap())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    // Seed 1, episode 0 of button-press-topdown: the shipped baseline presses the button (eval.json).
+    let robot = Command::new(&py)
+        .arg(root().join("tests/robot/openpi_episode.py"))
+        .args(["--port", &port.to_string(), "--task", "button-press-topdown", "--seed", "1", "--max-steps", "200"])
+        .output()
+        .unwrap();
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = dora.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = dora.kill();
+            panic!(
+                "the graph did not stop after the client left; robot: {}\n{}\nlog:\n{}",
+                String::from_utf8_lossy(&robot.stdout),
+                String::from_utf8_lossy(&robot.stderr),
+                std::fs::read_to_string(work.path().join("dora.log")).unwrap()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let log = std::fs::read_to_string(work.path().join("dora.log")).unwrap_or_default();
+    let stdout = String::from_utf8_lossy(&robot.stdout);
+    assert!(robot.status.success(), "robot process failed:\n{}\n{}\n{log}", stdout, String::from_utf8_lossy(&robot.stderr));
+    let r: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    eprintln!("openpi client episode: {r}");
+    assert_eq!(r["success"], true, "{r}\n{log}");
+    assert_eq!(r["metadata"]["protocol"], "openpi-websocket");
+    assert!(r["plans"].as_u64().unwrap() >= 2 && r["server_infer_ms_mean"].as_f64().unwrap() > 0.0, "{r}");
+    assert!(status.success(), "dora run: {status}\n{log}");
+}
