@@ -647,3 +647,95 @@ fn openpi_client_drives_an_episode_through_the_policy_server() {
     assert!(r["plans"].as_u64().unwrap() >= 2 && r["server_infer_ms_mean"].as_f64().unwrap() > 0.0, "{r}");
     assert!(status.success(), "dora run: {status}\n{log}");
 }
+
+/// Descendant processes of `pid` whose command line contains `needle`.
+fn descendants_named(pid: u32, needle: &str) -> Vec<u32> {
+    let mut parent: BTreeMap<u32, u32> = BTreeMap::new();
+    let mut cmd: BTreeMap<u32, String> = BTreeMap::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Ok(p) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let Ok(stat) = std::fs::read_to_string(e.path().join("stat")) else { continue };
+        let Some(rest) = stat.rsplit_once(") ").map(|(_, r)| r.to_string()) else { continue };
+        let ppid = rest.split_whitespace().nth(1).and_then(|s| s.parse().ok()).unwrap_or(0);
+        parent.insert(p, ppid);
+        cmd.insert(p, std::fs::read_to_string(e.path().join("cmdline")).unwrap_or_default().replace('\0', " "));
+    }
+    let is_desc = |mut p: u32| {
+        while let Some(&pp) = parent.get(&p) {
+            if pp == pid {
+                return true;
+            }
+            if pp <= 1 {
+                return false;
+            }
+            p = pp;
+        }
+        false
+    };
+    cmd.iter().filter(|(p, c)| c.contains(needle) && is_desc(**p)).map(|(p, _)| *p).collect()
+}
+
+fn epoch_s() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
+}
+
+/// A robot without the sim: dora-hub style cameras (bgr8 and jpeg frames
+/// exactly as opencv-video-capture sends them), a stand-in arm, the policy and
+/// the safety envelope. Every command that reaches the arm is finite and in
+/// limits. Then the flow denoiser is killed mid-run: the broker reports the
+/// lost policy at once and the arm gets safety holds within one control
+/// period (100 ms) of the kill, while the other nodes keep running.
+#[test]
+fn robot_standin_runs_and_a_killed_policy_node_gives_holds_within_one_control_period() {
+    require_dora();
+    let work = tempfile::tempdir().unwrap();
+    let graph = root().join("tests/graphs/robot-standin.yml");
+    let text = std::fs::read_to_string(&graph).unwrap();
+    let derived = derive_graph(&text, graph.parent().unwrap(), &[bin_dir()], &[]).unwrap();
+    let g = work.path().join("graph.yml");
+    std::fs::write(&g, derived).unwrap();
+    let log = std::fs::File::create(work.path().join("dora.log")).unwrap();
+    let mut dora = Command::new("dora")
+        .args(["run", "--stop-after", "14s"])
+        .arg(&g)
+        .current_dir(work.path())
+        .stdin(Stdio::null())
+        .stdout(log.try_clone().unwrap())
+        .stderr(log)
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_secs(8));
+    let victims = descendants_named(dora.id(), "target/debug/flow-denoiser");
+    assert_eq!(victims.len(), 1, "expected one flow-denoiser under this dora run, found {victims:?}");
+    let killed_at = epoch_s();
+    Command::new("kill").arg("-9").arg(victims[0].to_string()).status().unwrap();
+    let t0 = Instant::now();
+    let _status = loop {
+        if let Some(s) = dora.try_wait().unwrap() {
+            break s;
+        }
+        assert!(t0.elapsed() < Duration::from_secs(40), "dora run did not stop");
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let log = std::fs::read_to_string(work.path().join("dora.log")).unwrap_or_default();
+    let summary: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(work.path().join("arm.json")).unwrap_or_else(|e| panic!("no arm summary ({e}); log:\n{log}")),
+    )
+    .unwrap();
+    assert_eq!(summary["unsafe"], 0, "an unsafe command reached the arm");
+    let actions = summary["actions"].as_array().unwrap();
+    let before: Vec<_> = actions.iter().filter(|a| a["t"].as_f64().unwrap() < killed_at).collect();
+    assert!(before.len() >= 10 && before.iter().all(|a| a["hold"] == false), "{} policy actions before the kill", before.len());
+    let first_hold = actions
+        .iter()
+        .filter(|a| a["t"].as_f64().unwrap() >= killed_at && a["hold"] == true)
+        .map(|a| a["t"].as_f64().unwrap())
+        .next()
+        .unwrap_or_else(|| panic!("no hold after the kill; log:\n{log}"));
+    let latency_ms = 1e3 * (first_hold - killed_at);
+    eprintln!("kill -> first hold at the arm: {latency_ms:.1} ms ({} commands before the kill)", before.len());
+    assert!(latency_ms <= 100.0, "first hold {latency_ms:.1} ms after the kill (one control period is 100 ms)");
+    let after: Vec<_> = actions.iter().filter(|a| a["t"].as_f64().unwrap() >= killed_at).collect();
+    assert!(after.iter().all(|a| a["hold"] == true), "only holds after the policy is gone");
+    assert!(summary["events"].as_array().unwrap().iter().any(|e| e["kind"] == "fault"), "no fault event reached the arm");
+}

@@ -20,5 +20,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         world_expert::WorldExpert::schema(),
         memory_writer::MemoryWriterNode::schema(),
         safety_envelope::SafetyNode::schema(),
+        observation_sync::ObservationSync::schema(),
     ]
 }

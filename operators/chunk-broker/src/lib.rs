@@ -47,6 +47,8 @@ pub struct ChunkBroker {
     pub held: usize,
     /// The sim announced `end_of_run` (or its state stream closed).
     done: bool,
+    /// The policy's chunk input closed: ticks get no action (the safety stage holds).
+    pub policy_lost: bool,
 }
 
 fn load_stats(path: &str, feature: &str) -> anyhow::Result<FeatureStats> {
@@ -104,6 +106,9 @@ impl ChunkBroker {
     }
 
     fn on_tick(&mut self, e: i64, t: i64, tick: &MetadataParameters, out: &mut Outputs) -> anyhow::Result<()> {
+        if self.policy_lost {
+            return Ok(());
+        }
         if self.episode != Some(e) {
             self.episode = Some(e);
             self.chunks.clear();
@@ -176,6 +181,7 @@ impl Operator for ChunkBroker {
             .input("episode", PortSpec::text().optional().describe("sim episode events (reset clears the chunks)"))
             .output("action", PortSpec::tensor(DType::Float32, &[d]))
             .output("plan_request", PortSpec::text().describe("ask the policy for a chunk at this episode/step"))
+            .output("fault", PortSpec::text().describe("the policy is gone (its chunk input closed): hold the robot"))
     }
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
@@ -226,6 +232,7 @@ impl Operator for ChunkBroker {
             last_safe: vec![0.0; d],
             sent: 0,
             held: 0,
+            policy_lost: false,
             done: false,
         })
     }
@@ -256,9 +263,18 @@ impl Operator for ChunkBroker {
         }
     }
 
-    fn on_input_closed(&mut self, port: &str, _out: &mut Outputs) -> anyhow::Result<()> {
+    fn on_input_closed(&mut self, port: &str, out: &mut Outputs) -> anyhow::Result<()> {
         if port == "state" {
             self.done = true;
+        }
+        if port == "action_chunk" && !self.done {
+            // The policy is gone (crashed or stopped): no more chunks will come.
+            // Tell the safety stage at once instead of letting its watchdog find out.
+            tracing::error!("the policy's action_chunk input closed: sending fault, no further actions");
+            self.policy_lost = true;
+            self.chunks.clear();
+            self.pending = None;
+            out.text("fault", &["policy lost: action_chunk closed"], &MetadataParameters::new())?;
         }
         Ok(())
     }

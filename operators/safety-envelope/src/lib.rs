@@ -20,7 +20,8 @@
 //! Every clamp is counted by kind and sent as an `event` (text, metadata
 //! `kind`, `count`). The watchdog: with `DEADLINE_MS` > 0 and a timer on
 //! `tick`, when no fresh action came for `DEADLINE_MS` the node sends the
-//! hold action itself at every tick and raises `watchdog`; it raises
+//! hold action itself at every tick (metadata `hold: true`) and raises
+//! `watchdog`; it raises
 //! `recovered` when actions resume. Nothing non-finite or out of limits is
 //! ever sent.
 
@@ -278,6 +279,15 @@ impl Watchdog {
         std::mem::replace(&mut self.tripped, false)
     }
 
+    /// Trips now (an upstream fault), as if the deadline had passed.
+    pub fn trip(&mut self, now: Instant) {
+        if !self.tripped {
+            self.tripped = true;
+            self.trips += 1;
+        }
+        self.last.get_or_insert(now);
+    }
+
     /// Timer tick at `now`. Before the first action the watchdog is not armed.
     pub fn check(&mut self, now: Instant) -> Watch {
         let Some(last) = self.last else { return Watch::Ok };
@@ -377,6 +387,8 @@ pub struct SafetyNode {
     last_meta: MetadataParameters,
     pub sent: u64,
     pub holds: u64,
+    /// An upstream fault latched the hold.
+    pub faulted: bool,
 }
 
 impl SafetyNode {
@@ -395,19 +407,41 @@ impl SafetyNode {
         Ok(out.text("event", &[kind], &m)?)
     }
 
+    /// An upstream fault: hold now, and at every tick until actions resume.
+    pub fn fault(&mut self, why: &str, now: Instant, out: &mut Outputs) -> anyhow::Result<()> {
+        tracing::error!(why, "fault upstream: holding");
+        self.faulted = true;
+        let meta = self.last_meta.clone();
+        self.event("fault", 1, &meta, out)?;
+        self.send_hold(out)?;
+        if let Some(w) = self.watchdog.as_mut() {
+            w.trip(now);
+        }
+        Ok(())
+    }
+
+    fn send_hold(&mut self, out: &mut Outputs) -> anyhow::Result<()> {
+        let hold = self.env.hold();
+        let mut meta = self.last_meta.clone();
+        meta.insert("hold".into(), Parameter::Bool(true));
+        self.holds += 1;
+        self.send(hold, &meta, out)
+    }
+
     /// A watchdog check at `now` (the timer's tick).
     pub fn tick(&mut self, now: Instant, out: &mut Outputs) -> anyhow::Result<()> {
+        if self.faulted {
+            return self.send_hold(out);
+        }
         let Some(w) = self.watchdog.as_mut() else { return Ok(()) };
         if let Watch::Hold { first } = w.check(now) {
             let trips = w.trips;
-            let hold = self.env.hold();
-            let meta = self.last_meta.clone();
             if first {
                 tracing::warn!(deadline_ms = w.deadline.as_millis() as u64, "watchdog: no fresh action; holding");
+                let meta = self.last_meta.clone();
                 self.event("watchdog", trips, &meta, out)?;
             }
-            self.holds += 1;
-            self.send(hold, &meta, out)?;
+            self.send_hold(out)?;
         }
         Ok(())
     }
@@ -418,6 +452,8 @@ impl SafetyNode {
         carry_ids(params, &mut meta);
         self.last_meta = meta.clone();
         let resumed = self.watchdog.as_mut().and_then(|w| w.fed(now).then_some(w.trips));
+        let resumed = resumed.or_else(|| std::mem::replace(&mut self.faulted, false).then_some(0));
+        self.faulted = false;
         if let Some(trips) = resumed {
             tracing::info!("watchdog: actions resumed");
             self.event("recovered", trips, &meta, out)?;
@@ -455,6 +491,10 @@ impl Operator for SafetyNode {
                     .describe("robot state; STATE_EE dims are the end-effector position"),
             )
             .input("tick", PortSpec::timer().optional().describe("dora/timer/millis/N for the watchdog"))
+            .input(
+                "fault",
+                PortSpec::text().optional().describe("upstream fault (broker: policy lost): hold at once, until actions resume"),
+            )
             .output("action", PortSpec::tensor(DType::Float32, &[d()]).describe("safe command, metadata episode/step"))
             .output("event", PortSpec::text().describe("clamp / nonfinite / watchdog / recovered, metadata kind, count"))
     }
@@ -477,6 +517,7 @@ impl Operator for SafetyNode {
             last_meta: MetadataParameters::new(),
             sent: 0,
             holds: 0,
+            faulted: false,
         })
     }
 
@@ -496,6 +537,7 @@ impl Operator for SafetyNode {
                 Ok(())
             }
             ("tick", _) => self.tick(now, out),
+            ("fault", Payload::Text(lines)) => self.fault(&lines.join(" "), now, out),
             (port, payload) => bail!("port '{port}': unexpected {} payload", payload.kind()),
         }
     }

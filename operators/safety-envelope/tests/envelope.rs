@@ -173,6 +173,19 @@ fn the_node_holds_on_nan_and_on_silence() {
     let out = d.handle("action", Arc::new(Float32Array::from(vec![0.1f32, 0.0, 0.0, 1.0])), &meta(2));
     assert!(out.iter().any(|(p, o)| p == "event"
         && matches!(o, Outgoing::Array(m, _) if m.get("kind") == Some(&Parameter::String("recovered".into())))));
+    // An upstream fault holds at once (no deadline to wait for) and at every tick, until actions resume.
+    let out = d.handle("fault", unimpa_msg::tensor::encode_text(&["policy lost"]), &MetadataParameters::new());
+    assert_eq!(out.iter().map(|(p, _)| p.as_str()).collect::<Vec<_>>(), vec!["event", "action"]);
+    let Outgoing::Array(m, a) = &out[1].1 else { panic!() };
+    assert_eq!(m.get("hold"), Some(&Parameter::Bool(true)));
+    assert_eq!(&a.as_any().downcast_ref::<Float32Array>().unwrap().values()[..3], &[0.0, 0.0, 0.0]);
+    let mut o = Outputs::new(&d.schema, &d.bindings);
+    d.op.tick(Instant::now(), &mut o).unwrap();
+    assert_eq!(o.take().len(), 1, "a hold on every tick while faulted");
+    let out = d.handle("action", Arc::new(Float32Array::from(vec![0.1f32, 0.0, 0.0, 1.0])), &meta(3));
+    assert!(out.iter().any(|(p, o)| p == "event"
+        && matches!(o, Outgoing::Array(m, _) if m.get("kind") == Some(&Parameter::String("recovered".into())))));
+    assert!(!d.op.faulted);
     // A bad config names the key.
     let bad = |k: &str| (k == "ACTION_LOW").then(|| "-1,-1".to_string());
     let e = Dispatcher::<SafetyNode>::new(&bad).err().unwrap().to_string();

@@ -226,12 +226,13 @@ impl VlmPrefix {
 
 impl Operator for VlmPrefix {
     fn schema() -> NodeSchema {
-        let s = || Dim::Sym("S".into());
+        // Any camera resolution: every view is resized to the model's (cameras send 640x480, the sim 128x128).
         let mut sch = NodeSchema::new("vlm-prefix", "views + instruction + state -> per-layer prefix K/V of the VLM backbone")
-            .param("S", Some("IMAGE_SIZE"), Some(128))
             .param("SD", Some("STATE_DIM"), Some(4));
         for (i, p) in VIEW_PORTS.iter().enumerate() {
-            let spec = PortSpec::image(s(), s()).describe("camera view (resized to the model's resolution)");
+            let (h, w) = (Dim::Sym(format!("H{i}")), Dim::Sym(format!("W{i}")));
+            sch = sch.param(&format!("H{i}"), None, None).param(&format!("W{i}"), None, None);
+            let spec = PortSpec::image(h, w).describe("camera view, any size (resized to the model's resolution)");
             sch = sch.input(p, if i == 0 { spec } else { spec.optional() });
         }
         sch.input("instruction", PortSpec::text().describe("task instruction, metadata episode"))

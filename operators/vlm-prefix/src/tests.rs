@@ -114,8 +114,9 @@ fn waits_for_the_whole_step_then_emits_one_prefix() {
     // Malformed inputs are dropped, nothing is emitted, the node goes on.
     let (a, p) = state(0, 3, vec![0.1, 0.2]);
     assert!(d.handle("state", a, &p).is_empty());
-    let (a, p) = image(0, 3, 32, 2);
-    assert!(d.handle("image_main", a, &p).is_empty());
+    // Bytes that do not match the metadata's width x height (any size itself is fine: views are resized).
+    let (_, p) = image(0, 3, 48, 2);
+    assert!(d.handle("image_main", Arc::new(arrow::array::UInt8Array::from(vec![0u8; 100])), &p).is_empty());
     assert_eq!(d.counters.rejected.values().sum::<u64>(), 2);
     let (a, p) = image(0, 3, 48, 2);
     let out = outputs(d.handle("image_main", a, &p));
