@@ -27,8 +27,9 @@ fn require_dora() {
     assert!(found, "the dora CLI is not on PATH: run `bash scripts/setup.sh` and `. .venv/bin/activate` first");
 }
 
-/// Runs a graph (paths made absolute, env overridden) in `work`, with a time limit.
-fn dora_run(graph: &Path, work: &Path, overrides: &[(&str, String)], limit: Duration) {
+/// Starts `dora run [args] <graph>` in `work` on the graph with paths made absolute and env
+/// overridden; its log goes to `work/dora.log`.
+fn spawn_dora(graph: &Path, work: &Path, overrides: &[(&str, String)], args: &[&str]) -> std::process::Child {
     require_dora();
     let text = std::fs::read_to_string(graph).unwrap();
     let ov: Vec<(String, String)> = overrides.iter().map(|(k, v)| (k.to_string(), v.clone())).collect();
@@ -36,15 +37,21 @@ fn dora_run(graph: &Path, work: &Path, overrides: &[(&str, String)], limit: Dura
     let g = work.join("graph.yml");
     std::fs::write(&g, derived).unwrap();
     let log = std::fs::File::create(work.join("dora.log")).unwrap();
-    let mut child = Command::new("dora")
+    Command::new("dora")
         .arg("run")
+        .args(args)
         .arg(&g)
         .current_dir(work)
         .stdin(Stdio::null())
         .stdout(log.try_clone().unwrap())
         .stderr(log)
         .spawn()
-        .unwrap();
+        .unwrap()
+}
+
+/// Runs a graph (paths made absolute, env overridden) in `work`, with a time limit.
+fn dora_run(graph: &Path, work: &Path, overrides: &[(&str, String)], limit: Duration) {
+    let mut child = spawn_dora(graph, work, overrides, &[]);
     let t0 = Instant::now();
     let status = loop {
         if let Some(s) = child.try_wait().unwrap() {
@@ -600,21 +607,7 @@ fn openpi_client_drives_an_episode_through_the_policy_server() {
     let work = tempfile::tempdir().unwrap();
     let port = free_port();
     let graph = root().join("graphs/deploy/openpi-server.yml");
-    let text = std::fs::read_to_string(&graph).unwrap();
-    let ov = vec![("PORT".to_string(), port.to_string()), ("EXIT_AFTER".to_string(), "1".to_string())];
-    let derived = derive_graph(&text, graph.parent().unwrap(), &[bin_dir()], &ov).unwrap();
-    let g = work.path().join("graph.yml");
-    std::fs::write(&g, derived).unwrap();
-    let log = std::fs::File::create(work.path().join("dora.log")).unwrap();
-    let mut dora = Command::new("dora")
-        .arg("run")
-        .arg(&g)
-        .current_dir(work.path())
-        .stdin(Stdio::null())
-        .stdout(log.try_clone().unwrap())
-        .stderr(log)
-        .spawn()
-        .unwrap();
+    let mut dora = spawn_dora(&graph, work.path(), &[("PORT", port.to_string()), ("EXIT_AFTER", "1".to_string())], &[]);
     // Seed 1, episode 0 of button-press-topdown: the shipped baseline presses the button (eval.json).
     let robot = Command::new(&py)
         .arg(root().join("tests/robot/openpi_episode.py"))
@@ -689,21 +682,7 @@ fn epoch_s() -> f64 {
 fn robot_standin_runs_and_a_killed_policy_node_gives_holds_within_one_control_period() {
     require_dora();
     let work = tempfile::tempdir().unwrap();
-    let graph = root().join("tests/graphs/robot-standin.yml");
-    let text = std::fs::read_to_string(&graph).unwrap();
-    let derived = derive_graph(&text, graph.parent().unwrap(), &[bin_dir()], &[]).unwrap();
-    let g = work.path().join("graph.yml");
-    std::fs::write(&g, derived).unwrap();
-    let log = std::fs::File::create(work.path().join("dora.log")).unwrap();
-    let mut dora = Command::new("dora")
-        .args(["run", "--stop-after", "14s"])
-        .arg(&g)
-        .current_dir(work.path())
-        .stdin(Stdio::null())
-        .stdout(log.try_clone().unwrap())
-        .stderr(log)
-        .spawn()
-        .unwrap();
+    let mut dora = spawn_dora(&root().join("tests/graphs/robot-standin.yml"), work.path(), &[], &["--stop-after", "14s"]);
     std::thread::sleep(Duration::from_secs(8));
     let victims = descendants_named(dora.id(), "target/debug/flow-denoiser");
     assert_eq!(victims.len(), 1, "expected one flow-denoiser under this dora run, found {victims:?}");
