@@ -181,3 +181,55 @@ fn env_values(text: &str, key: &str) -> Vec<String> {
         })
         .collect()
 }
+
+/// `unimpa eval curve`: success-vs-training-steps of one or more runs from
+/// `scripts/success_curve.sh`'s `runs/curve/<name>.jsonl` (plus extra
+/// `STEP:FILE` points from earlier evals, e.g. the shipped run's final
+/// `eval.json`): a table, and a PNG with one line per run (blue, red, green,
+/// ...; x = steps, y = average success, the axes carry no text).
+pub fn curve(runs: &[String], out: Option<&Path>) -> anyhow::Result<()> {
+    let mut series: Vec<(String, Vec<(f64, f64)>)> = Vec::new();
+    for r in runs {
+        let (name, spec) =
+            r.split_once('=').with_context(|| format!("--run {r}: expected NAME=FILE.jsonl[,STEP:EVAL.json...]"))?;
+        let mut pts: Vec<(f64, f64)> = Vec::new();
+        for part in spec.split(',') {
+            if let Some((step, file)) = part.split_once(':') {
+                let step: f64 = step.parse().with_context(|| format!("--run {r}: step '{step}' is not a number"))?;
+                let v: serde_json::Value =
+                    serde_json::from_str(&std::fs::read_to_string(file).with_context(|| file.to_string())?)
+                        .with_context(|| file.to_string())?;
+                let avg = v["average_success"].as_f64().with_context(|| format!("{file}: no average_success"))?;
+                pts.push((step, avg));
+            } else {
+                for (i, l) in std::fs::read_to_string(part).with_context(|| part.to_string())?.lines().enumerate() {
+                    let v: serde_json::Value = serde_json::from_str(l).with_context(|| format!("{part}:{}", i + 1))?;
+                    match (v["step"].as_f64(), v["average_success"].as_f64()) {
+                        (Some(s), Some(a)) => pts.push((s, a)),
+                        _ => bail!("{part}:{}: expected {{\"step\", \"average_success\"}}", i + 1),
+                    }
+                }
+            }
+        }
+        pts.sort_by(|a, b| a.0.total_cmp(&b.0));
+        pts.dedup_by(|a, b| a.0 == b.0);
+        series.push((name.to_string(), pts));
+    }
+    let steps: std::collections::BTreeSet<u64> = series.iter().flat_map(|(_, p)| p.iter().map(|x| x.0 as u64)).collect();
+    println!("| run | {} |", steps.iter().map(|s| format!("step {s}")).collect::<Vec<_>>().join(" | "));
+    println!("|---|{}", "---:|".repeat(steps.len()));
+    for (name, pts) in &series {
+        let cells: Vec<String> = steps
+            .iter()
+            .map(|s| pts.iter().find(|p| p.0 as u64 == *s).map_or("".to_string(), |p| format!("{:.0}%", 100.0 * p.1)))
+            .collect();
+        println!("| {name} | {} |", cells.join(" | "));
+    }
+    if let Some(path) = out {
+        let colours = [unimpa_plot::BLUE, unimpa_plot::RED, unimpa_plot::GREEN];
+        let lines: Vec<_> = series.iter().zip(colours.iter().cycle()).map(|((_, p), c)| (p.clone(), *c)).collect();
+        unimpa_plot::lines(path, &lines, (0.0, 1.0))?;
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}

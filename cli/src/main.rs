@@ -46,6 +46,14 @@ enum Cmd {
         #[command(subcommand)]
         cmd: VjepaCmd,
     },
+    /// Success vs training steps (runs/curve/<name>.jsonl from scripts/success_curve.sh): table + PNG.
+    Curve {
+        /// NAME=FILE.jsonl[,STEP:EVAL.json...] (repeatable; one line per run)
+        #[arg(long, required = true)]
+        run: Vec<String>,
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run a deploy graph in closed loop under dora; print (and write) the success table.
     Eval {
         #[arg(long, default_value = "graphs/deploy/metaworld-baseline.yml")]
@@ -176,6 +184,13 @@ enum MemoryCmd {
         /// Added to the dataset's episode indices: append recorded rollouts to an existing bank.
         #[arg(long, default_value_t = 0)]
         episode_offset: u64,
+    },
+    /// The deployment bank: a bank's entries without the visual side (only training reads it), ~12x smaller.
+    DeployBank {
+        #[arg(long)]
+        bank: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
     },
     /// Per-frame action priors of a dataset (own episode left out of the retrieval), for stage-2 training.
     Priors {
@@ -420,6 +435,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Data { cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph } } => {
             data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph })
         }
+        Cmd::Curve { run, out } => eval::curve(&run, out.as_deref()),
         Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json, set } => {
             eval::eval(&eval::EvalArgs { graph, checkpoint, tasks, episodes, seed, max_steps, json, set }).map(|_| ())
         }
@@ -434,6 +450,20 @@ fn main() -> anyhow::Result<()> {
         Cmd::Train { what: Some(TrainCmd::Memory { args, bank }), .. } => {
             let (c, d, o) = args.paths()?;
             unimpa::memory::train(c, d, o, args.steps, args.until, bank.as_deref())
+        }
+        Cmd::Memory { cmd: MemoryCmd::DeployBank { bank, out } } => {
+            let full = unimpa_model::bank::Bank::open(&bank)?;
+            let d = full.export_action_side(&out)?;
+            let size = |p: &std::path::Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+            println!(
+                "wrote {}: {} entries of {} episodes without the visual side ({:.1} MB, from {:.1} MB)",
+                out.display(),
+                d.len(),
+                d.episode_ids().len(),
+                size(&out) as f64 / 1e6,
+                size(&bank) as f64 / 1e6
+            );
+            Ok(())
         }
         Cmd::Memory { cmd: MemoryCmd::Bank { run, data, out, all, no_temporal, episode_offset } } => {
             unimpa::memory::bank(&run, &data, &out, all, no_temporal, episode_offset)

@@ -27,7 +27,7 @@ nodes:
     outputs: [prior, action_chunk]
     env:
       MEMORY: ../../checkpoints/memory-small
-      BANK: ../../checkpoints/memory-small/bank.umb
+      BANK: ../../checkpoints/memory-small/deploy-bank.umb
       VARIANT: nn-copy
       RETRIEVAL: coarse-to-fine
       CHUNK: 10

@@ -5,7 +5,9 @@
 #          <- action-prior (action history -> Action-Visual bank -> P_a)
 #       -> chunk-broker -> sim
 #   memory-writer: online memory growth, off unless GROW=1 (`--set GROW=1`): each successful
-#   rollout is appended to BANK (so point BANK at a copy to keep the shipped bank as it is).
+#   rollout is appended to BANK, which must then be a full bank (visual side included: `unimpa memory
+#   bank ...`, README "Memory bank"): --set GROW=1 --set BANK=<a copy of it>. The default BANK is the
+#   shipped deployment bank (`unimpa memory deploy-bank`: the same entries without the visual side).
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
 # Differs from metaworld-baseline.yml only by the world-expert and action-prior nodes and the
 # denoiser's WORLD/PRIOR/LAMBDA_P.
@@ -56,7 +58,7 @@ nodes:
     outputs: [prior, action_chunk]
     env:
       MEMORY: ../../checkpoints/memory-small
-      BANK: ../../checkpoints/memory-small/bank.umb
+      BANK: ../../checkpoints/memory-small/deploy-bank.umb
       VARIANT: biased-flow
       RETRIEVAL: coarse-to-fine
       CHUNK: 10
@@ -72,7 +74,7 @@ nodes:
     env:
       GROW: 0
       MEMORY: ../../checkpoints/memory-small
-      BANK: ../../checkpoints/memory-small/bank.umb
+      BANK: ../../checkpoints/memory-small/deploy-bank.umb
       VJEPA: ../../checkpoints/vjepa-small/model
       IMAGE_SIZE: 128
       ACTION_DIM: 4

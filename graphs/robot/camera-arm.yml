@@ -67,7 +67,7 @@ nodes:
     outputs: [prior, action_chunk]
     env:
       MEMORY: ../../checkpoints/memory-small
-      BANK: ../../checkpoints/memory-small/bank.umb
+      BANK: ../../checkpoints/memory-small/deploy-bank.umb
       VARIANT: biased-flow
       CHUNK: 10
       ACTION_DIM: 4

@@ -381,6 +381,19 @@ impl Bank {
     }
 
     /// Episode ids in bank order.
+    /// The deployment bank: the same entries without the visual side (keys
+    /// and values of every view), which only training reads (the pixel
+    /// head's memory). The action prior (biased flow, nn-copy) works on it
+    /// unchanged; online growth needs the full bank.
+    pub fn export_action_side(&self, path: &Path) -> anyhow::Result<Bank> {
+        let layout = BankLayout { views: 0, ..self.header.layout };
+        let mut out = Bank::create(path, layout, &self.header.encoders, &[])?;
+        for ep in self.entries.chunk_by(|a, b| a.episode == b.episode) {
+            out.append(ep.iter().map(|e| Entry { keys_v: Vec::new(), values_v: Vec::new(), ..e.clone() }).collect())?;
+        }
+        Ok(out)
+    }
+
     /// Re-reads the file when another process (the deployment's memory
     /// writer) appended to it since it was loaded; true when it did. A torn
     /// tail of an append in progress is left out, as on any load.

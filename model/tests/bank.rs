@@ -233,3 +233,29 @@ fn sigkill_during_appends_loses_no_acknowledged_entry() {
         }
     }
 }
+
+#[test]
+fn the_deploy_bank_keeps_the_action_side_and_retrieves_the_same() {
+    let d = tempfile::tempdir().unwrap();
+    let mut b = Bank::create(&d.path().join("full.umb"), layout(), "enc-1", &views()).unwrap();
+    b.append(episode(3, 5)).unwrap();
+    b.append(episode(9, 4)).unwrap();
+    let out = d.path().join("deploy.umb");
+    b.export_action_side(&out).unwrap();
+    let r = Bank::open(&out).unwrap();
+    assert_eq!(r.header.layout.views, 0);
+    assert_eq!(r.header.encoders, "enc-1");
+    assert_eq!(r.len(), b.len());
+    for (x, y) in r.entries.iter().zip(&b.entries) {
+        assert_eq!((x.episode, x.t, &x.key_a, &x.value_a, &x.chunk), (y.episode, y.t, &y.key_a, &y.value_a, &y.chunk));
+        assert!(x.keys_v.is_empty() && x.values_v.is_empty());
+    }
+    let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
+    for q in [entry(9, 2).key_a, entry(3, 0).key_a, Rng::new(5).normals(8)] {
+        assert_eq!(r.retrieve(Direction::Action, &q, mode).unwrap(), b.retrieve(Direction::Action, &q, mode).unwrap());
+    }
+    assert!(r.retrieve(Direction::Visual(0), &entry(3, 1).keys_v[..8], mode).is_err(), "no visual side to retrieve from");
+    let small = std::fs::metadata(&out).unwrap().len();
+    let full = std::fs::metadata(d.path().join("full.umb")).unwrap().len();
+    assert!(small * 2 < full, "{small} vs {full} bytes");
+}

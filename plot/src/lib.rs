@@ -45,3 +45,31 @@ pub fn curves(path: &Path, series: &[(Vec<(f64, f64)>, RGBColor)]) -> anyhow::Re
     root.present().map_err(|e| err(&e)).with_context(|| "writing the plot")?;
     Ok(())
 }
+
+/// Series on a linear chart with a fixed y range (e.g. success rates in [0, 1]).
+pub fn lines(path: &Path, series: &[(Vec<(f64, f64)>, RGBColor)], y: (f64, f64)) -> anyhow::Result<()> {
+    let all: Vec<(f64, f64)> =
+        series.iter().flat_map(|(p, _)| p.iter().copied()).filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+    if all.is_empty() {
+        return Ok(());
+    }
+    let x1 = all.iter().map(|p| p.0).fold(1.0, f64::max);
+    let root = BitMapBackend::new(path, (800, 480)).into_drawing_area();
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("plotting {}: {e}", path.display());
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let mut chart = ChartBuilder::on(&root).margin(20).build_cartesian_2d(0f64..x1 * 1.02, y.0..y.1).map_err(|e| err(&e))?;
+    chart
+        .configure_mesh()
+        .x_labels(12)
+        .y_labels(10)
+        .x_label_formatter(&|_| String::new())
+        .y_label_formatter(&|_| String::new())
+        .draw()
+        .map_err(|e| err(&e))?;
+    for (pts, c) in series {
+        chart.draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2))).map_err(|e| err(&e))?;
+        chart.draw_series(pts.iter().map(|p| Circle::new(*p, 5, c.filled()))).map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e)).with_context(|| "writing the plot")?;
+    Ok(())
+}

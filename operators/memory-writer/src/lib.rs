@@ -65,6 +65,14 @@ impl MemoryWriter {
                 c.feature_dim
             );
         }
+        if bank.header.layout.views != c.views {
+            bail!(
+                "bank {} has {} views, the memory {}: online growth needs the full bank (not a `memory deploy-bank` export)",
+                bank.path.display(),
+                bank.header.layout.views,
+                c.views
+            );
+        }
         if c.views > VIEW_PORTS.len() {
             bail!("the memory has {} views; this node has ports for {}", c.views, VIEW_PORTS.len());
         }
