@@ -718,3 +718,81 @@ fn robot_standin_runs_and_a_killed_policy_node_gives_holds_within_one_control_pe
     assert!(after.iter().all(|a| a["hold"] == true), "only holds after the policy is gone");
     assert!(summary["events"].as_array().unwrap().iter().any(|e| e["kind"] == "fault"), "no fault event reached the arm");
 }
+
+/// Kills the wrapped processes when dropped (coordinator and daemons of a test).
+struct KillOnDrop(Vec<std::process::Child>);
+
+impl Drop for KillOnDrop {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The UniMPA deploy graph split over two machines (`deploy: {machine: ...}`):
+/// a coordinator and two daemons, `robot` and `policy`, on this machine over
+/// loopback; one episode runs with the sim and broker on one daemon and the
+/// policy operators on the other.
+#[test]
+fn the_deploy_graph_runs_split_over_two_daemons() {
+    require_dora();
+    let work = tempfile::tempdir().unwrap();
+    let w = work.path();
+    let graph = root().join("graphs/deploy/metaworld-two-machines.yml");
+    let results = w.join("results.jsonl");
+    let ov: Vec<(String, String)> = [
+        ("TASKS", "button-press-topdown".to_string()),
+        ("EPISODES_PER_TASK", "1".to_string()),
+        ("MAX_STEPS", "25".to_string()),
+        ("RESULTS", results.display().to_string()),
+    ]
+    .into_iter()
+    .map(|(k, v)| (k.to_string(), v))
+    .collect();
+    let derived = derive_graph(&std::fs::read_to_string(&graph).unwrap(), graph.parent().unwrap(), &[bin_dir()], &ov).unwrap();
+    let g = w.join("graph.yml");
+    std::fs::write(&g, derived).unwrap();
+    let port = free_port().to_string();
+    let spawn = |args: &[&str], log: &str| {
+        let f = std::fs::File::create(w.join(log)).unwrap();
+        Command::new("dora")
+            .args(args)
+            .current_dir(w)
+            .stdin(Stdio::null())
+            .stdout(f.try_clone().unwrap())
+            .stderr(f)
+            .spawn()
+            .unwrap()
+    };
+    let mut procs = KillOnDrop(vec![spawn(&["coordinator", "--port", &port], "coordinator.log")]);
+    std::thread::sleep(Duration::from_millis(800));
+    for (id, log) in [("robot", "robot.log"), ("policy", "policy.log")] {
+        let listen = free_port().to_string();
+        procs.0.push(spawn(&["daemon", "--machine-id", id, "--coordinator-port", &port, "--local-listen-port", &listen], log));
+    }
+    std::thread::sleep(Duration::from_secs(3));
+    let mut start = spawn(&["start", g.to_str().unwrap(), "--coordinator-port", &port, "--attach"], "start.log");
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = start.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed() > Duration::from_secs(150) {
+            let _ = start.kill();
+            panic!("dora start did not finish; log:\n{}", std::fs::read_to_string(w.join("start.log")).unwrap_or_default());
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    let log = std::fs::read_to_string(w.join("start.log")).unwrap_or_default();
+    assert!(status.success(), "dora start: {status}\n{log}");
+    for (node, daemon) in [("flow-denoiser", "policy"), ("vlm-prefix", "policy"), ("broker", "robot"), ("sim", "robot")] {
+        assert!(log.contains(&format!("{node} on daemon `{daemon}`")), "{node} did not run on daemon {daemon}:\n{log}");
+    }
+    let rows = std::fs::read_to_string(&results).unwrap_or_default();
+    let r: serde_json::Value =
+        serde_json::from_str(rows.lines().next().unwrap_or_else(|| panic!("no episode result; log:\n{log}"))).unwrap();
+    assert!((1..=25).contains(&r["steps"].as_u64().unwrap()), "{r}");
+    drop(procs);
+}
