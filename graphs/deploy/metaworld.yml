@@ -9,8 +9,8 @@
 #   bank ...`, README "Memory bank"): --set GROW=1 --set BANK=<a copy of it>. The default BANK is the
 #   shipped deployment bank (`unimpa memory deploy-bank`: the same entries without the visual side).
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
-# Differs from metaworld-baseline.yml only by the world-expert and action-prior nodes and the
-# denoiser's WORLD/PRIOR/LAMBDA_P.
+# Differs from metaworld-baseline.yml only by the world-expert, action-prior and memory-writer
+# nodes and the denoiser's WORLD/PRIOR/LAMBDA_P.
 nodes:
   - id: sim
     path: ../../nodes/metaworld-sim/metaworld_sim.py
