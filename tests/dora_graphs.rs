@@ -704,7 +704,10 @@ fn robot_standin_runs_and_a_killed_policy_node_gives_holds_within_one_control_pe
     assert_eq!(summary["unsafe"], 0, "an unsafe command reached the arm");
     let actions = summary["actions"].as_array().unwrap();
     let before: Vec<_> = actions.iter().filter(|a| a["t"].as_f64().unwrap() < killed_at).collect();
-    assert!(before.len() >= 10 && before.iter().all(|a| a["hold"] == false), "{} policy actions before the kill", before.len());
+    // On a loaded machine a slow plan may trip the 200 ms watchdog before the kill: those are holds
+    // too (the envelope doing its job); the policy must still have driven the arm.
+    let driven = before.iter().filter(|a| a["hold"] == false).count();
+    assert!(driven >= 10, "{driven} policy commands before the kill ({} in all)", before.len());
     let first_hold = actions
         .iter()
         .filter(|a| a["t"].as_f64().unwrap() >= killed_at && a["hold"] == true)
@@ -712,11 +715,26 @@ fn robot_standin_runs_and_a_killed_policy_node_gives_holds_within_one_control_pe
         .next()
         .unwrap_or_else(|| panic!("no hold after the kill; log:\n{log}"));
     let latency_ms = 1e3 * (first_hold - killed_at);
-    eprintln!("kill -> first hold at the arm: {latency_ms:.1} ms ({} commands before the kill)", before.len());
+    eprintln!(
+        "kill -> first hold at the arm: {latency_ms:.1} ms ({driven} policy commands and {} watchdog holds before the kill)",
+        before.len() - driven
+    );
     assert!(latency_ms <= 100.0, "first hold {latency_ms:.1} ms after the kill (one control period is 100 ms)");
-    let after: Vec<_> = actions.iter().filter(|a| a["t"].as_f64().unwrap() >= killed_at).collect();
-    assert!(after.iter().all(|a| a["hold"] == true), "only holds after the policy is gone");
-    assert!(summary["events"].as_array().unwrap().iter().any(|e| e["kind"] == "fault"), "no fault event reached the arm");
+    // From the fault event on (the broker saw the policy's output close), only holds reach the arm.
+    let fault_t = summary["events"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|e| e["kind"] == "fault")
+        .and_then(|e| e["t"].as_f64())
+        .unwrap_or_else(|| panic!("no fault event reached the arm; log:\n{log}"));
+    assert!(
+        fault_t >= killed_at && fault_t - killed_at < 0.1,
+        "fault event {:.1} ms after the kill",
+        1e3 * (fault_t - killed_at)
+    );
+    let after: Vec<_> = actions.iter().filter(|a| a["t"].as_f64().unwrap() > fault_t).collect();
+    assert!(!after.is_empty() && after.iter().all(|a| a["hold"] == true), "only holds after the fault");
 }
 
 /// Kills the wrapped processes when dropped (coordinator and daemons of a test).
