@@ -5,7 +5,7 @@
 # flow-denoiser <- action-prior -> chunk-broker -> safety-envelope -> sim)
 # and print the success table per task (also written as JSON).
 #
-#   CKPT      run directory to evaluate (default: the shipped checkpoints/unimpa-small)
+#   CKPT      run directory to evaluate (default: the shipped checkpoints/unimpa-small-pix)
 #   EPISODES  episodes per task (default 10), SEED (default 1: held-out starts)
 #   BASELINE=1  the pi0.5-style baseline instead (graphs/deploy/metaworld-baseline.yml,
 #             checkpoints/small)
@@ -19,7 +19,7 @@ bash scripts/setup.sh
 U=./target/debug/unimpa
 GRAPH=graphs/deploy/metaworld.yml
 NAME=unimpa
-DEFAULT_CKPT=checkpoints/unimpa-small
+DEFAULT_CKPT=checkpoints/unimpa-small-pix
 if [ "${BASELINE:-0}" = 1 ] || [ "${TRAIN:-0}" = 1 ]; then
   GRAPH=graphs/deploy/metaworld-baseline.yml
   NAME=baseline

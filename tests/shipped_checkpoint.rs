@@ -114,3 +114,30 @@ fn shipped_unimpa_checkpoint_loads_and_matches_the_documented_config() {
     let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
     assert_eq!(eval["episodes"].as_array().unwrap().len(), 50);
 }
+
+/// The committed `checkpoints/unimpa-small-pix`: full stage 2 of
+/// `configs/train/unimpa-small-pix.yml` (L_act + L_lat + L_pix, prior-biased
+/// source) to the last step; every term fell and the gate closed on part of
+/// the frames.
+#[test]
+fn shipped_unimpa_pix_checkpoint_loads_and_matches_the_documented_config() {
+    let dir = root().join("checkpoints/unimpa-small-pix");
+    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
+    let documented = TrainConfig::from_file(&root().join("configs/train/unimpa-small-pix.yml")).unwrap();
+    assert_eq!(run.cfg, documented, "checkpoints/unimpa-small-pix was not trained with configs/train/unimpa-small-pix.yml");
+    assert_eq!(run.step, documented.train.steps);
+    assert!(run.policy.has_world() && run.policy.has_pixel());
+    let lines: Vec<policy_trainer::Metrics> =
+        std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let (first, last) = (&lines[0], lines.last().unwrap());
+    assert_eq!(last.step, run.step);
+    for (name, a, b) in
+        [("L_act", first.l_act, last.l_act), ("L_lat", first.l_lat, last.l_lat), ("L_pix", first.l_pix, last.l_pix)]
+    {
+        let (a, b) = (a.unwrap(), b.unwrap());
+        assert!(b < a / 5.0, "{name} {a} -> {b}");
+    }
+    assert!(first.gate_rate.unwrap() > 0.99 && last.gate_rate.unwrap() < 0.9, "the gate never became selective");
+    let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
+    assert_eq!(eval["episodes"].as_array().unwrap().len(), 50);
+}

@@ -38,7 +38,7 @@ nodes:
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-small
+      CHECKPOINT: ../../checkpoints/unimpa-small-pix
       IMAGE_SIZE: 128
 
   - id: world-expert
@@ -48,7 +48,7 @@ nodes:
     outputs: [world]
     shared_memory_pool_size: 32MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-small
+      CHECKPOINT: ../../checkpoints/unimpa-small-pix
 
   - id: action-prior
     path: ../../target/debug/action-prior
@@ -87,7 +87,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-small
+      CHECKPOINT: ../../checkpoints/unimpa-small-pix
       CHUNK: 10
       NOISE_SEED: 0
       WORLD: input
@@ -105,7 +105,7 @@ nodes:
       CHUNK: 10
       REPLAN_STEPS: 5
       NORM: mean_std
-      STATS: ../../checkpoints/unimpa-small/stats.json
+      STATS: ../../checkpoints/unimpa-small-pix/stats.json
 
   # The last stage before the robot: limits, holds on non-finite input, clamp events
   # (operators/safety-envelope). The sim waits for every action, so no watchdog here;

@@ -51,13 +51,13 @@ nodes:
       plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
     outputs: [prefix]
     shared_memory_pool_size: 128MB
-    env: {CHECKPOINT: ../../checkpoints/unimpa-small}
+    env: {CHECKPOINT: ../../checkpoints/unimpa-small-pix}
 
   - id: world-expert
     path: ../../target/debug/world-expert
     inputs: {prefix: vlm-prefix/prefix}
     outputs: [world]
-    env: {CHECKPOINT: ../../checkpoints/unimpa-small}
+    env: {CHECKPOINT: ../../checkpoints/unimpa-small-pix}
 
   - id: action-prior
     path: ../../target/debug/action-prior
@@ -80,7 +80,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     restart_policy: on-failure               # a crashed denoiser comes back; the arm holds meanwhile
-    env: {CHECKPOINT: ../../checkpoints/unimpa-small, CHUNK: 10, WORLD: input, PRIOR: bias, LAMBDA_P: 1.0}
+    env: {CHECKPOINT: ../../checkpoints/unimpa-small-pix, CHUNK: 10, WORLD: input, PRIOR: bias, LAMBDA_P: 1.0}
 
   - id: broker
     path: ../../target/debug/chunk-broker
@@ -89,7 +89,7 @@ nodes:
       state: sync/state
       episode: sync/episode
     outputs: [action, plan_request, fault]
-    env: {CHUNK: 10, REPLAN_STEPS: 5, NORM: mean_std, STATS: ../../checkpoints/unimpa-small/stats.json}
+    env: {CHUNK: 10, REPLAN_STEPS: 5, NORM: mean_std, STATS: ../../checkpoints/unimpa-small-pix/stats.json}
 
   - id: safety
     path: ../../target/debug/safety-envelope

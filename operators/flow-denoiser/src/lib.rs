@@ -17,8 +17,8 @@
 //! statistics. The `action-prior` answers every plan request (a zero prior
 //! when its retrieval fails); a prefix whose prior has not come when the
 //! next prefix arrives is denoised from plain noise (logged). A prior node
-//! that dies leaves the plan waiting: the broker then holds its last safe
-//! action (the watchdog of the deployment issue turns that into a stop).
+//! that dies leaves the plan waiting: the broker sends no action, and on a
+//! robot the safety envelope's watchdog holds the arm.
 //!
 //! World Expert (UniMPA checkpoints): with `WORLD=input` the world tokens'
 //! K/V come from the `world-expert` node (one message per plan, paired like
