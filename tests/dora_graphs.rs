@@ -753,7 +753,13 @@ impl Drop for KillOnDrop {
 /// a coordinator and two daemons, `robot` and `policy`, on this machine over
 /// loopback; one episode runs with the sim and broker on one daemon and the
 /// policy operators on the other.
+///
+/// Ignored in the default run: alone it passes (11 s here), but in CI, beside
+/// the other dora tests, the sim's first image send on the daemon path hung
+/// (dora's own `dora-rs/dora#2742` diagnostic in the log). Run it with
+/// `cargo test --test dora_graphs -- --ignored two_daemons`.
 #[test]
+#[ignore = "hangs beside the other dora tests (dora#2742 daemon-path send); run alone with --ignored"]
 fn the_deploy_graph_runs_split_over_two_daemons() {
     require_dora();
     let work = tempfile::tempdir().unwrap();
