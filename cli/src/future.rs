@@ -96,11 +96,7 @@ pub fn future(run: &Path, data: &Path, episode: usize, rows: usize, out: &Path) 
             resize_rgb8(&rgb, w, h, size).map_err(anyhow::Error::msg)
         };
         let truth = small(g)?;
-        let chw: Vec<f32> = (0..3)
-            .flat_map(|c| (0..size * size).map(move |j| (c, j)))
-            .map(|(c, j)| f32::from(truth[j * 3 + c]) / 127.5 - 1.0)
-            .collect();
-        let target = patchify(&chw, size, ps);
+        let target = patchify(&rgb8_to_pixels(&truth, size, size, size).map_err(anyhow::Error::msg)?, size, ps);
         l1_sum += pred.iter().zip(&target).map(|(a, b)| f64::from((a - b).abs())).sum::<f64>() / target.len() as f64;
         shown.push((t, small(t)?, unpatchify_rgb8(&pred, size, ps), truth));
     }

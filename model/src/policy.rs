@@ -176,10 +176,22 @@ impl Policy {
     /// the action expert reads at every Euler step (prefix + world K/V).
     /// The baseline returns the prefix cache unchanged and no Z_tr.
     pub fn world_step(&self, prefix: &KvCache) -> Result<(Option<Tensor>, KvCache)> {
-        let Some(tokens) = self.embed_world(prefix.batch())? else { return Ok((None, prefix.clone())) };
+        match self.world_tokens(prefix)? {
+            None => Ok((None, prefix.clone())),
+            Some((z, world_kv)) => Ok((Some(z), prefix.concat(&world_kv)?)),
+        }
+    }
+
+    /// The World Expert's forward on the prefix cache alone: Z_tr and the
+    /// world tokens' own K/V (what the `world-expert` operator sends; its
+    /// `next_pos` counts prefix + world tokens). None for the baseline.
+    pub fn world_tokens(&self, prefix: &KvCache) -> Result<Option<(Tensor, KvCache)>> {
+        let Some(tokens) = self.embed_world(prefix.batch())? else { return Ok(None) };
         let out = self.transformer.forward(&[tokens], Some(prefix))?;
-        let z = out.hidden.into_iter().next().flatten();
-        Ok((z, prefix.concat(&out.kv)?))
+        let Some(z) = out.hidden.into_iter().next().flatten() else {
+            candle_core::bail!("the World Expert produced no transition tokens")
+        };
+        Ok(Some((z, out.kv)))
     }
 
     /// h_lat: Z_tr [B, N_w, w] -> predicted V-JEPA features F_hat [B, V, N_v, d_f].

@@ -653,12 +653,7 @@ impl Learner {
             fired.push(decide(gate.variant, &gate.thresholds, r, &motion, rng.uniform() as f32).m);
             let g = (f + s2.horizon).min(sd.episode_end[f].saturating_sub(1));
             let rgb = &pd.frames[g * size * size * 3..(g + 1) * size * size * 3];
-            let mut chw = vec![0f32; 3 * size * size];
-            for (j, px) in rgb.chunks_exact(3).enumerate() {
-                for c in 0..3 {
-                    chw[c * size * size + j] = f32::from(px[c]) / 127.5 - 1.0;
-                }
-            }
+            let chw = unimpa_model::preprocess::rgb8_to_pixels(rgb, size, size, size).map_err(anyhow::Error::msg)?;
             target.extend(unimpa_model::pixel::patchify(&chw, size, ps));
         }
         let dev = &self.dev;

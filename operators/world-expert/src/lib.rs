@@ -120,10 +120,7 @@ impl WorldExpert {
 
     /// One World Expert forward on a decoded prefix: (Z_tr, world-only K/V).
     pub fn step(&self, prefix: &KvCache) -> anyhow::Result<WorldOut> {
-        let Some(tokens) = self.run.policy.embed_world(prefix.batch())? else { bail!("no World Expert") };
-        let out = self.run.policy.transformer.forward(&[tokens], Some(prefix))?;
-        let z_tr = out.hidden.into_iter().next().flatten().context("the World Expert produced no transition tokens")?;
-        let mut kv = out.kv;
+        let (z_tr, mut kv) = self.run.policy.world_tokens(prefix)?.context("this policy has no World Expert")?;
         kv.next_pos = vec![kv.len() as u32];
         Ok(WorldOut { z_tr, kv })
     }
