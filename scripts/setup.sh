@@ -26,8 +26,9 @@ if ! .venv/bin/python -c "import dora, metaworld, mujoco, pyarrow, pandas, PIL, 
 fi
 
 # A second environment plays a robot that knows nothing of dora (tests of the
-# openpi path): the real openpi-client, which pins numpy < 2, plus Meta-World.
-if ! .venv-robot/bin/python -c "import openpi_client, metaworld, mujoco" 2>/dev/null; then
+# openpi and iceoryx2 paths): the real openpi-client, which pins numpy < 2, the iceoryx2
+# Python bindings, plus Meta-World.
+if ! .venv-robot/bin/python -c "import openpi_client, iceoryx2, metaworld, mujoco" 2>/dev/null; then
   echo "== robot-side venv (.venv-robot): pip install -r nodes/robot-requirements.txt"
   python3 -m venv .venv-robot
   .venv-robot/bin/pip install -q --upgrade pip

@@ -596,6 +596,37 @@ fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
 }
 
+/// Waits (at most 60 s) for the graph to stop after the robot process left;
+/// returns dora's exit status, the robot's JSON result line and the dora log.
+fn robot_result(
+    dora: &mut std::process::Child,
+    robot: &std::process::Output,
+    work: &Path,
+) -> (std::process::ExitStatus, serde_json::Value, String) {
+    let t0 = Instant::now();
+    let status = loop {
+        if let Some(s) = dora.try_wait().unwrap() {
+            break s;
+        }
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = dora.kill();
+            panic!(
+                "the graph did not stop after the robot process left; robot: {}\n{}\nlog:\n{}",
+                String::from_utf8_lossy(&robot.stdout),
+                String::from_utf8_lossy(&robot.stderr),
+                std::fs::read_to_string(work.join("dora.log")).unwrap()
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    };
+    let log = std::fs::read_to_string(work.join("dora.log")).unwrap_or_default();
+    let stdout = String::from_utf8_lossy(&robot.stdout);
+    assert!(robot.status.success(), "robot process failed:\n{}\n{}\n{log}", stdout, String::from_utf8_lossy(&robot.stderr));
+    let r: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap_or(""))
+        .unwrap_or_else(|e| panic!("robot process printed no JSON result ({e}):\n{stdout}\n{log}"));
+    (status, r, log)
+}
+
 /// The policy graph behind openpi's websocket protocol: the real
 /// `openpi-client` (PyPI 0.1.2) in a separate process steps Meta-World and
 /// executes the chunks it gets; the shipped baseline solves the episode.
@@ -614,30 +645,46 @@ fn openpi_client_drives_an_episode_through_the_policy_server() {
         .args(["--port", &port.to_string(), "--task", "button-press-topdown", "--seed", "1", "--max-steps", "200"])
         .output()
         .unwrap();
-    let t0 = Instant::now();
-    let status = loop {
-        if let Some(s) = dora.try_wait().unwrap() {
-            break s;
-        }
-        if t0.elapsed() > Duration::from_secs(60) {
-            let _ = dora.kill();
-            panic!(
-                "the graph did not stop after the client left; robot: {}\n{}\nlog:\n{}",
-                String::from_utf8_lossy(&robot.stdout),
-                String::from_utf8_lossy(&robot.stderr),
-                std::fs::read_to_string(work.path().join("dora.log")).unwrap()
-            );
-        }
-        std::thread::sleep(Duration::from_millis(100));
-    };
-    let log = std::fs::read_to_string(work.path().join("dora.log")).unwrap_or_default();
-    let stdout = String::from_utf8_lossy(&robot.stdout);
-    assert!(robot.status.success(), "robot process failed:\n{}\n{}\n{log}", stdout, String::from_utf8_lossy(&robot.stderr));
-    let r: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    let (status, r, log) = robot_result(&mut dora, &robot, work.path());
     eprintln!("openpi client episode: {r}");
     assert_eq!(r["success"], true, "{r}\n{log}");
     assert_eq!(r["metadata"]["protocol"], "openpi-websocket");
     assert!(r["plans"].as_u64().unwrap() >= 2 && r["server_infer_ms_mean"].as_f64().unwrap() > 0.0, "{r}");
+    assert!(status.success(), "dora run: {status}\n{log}");
+}
+
+/// The policy graph behind iceoryx2 shared memory: a separate process that
+/// does not run dora (PyPI `iceoryx2` 0.10 through
+/// `operators/iceoryx2-bridge/python/unimpa_iceoryx2.py`, checked against the
+/// bridge's `--layout`) steps Meta-World, writes both camera frames into the
+/// loaned samples and applies the envelope's command for each step; full
+/// UniMPA solves the episode (here in 59 steps, as many as the in-graph sim
+/// takes: `unimpa eval --tasks button-press-topdown --episodes 1`).
+#[test]
+fn an_iceoryx2_robot_process_drives_an_episode_through_the_bridge() {
+    require_dora();
+    let py = robot_python();
+    assert!(py.is_file(), "{} missing: run `bash scripts/setup.sh` (it makes .venv-robot with iceoryx2)", py.display());
+    let work = tempfile::tempdir().unwrap();
+    let layout = Command::new(bin_dir().join("iceoryx2-bridge")).arg("--layout").output().unwrap();
+    assert!(layout.status.success());
+    std::fs::write(work.path().join("layout.json"), &layout.stdout).unwrap();
+    // A service name of its own, so parallel runs and leftovers never meet.
+    let service = format!("unimpa-test-{}", std::process::id());
+    let graph = root().join("graphs/deploy/iceoryx2.yml");
+    let mut dora = spawn_dora(&graph, work.path(), &[("SERVICE", service.clone())], &[]);
+    let robot = Command::new(&py)
+        .arg(root().join("tests/robot/iceoryx2_episode.py"))
+        .args(["--service", &service, "--task", "button-press-topdown", "--seed", "1", "--max-steps", "200"])
+        .arg("--layout")
+        .arg(work.path().join("layout.json"))
+        .output()
+        .unwrap();
+    let (status, r, log) = robot_result(&mut dora, &robot, work.path());
+    eprintln!("iceoryx2 robot episode: {r}");
+    assert_eq!(r["success"], true, "{r}\n{log}");
+    assert_eq!(r["holds"], 0, "{r}");
+    assert!(r["max_abs_action"].as_f64().unwrap() <= 1.0, "{r}");
     assert!(status.success(), "dora run: {status}\n{log}");
 }
 

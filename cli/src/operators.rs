@@ -21,5 +21,6 @@ pub fn schemas() -> Vec<NodeSchema> {
         memory_writer::MemoryWriterNode::schema(),
         safety_envelope::SafetyNode::schema(),
         observation_sync::ObservationSync::schema(),
+        iceoryx2_bridge::Iceoryx2Bridge::schema(),
     ]
 }
