@@ -586,6 +586,95 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     assert!((1..=20).contains(&steps), "{v}");
 }
 
+/// The ablation suite at the `tiny` preset: every row file of graphs/ablation
+/// and the baseline run end to end (stage 1 where a row changes it, bank,
+/// priors, 2 training steps, one closed-loop episode); the six "(Ours)" rows
+/// share one run; a second invocation finds every step done; a lost result is
+/// redone alone; the report has every table.
+#[test]
+fn every_ablation_row_runs_end_to_end_at_tiny_and_resumes() {
+    require_dora();
+    let work = tempfile::tempdir().unwrap();
+    let results = work.path().join("results");
+    let run = |extra: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_unimpa"))
+            .args(["experiment", "run"])
+            .arg(root().join("graphs/ablation"))
+            .arg(root().join("graphs/baseline"))
+            .args(["--preset", "tiny", "--seeds", "1", "--episodes", "1", "--results"])
+            .arg(&results)
+            .args(extra)
+            .output()
+            .unwrap();
+        let text = format!("{}{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+        assert!(out.status.success(), "experiment run failed:\n{}", &text[text.len().saturating_sub(6000)..]);
+        text
+    };
+    let first = run(&[]);
+    let tables = [
+        ("ablation_prediction", 4),
+        ("ablation_trigger", 4),
+        ("ablation_memory", 4),
+        ("ablation_temporal_retrieval", 3),
+        ("ablation_memory_pretraining", 5),
+        ("ablation_action_prior", 4),
+        ("baseline", 1),
+    ];
+    let mut ran = 0;
+    for (t, n) in tables {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(results.join(format!("{t}.json"))).unwrap()).unwrap();
+        let rows = v["rows"].as_array().unwrap();
+        assert_eq!(rows.len(), n, "{t}: {v}");
+        for r in rows {
+            assert!(r.get("error").is_none(), "{t}/{}: {}", r["row"], r["error"]);
+            if r.get("missing").is_some() {
+                continue;
+            }
+            ran += 1;
+            assert_eq!(r["seeds"].as_array().unwrap().len(), 1, "{r}");
+            let m = r["mean"].as_f64().unwrap();
+            assert!((0.0..=1.0).contains(&m) && r["tasks"]["reach"]["mean"].as_f64().is_some(), "{r}");
+        }
+    }
+    assert_eq!(ran, 23, "every row but the two whose switch is missing");
+    // "w/o Visual-Action Bank" trains the pixel head on a zero memory: nothing retrieved
+    // (retrieval_sim 0), while the full model retrieves (cosine of the best key, != 0).
+    let last_metrics = |table: &str, row: &str| -> serde_json::Value {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(results.join(format!("{table}.json"))).unwrap()).unwrap();
+        let r = v["rows"].as_array().unwrap().iter().find(|r| r["row"] == row).unwrap().clone();
+        let dir = PathBuf::from(r["seeds"][0]["dir"].as_str().unwrap());
+        let m = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap();
+        serde_json::from_str(m.lines().last().unwrap()).unwrap()
+    };
+    let (wo, full) = (last_metrics("ablation_memory", "wo-visual-action-bank"), last_metrics("ablation_memory", "full"));
+    assert_eq!(wo["retrieval_sim"].as_f64(), Some(0.0), "{wo}");
+    assert!(full["retrieval_sim"].as_f64().is_some_and(|s| s != 0.0), "{full}");
+    let runs = std::fs::read_dir(results.join("work/tiny/runs")).unwrap().count();
+    assert_eq!(runs, 18, "23 rows, the six '(Ours)' rows sharing one run");
+    assert!(first.matches("== unimpa eval ").count() == 18, "one closed loop per distinct run");
+    // Everything is done: the second invocation runs no step.
+    let second = run(&[]);
+    assert!(!second.contains("== unimpa "), "{second}");
+    assert_eq!(second.matches("done before").count(), 18 + 5, "{second}");
+    // A lost result: only that run's training (already at its last step) and loop run again.
+    let victim =
+        std::fs::read_dir(results.join("work/tiny/runs")).unwrap().next().unwrap().unwrap().path().join("seed0/eval.json");
+    std::fs::remove_file(&victim).unwrap();
+    let third = run(&[]);
+    assert!(third.matches("== unimpa eval ").count() == 1 && victim.is_file(), "{third}");
+    assert!(!third.contains("== unimpa train memory"), "{third}");
+    let report = work.path().join("report/REPORT.md");
+    unimpa(&["experiment", "report", "--results"], &[&results, Path::new("--out"), &report]);
+    let md = std::fs::read_to_string(&report).unwrap();
+    for (t, _) in tables {
+        assert!(md.contains(&format!("## {t}")), "{md}");
+        assert!(work.path().join(format!("report/figures/{t}.png")).is_file());
+    }
+    assert!(md.contains("| NN Action Copy |") && md.contains("not run: ") && md.contains("| 94.6 |"), "{md}");
+}
+
 /// The robot-side Python (openpi-client + Meta-World, numpy < 2 as openpi-client pins it),
 /// a separate environment from the graph's: `scripts/setup.sh` makes `.venv-robot`.
 fn robot_python() -> PathBuf {

@@ -181,6 +181,9 @@ pub fn check_file(file: &Path, reg: &Registry) -> Vec<Diagnostic> {
             return vec![Diagnostic { level: Level::Error, file: file.into(), node: None, msg: format!("cannot read: {e}") }]
         }
     };
+    if crate::experiment::is_experiment(&text) {
+        return crate::experiment::check(file, reg);
+    }
     let dir = file.parent().unwrap_or(Path::new("."));
     check_text(&text, file, dir, reg)
 }

@@ -5,6 +5,7 @@ pub mod bench_step;
 pub mod data;
 pub mod dora;
 pub mod eval;
+pub mod experiment;
 pub mod future;
 pub mod gate;
 pub mod graph;

@@ -17,6 +17,11 @@ enum Cmd {
         #[command(subcommand)]
         cmd: GraphCmd,
     },
+    /// Ablation experiments (graphs/ablation/<table>/<row>.yml): run rows, report tables.
+    Experiment {
+        #[command(subcommand)]
+        cmd: ExperimentCmd,
+    },
     /// LeRobot datasets.
     Data {
         #[command(subcommand)]
@@ -203,6 +208,9 @@ enum MemoryCmd {
         /// Default: <data>/features/prior-<memory id>.safetensors
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Retrieval mode, as the action-prior operator's RETRIEVAL: coarse-to-fine, local:<n>, global, nearest
+        #[arg(long, default_value = "coarse-to-fine")]
+        retrieval: String,
     },
     /// Alignment and retrieval on held-out episodes: one or more NAME=RUN_DIR:BANK_FILE; figures from the first.
     Eval {
@@ -356,6 +364,38 @@ enum BenchCmd {
 }
 
 #[derive(Subcommand)]
+enum ExperimentCmd {
+    /// Train and evaluate rows (files or directories of row files) per training seed;
+    /// every step is skipped when its output exists, so an interrupted run resumes.
+    Run {
+        #[arg(required = true, num_args = 1..)]
+        paths: Vec<PathBuf>,
+        #[arg(long, default_value = "small")]
+        preset: String,
+        /// Training seeds per row
+        #[arg(long, default_value_t = 3)]
+        seeds: u64,
+        /// Closed-loop episodes per task
+        #[arg(long, default_value_t = 10)]
+        episodes: usize,
+        /// Where <table>.json and the work directory go
+        #[arg(long, default_value = "results")]
+        results: PathBuf,
+        /// Override the stage-2 schedule length (train.steps), e.g. for a smoke run
+        #[arg(long)]
+        train_steps: Option<usize>,
+    },
+    /// Markdown tables (rows = variants, columns = tasks + average, the paper's LIBERO numbers
+    /// alongside) and bar charts from <results>/*.json.
+    Report {
+        #[arg(long, default_value = "results")]
+        results: PathBuf,
+        #[arg(long, default_value = "results/REPORT.md")]
+        out: PathBuf,
+    },
+}
+
+#[derive(Subcommand)]
 enum GraphCmd {
     /// Check graphs against their nodes' port schemas (exit 0 when every file checks).
     Check {
@@ -401,6 +441,10 @@ fn main() -> anyhow::Result<()> {
     unimpa_msg::node::init_tracing();
     let cli = Cli::parse();
     match cli.cmd {
+        Cmd::Experiment { cmd: ExperimentCmd::Run { paths, preset, seeds, episodes, results, train_steps } } => {
+            unimpa::experiment::run(&unimpa::experiment::RunArgs { paths, preset, seeds, episodes, results, train_steps })
+        }
+        Cmd::Experiment { cmd: ExperimentCmd::Report { results, out } } => unimpa::experiment::report(&results, &out),
         Cmd::Graph { cmd: GraphCmd::Check { graphs, strict } } => {
             let reg = graph::Registry::builtin();
             let (mut errors, mut warnings) = (0, 0);
@@ -473,8 +517,8 @@ fn main() -> anyhow::Result<()> {
             let (json, plot) = (json.as_deref(), plot.as_deref());
             unimpa::gate::stats(&unimpa::gate::StatsArgs { data: &data, view: &view, chunk, horizon, th, json, plot })
         }
-        Cmd::Memory { cmd: MemoryCmd::Priors { run, bank, data, out } } => {
-            unimpa::memory::priors(&run, &bank, &data, out.as_deref())
+        Cmd::Memory { cmd: MemoryCmd::Priors { run, bank, data, out, retrieval } } => {
+            unimpa::memory::priors(&run, &bank, &data, out.as_deref(), &retrieval)
         }
         Cmd::Memory { cmd: MemoryCmd::Info { preset } } => unimpa::memory::info(&preset),
         Cmd::Memory { cmd: MemoryCmd::Eval { run, data, out } } => {

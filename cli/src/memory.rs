@@ -248,9 +248,10 @@ pub fn info(preset: &str) -> anyhow::Result<()> {
 }
 
 /// `unimpa memory priors`: the per-frame action priors of a dataset for stage-2 training.
-pub fn priors(run: &Path, bank_path: &Path, data: &Path, out: Option<&Path>) -> anyhow::Result<()> {
+/// `retrieval`: as the `action-prior` operator's env RETRIEVAL (coarse-to-fine,
+/// local:<n>, global, nearest), so training priors match what the deploy graph retrieves.
+pub fn priors(run: &Path, bank_path: &Path, data: &Path, out: Option<&Path>, retrieval: &str) -> anyhow::Result<()> {
     use memory_trainer::{frame_priors, prior_path, save_priors, LoadedMemory, MemoryData, Stage1Config};
-    use unimpa_model::retrieval::{Mode, Window};
     let cfg = Stage1Config::load(&run.join(memory_trainer::files::CONFIG))?;
     let mem = LoadedMemory::load(run, &candle_core::Device::Cpu)?;
     let md = MemoryData::open(data, &mem.cfg, &cfg.data)?;
@@ -259,7 +260,8 @@ pub fn priors(run: &Path, bank_path: &Path, data: &Path, out: Option<&Path>) -> 
         anyhow::bail!("{}: made by encoders {}, the run has {}", bank_path.display(), bank.header.encoders, mem.id);
     }
     let t0 = Instant::now();
-    let mode = Mode::CoarseToFine { tau: mem.cfg.tau as f32, window: Window::Causal(mem.cfg.causal_history) };
+    let mode = action_prior::parse_mode(retrieval, mem.cfg.tau as f32, mem.cfg.causal_history)
+        .with_context(|| format!("--retrieval {retrieval}"))?;
     let p = frame_priors(&mem, &bank, &md, mode)?;
     // How close the priors are to the chunks they stand in for (normalised L1).
     let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);

@@ -138,13 +138,25 @@ pub struct Stage2Config {
     /// The trigger gate m_t that selects the frames L_pix trains on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub gate: Option<GateConfig>,
+    /// false: the pixel head's memory input u_bar_v is all zeros, nothing is
+    /// retrieved (Tab. ablation_memory, "w/o Visual-Action Bank").
+    #[serde(default = "default_true", skip_serializing_if = "is_true")]
+    pub visual_memory: bool,
+}
+
+fn default_true() -> bool {
+    true
+}
+
+fn is_true(b: &bool) -> bool {
+    *b
 }
 
 /// Trigger gate of stage 2 (paper Eqs. latent_transition_score .. binary_trigger_gate).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GateConfig {
-    /// latent-action (default), latent-only, action-only, dense, {random: {rate}}.
+    /// latent-action (default), latent-only, action-only, dense, `!random {rate: r}`.
     #[serde(default)]
     pub variant: crate::trigger::GateVariant,
     pub thresholds: crate::trigger::Thresholds,

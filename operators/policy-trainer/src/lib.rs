@@ -639,7 +639,8 @@ impl Learner {
         let (mut fired, mut best_sim) = (Vec::with_capacity(b), Vec::with_capacity(b));
         for (i, &f) in raw.frames.iter().enumerate().take(b) {
             let q = &fh[i * per..(i + 1) * per];
-            let (v, best) = pd.memory.retrieve_main(q, pd.episode_of[f])?;
+            let (v, best) =
+                if s2.visual_memory { pd.memory.retrieve_main(q, pd.episode_of[f])? } else { (vec![0.0; tv * dm], 0.0) };
             if v.len() != tv * dm {
                 bail!("visual memory returned {} values, expected {tv} x {dm}", v.len());
             }
