@@ -179,6 +179,11 @@ impl Row {
         self.exp.get("retrieval").and_then(Value::as_str).unwrap_or("coarse-to-fine").to_string()
     }
 
+    /// `proposer: false`: priors and the deploy graph's action prior without the Action Proposer.
+    fn proposer(&self) -> bool {
+        self.exp.get("proposer").and_then(Value::as_bool).unwrap_or(true)
+    }
+
     fn no_temporal(&self) -> bool {
         self.exp.get("bank").and_then(|b| b.get("no_temporal")).and_then(Value::as_bool).unwrap_or(false)
     }
@@ -496,23 +501,33 @@ fn prepare(row: &Row, preset_name: &str, preset: &Value, work: &Path) -> anyhow:
         std::fs::rename(&tmp, &bank)?;
     }
     let retrieval = row.retrieval();
-    let priors = mdir.join(format!("priors-{}{}.safetensors", retrieval.replace(':', "-"), if nt { "-notemporal" } else { "" }));
+    let priors = mdir.join(format!(
+        "priors-{}{}{}.safetensors",
+        retrieval.replace(':', "-"),
+        if nt { "-notemporal" } else { "" },
+        if row.proposer() { "" } else { "-noproposer" }
+    ));
     if !priors.is_file() {
         let tmp = priors.with_extension("partial.safetensors");
-        unimpa(&[
-            "memory".into(),
-            "priors".into(),
-            "--run".into(),
-            s(&memory),
-            "--bank".into(),
-            s(&bank),
-            "--data".into(),
-            s(&data),
-            "--out".into(),
-            s(&tmp),
-            "--retrieval".into(),
-            retrieval,
-        ])?;
+        unimpa(
+            &[
+                "memory".into(),
+                "priors".into(),
+                "--run".into(),
+                s(&memory),
+                "--bank".into(),
+                s(&bank),
+                "--data".into(),
+                s(&data),
+                "--out".into(),
+                s(&tmp),
+                "--retrieval".into(),
+                retrieval,
+            ]
+            .into_iter()
+            .chain((!row.proposer()).then(|| "--no-proposer".to_string()))
+            .collect::<Vec<_>>(),
+        )?;
         std::fs::rename(&tmp, &priors)?;
     }
     Ok(Inputs { data, memory, bank, priors })
@@ -570,6 +585,8 @@ fn run_seed(row: &Row, a: &RunArgs, preset: &Value, inputs: &Inputs, seed: u64, 
         format!("BANK={}", s(&inputs.bank)),
         "--set".into(),
         format!("RETRIEVAL={}", row.retrieval()),
+        "--set".into(),
+        format!("PROPOSER={}", if row.proposer() { "on" } else { "off" }),
     ];
     if let Some(m) = ev.get("max_steps").and_then(Value::as_u64) {
         args.extend(["--max-steps".into(), m.to_string()]);
@@ -711,7 +728,9 @@ fn write_tables(a: &RunArgs, tables: &BTreeMap<String, Vec<serde_json::Value>>) 
         }
         let doc = json!({
             "table": table, "preset": a.preset, "seeds": a.seeds, "episodes": a.episodes,
-            "train_steps": a.train_steps, "rows": merged,
+            "train_steps": a.train_steps,
+            "command": std::env::args().skip(1).collect::<Vec<_>>().join(" "),
+            "rows": merged,
         });
         write_atomic(&path, &serde_json::to_string_pretty(&doc)?)?;
     }
@@ -760,6 +779,9 @@ pub fn report(results: &Path, out: &Path) -> anyhow::Result<()> {
             v["episodes"],
             v["train_steps"].as_u64().map(|n| format!(", {n} training steps")).unwrap_or_default()
         ));
+        if let Some(c) = v["command"].as_str() {
+            md.push_str(&format!("    unimpa {c}\n\n"));
+        }
         md.push_str("| variant |");
         for t in &tasks {
             md.push_str(&format!(" {t} |"));
@@ -924,13 +946,14 @@ mod tests {
                 assert_ne!(w[0].id, "full", "{} before {}", w[0].file.display(), w[1].file.display());
             }
         }
-        // Every other row differs from the full model in its config, its graph, its memory or its retrieval.
+        // Every other row differs from the full model in its config, graph, memory, retrieval or prior.
         for r in rows.iter().filter(|r| r.id != "full" && r.missing.is_none()) {
             let same = r.trains()
                 && r.train_config(&preset).unwrap() == fulls[0].train_config(&preset).unwrap()
                 && r.eval_graph_text().unwrap().0 == fulls[0].eval_graph_text().unwrap().0
                 && !r.changes_memory()
-                && r.retrieval() == fulls[0].retrieval();
+                && r.retrieval() == fulls[0].retrieval()
+                && r.proposer();
             assert!(!same, "{} changes nothing", r.file.display());
         }
     }

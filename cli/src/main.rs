@@ -211,6 +211,9 @@ enum MemoryCmd {
         /// Retrieval mode, as the action-prior operator's RETRIEVAL: coarse-to-fine, local:<n>, global, nearest
         #[arg(long, default_value = "coarse-to-fine")]
         retrieval: String,
+        /// The decoded prototype D_a(u_bar_a) without the Action Proposer (the "w/o Action Proposer" row)
+        #[arg(long)]
+        no_proposer: bool,
     },
     /// Alignment and retrieval on held-out episodes: one or more NAME=RUN_DIR:BANK_FILE; figures from the first.
     Eval {
@@ -517,8 +520,8 @@ fn main() -> anyhow::Result<()> {
             let (json, plot) = (json.as_deref(), plot.as_deref());
             unimpa::gate::stats(&unimpa::gate::StatsArgs { data: &data, view: &view, chunk, horizon, th, json, plot })
         }
-        Cmd::Memory { cmd: MemoryCmd::Priors { run, bank, data, out, retrieval } } => {
-            unimpa::memory::priors(&run, &bank, &data, out.as_deref(), &retrieval)
+        Cmd::Memory { cmd: MemoryCmd::Priors { run, bank, data, out, retrieval, no_proposer } } => {
+            unimpa::memory::priors(&run, &bank, &data, out.as_deref(), &retrieval, !no_proposer)
         }
         Cmd::Memory { cmd: MemoryCmd::Info { preset } } => unimpa::memory::info(&preset),
         Cmd::Memory { cmd: MemoryCmd::Eval { run, data, out } } => {

@@ -250,7 +250,15 @@ pub fn info(preset: &str) -> anyhow::Result<()> {
 /// `unimpa memory priors`: the per-frame action priors of a dataset for stage-2 training.
 /// `retrieval`: as the `action-prior` operator's env RETRIEVAL (coarse-to-fine,
 /// local:<n>, global, nearest), so training priors match what the deploy graph retrieves.
-pub fn priors(run: &Path, bank_path: &Path, data: &Path, out: Option<&Path>, retrieval: &str) -> anyhow::Result<()> {
+/// `proposer = false`: the decoded prototype D_a(u_bar_a) without the Action Proposer.
+pub fn priors(
+    run: &Path,
+    bank_path: &Path,
+    data: &Path,
+    out: Option<&Path>,
+    retrieval: &str,
+    proposer: bool,
+) -> anyhow::Result<()> {
     use memory_trainer::{frame_priors, prior_path, save_priors, LoadedMemory, MemoryData, Stage1Config};
     let cfg = Stage1Config::load(&run.join(memory_trainer::files::CONFIG))?;
     let mem = LoadedMemory::load(run, &candle_core::Device::Cpu)?;
@@ -262,7 +270,7 @@ pub fn priors(run: &Path, bank_path: &Path, data: &Path, out: Option<&Path>, ret
     let t0 = Instant::now();
     let mode = action_prior::parse_mode(retrieval, mem.cfg.tau as f32, mem.cfg.causal_history)
         .with_context(|| format!("--retrieval {retrieval}"))?;
-    let p = frame_priors(&mem, &bank, &md, mode)?;
+    let p = frame_priors(&mem, &bank, &md, mode, proposer)?;
     // How close the priors are to the chunks they stand in for (normalised L1).
     let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);
     let mut l1 = 0f64;

@@ -90,6 +90,10 @@ pub struct ActionPrior {
     pub bank: Bank,
     pub variant: Variant,
     pub mode: Mode,
+    /// false: P_a is the retrieved prototype decoded by D_a alone, without the
+    /// Action Proposer's fusion with the history (Tab. ablation_action_prior,
+    /// "w/o Action Proposer"; env PROPOSER=off).
+    pub proposer: bool,
     episode: Option<i64>,
     /// Executed actions of the running episode, raw units, by step.
     history: Vec<(i64, Vec<f32>)>,
@@ -108,7 +112,7 @@ impl ActionPrior {
         if bank.is_empty() {
             bail!("bank {} is empty", bank.path.display());
         }
-        Ok(Self { mem, bank, variant, mode, episode: None, history: Vec::new() })
+        Ok(Self { mem, bank, variant, mode, proposer: true, episode: None, history: Vec::new() })
     }
 
     /// Records the action executed at `step` of `episode` (a new episode clears the history).
@@ -187,7 +191,12 @@ impl ActionPrior {
             chunk
         } else {
             let ubar = Tensor::from_vec(self.bank.pool(Direction::Action, &w), (1, m, c.d_m), &dev)?;
-            let mut p = self.mem.model.proposer.forward(&h, &ubar)?.flatten_all()?.to_vec1::<f32>()?;
+            let p = if self.proposer {
+                self.mem.model.proposer.forward(&h, &ubar)?
+            } else {
+                self.mem.model.encoders.decode_action(&ubar)?
+            };
+            let mut p = p.flatten_all()?.to_vec1::<f32>()?;
             for row in p.chunks_exact_mut(d) {
                 self.mem.norm.unnormalize(row);
             }
@@ -255,7 +264,13 @@ impl Operator for ActionPriorNode {
             episodes = bank.episode_ids().len(),
             "action-prior ready"
         );
-        Ok(Self { prior: ActionPrior::new(mem, bank, variant, mode)?, answered: 0 })
+        let mut prior = ActionPrior::new(mem, bank, variant, mode)?;
+        prior.proposer = match env("PROPOSER").as_deref() {
+            None | Some("on") => true,
+            Some("off") => false,
+            Some(o) => bail!("env PROPOSER = {o:?}: expected on (the Action Proposer) or off (the decoded prototype alone)"),
+        };
+        Ok(Self { prior, answered: 0 })
     }
 
     fn on_input(&mut self, input: Input<'_>, out: &mut Outputs) -> anyhow::Result<()> {

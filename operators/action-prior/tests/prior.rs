@@ -63,6 +63,17 @@ fn prior_follows_the_equations() {
         p.mem.norm.unnormalize(row);
     }
     assert_eq!(got.values, want);
+    // Without the proposer ("w/o Action Proposer"): the same retrieval, decoded by D_a alone.
+    p.proposer = false;
+    let proto = p.prior(7, t as i64).unwrap();
+    let mut want_proto = p.mem.model.encoders.decode_action(&ubar).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for row in want_proto.chunks_exact_mut(c.action_dim) {
+        p.mem.norm.unnormalize(row);
+    }
+    assert_eq!(proto.values, want_proto);
+    assert_eq!((proto.entry, proto.similarity), (got.entry, got.similarity));
+    assert!(proto.values.iter().zip(&got.values).any(|(a, b)| (a - b).abs() > 1e-4), "the proposer changes the prior");
+    p.proposer = true;
     // The query is an exact bank entry: its similarity is 1.
     assert!((got.similarity - 1.0).abs() < 1e-4, "{}", got.similarity);
     // Out-of-order and malformed actions are refused without touching the history.

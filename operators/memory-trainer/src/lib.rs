@@ -822,12 +822,14 @@ impl MemoryData {
 /// training: for every frame, `H_t` -> g_a -> retrieval from `bank` with the
 /// frame's own episode left out (so the prior never contains the chunk it is
 /// trained toward; at deployment the running episode is not in the bank
-/// either) -> the Action Proposer.
+/// either) -> the Action Proposer, or with `proposer = false` the pooled
+/// prototype decoded by D_a alone ("w/o Action Proposer").
 pub fn frame_priors(
     mem: &LoadedMemory,
     bank: &Bank,
     data: &MemoryData,
     mode: unimpa_model::retrieval::Mode,
+    proposer: bool,
 ) -> anyhow::Result<Vec<f32>> {
     use unimpa_model::bank::Direction;
     let c = &mem.cfg;
@@ -848,7 +850,8 @@ pub fn frame_priors(
             pooled.extend(bank.pool(Direction::Action, &w));
         }
         let ubar = Tensor::from_vec(pooled, (n, m, c.d_m), &dev)?;
-        let mut p = mem.model.proposer.forward(&h, &ubar)?.flatten_all()?.to_vec1::<f32>()?;
+        let p = if proposer { mem.model.proposer.forward(&h, &ubar)? } else { mem.model.encoders.decode_action(&ubar)? };
+        let mut p = p.flatten_all()?.to_vec1::<f32>()?;
         for row in p.chunks_exact_mut(d) {
             mem.norm.unnormalize(row);
         }
