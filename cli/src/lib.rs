@@ -1,6 +1,7 @@
 //! The `unimpa` command-line tool: graph checks, dataset generation and
 //! inspection, training, closed-loop evaluation and benchmarks.
 
+pub mod bench_model;
 pub mod bench_step;
 pub mod data;
 pub mod dora;

@@ -1,7 +1,9 @@
+unimpa_msg::global_allocator!();
+
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use std::path::PathBuf;
-use unimpa::{data, eval, graph, policy, vjepa};
+use unimpa::{bench_model, data, eval, graph, policy, vjepa};
 
 #[derive(Parser)]
 #[command(name = "unimpa", version, about = "UniMPA robot policy as typed, zero-copy dora operators")]
@@ -364,6 +366,32 @@ enum BenchCmd {
         #[arg(long, default_value_t = 11)]
         reps: usize,
     },
+    /// One training step (fwd + bwd + AdamW) of the real policy, fused kernels vs composed ops
+    /// (vs PyTorch with --reference: benches/pytorch_reference.py).
+    TrainStep {
+        /// small / tiny: full UniMPA (unimpa-small / unimpa-tiny); baseline-small / baseline-tiny: the pi0.5-style baseline
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value_t = 32)]
+        batch: usize,
+        #[arg(long, default_value_t = 7)]
+        reps: usize,
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// One plan at batch 1 (prefix + World Expert + Euler steps), fused kernels vs composed ops.
+    Infer {
+        #[arg(long, default_value = "small")]
+        preset: String,
+        #[arg(long, default_value_t = 15)]
+        reps: usize,
+        #[arg(long)]
+        reference: Option<PathBuf>,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -441,6 +469,7 @@ enum DataCmd {
 }
 
 fn main() -> anyhow::Result<()> {
+    unimpa_msg::init_cpu_threads();
     unimpa_msg::node::init_tracing();
     let cli = Cli::parse();
     match cli.cmd {
@@ -552,6 +581,14 @@ fn main() -> anyhow::Result<()> {
             unimpa::future::future(&run, &data, episode, rows, &out)
         }
         Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
+        Cmd::Bench { cmd: BenchCmd::TrainStep { preset, batch, reps, reference, json } } => {
+            let a = bench_model::BenchModelArgs { preset, batch, reps, reference, json };
+            bench_model::run(bench_model::Kind::TrainStep, &a)
+        }
+        Cmd::Bench { cmd: BenchCmd::Infer { preset, reps, reference, json } } => {
+            let a = bench_model::BenchModelArgs { preset, batch: 1, reps, reference, json };
+            bench_model::run(bench_model::Kind::Infer, &a)
+        }
         Cmd::Bench { cmd: BenchCmd::Step { graph, checkpoint, task, episodes, max_steps, json, set } } => {
             let a = unimpa::bench_step::BenchStepArgs { graph, checkpoint, task, episodes, max_steps, json, set };
             unimpa::bench_step::bench_step(&a)

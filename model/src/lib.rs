@@ -28,6 +28,7 @@
 
 pub mod bank;
 pub mod config;
+pub mod fused;
 pub mod jepa;
 pub mod mamba;
 pub mod memory;

@@ -210,7 +210,7 @@ impl CrossAttention {
         let k = split(self.k.forward(ctx)?, tk)?;
         let v = split(self.v.forward(ctx)?, tk)?;
         let att = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?;
-        let att = candle_nn::ops::softmax(&att, D::Minus1)?;
+        let att = crate::fused::softmax_last_dim(&att)?;
         let y = att.matmul(&v)?.transpose(1, 2)?.reshape((n, tq, d))?;
         self.o.forward(&y)
     }
@@ -472,7 +472,7 @@ pub fn soft_retrieval_weights(keys: &Tensor, tau: f64, seq: &[usize], cand: Cand
     }
     let mask = Tensor::from_vec(mask, (n, n), keys.device())?;
     let sims = (keys.matmul(&keys.t()?)? / tau)?;
-    candle_core::Tensor::broadcast_add(&sims, &mask).and_then(|s| candle_nn::ops::softmax(&s, D::Minus1))
+    candle_core::Tensor::broadcast_add(&sims, &mask).and_then(|s| crate::fused::softmax_last_dim(&s))
 }
 
 fn logsumexp_rows(x: &Tensor) -> Result<Tensor> {

@@ -14,7 +14,7 @@
 
 use crate::config::GemmaConfig;
 use crate::nn::{gated_residual, linear, GeGlu, Norm, Rope};
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 /// Large negative logit for masked keys: `exp` underflows to exactly 0.
@@ -310,8 +310,8 @@ impl MultiStream {
                 // Grouped-query attention without repeating K/V: fold the query
                 // heads of one K/V group into the token axis.
                 let qg = (q * scale)?.reshape((b, hkv, rep * t, dh))?;
-                let scores = qg.matmul(&k_t)?.reshape((b, h, t, t_all))?.broadcast_add(&masks[i])?;
-                let p = candle_nn::ops::softmax(&scores, D::Minus1)?.reshape((b, hkv, rep * t, t_all))?;
+                let scores = qg.matmul(&k_t)?.reshape((b, h, t, t_all))?;
+                let p = crate::fused::masked_softmax(&scores, &masks[i])?.reshape((b, hkv, rep * t, t_all))?;
                 let att = p.matmul(&v_all)?.reshape((b, h, t, dh))?.transpose(1, 2)?.reshape((b, t, h * dh))?;
                 let Some((o_proj, post_norm, mlp)) = &layer.post else {
                     alive[i] = false;

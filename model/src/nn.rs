@@ -1,6 +1,7 @@
-//! Small layers written from primitive candle ops so that every one of them
-//! has a backward pass (candle's fused `LayerNorm` and `softmax_last_dim`
-//! kernels have none: gradients upstream of them silently vanish).
+//! Small layers. The norms and activations run through [`crate::fused`]: one-pass kernels with
+//! hand-written backward passes (candle's own fused `LayerNorm` and `softmax_last_dim` kernels
+//! have none: gradients upstream of them silently vanish), with the composition of primitive
+//! ops as the fallback off the CPU / f32 path.
 
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Linear, VarBuilder};
@@ -16,8 +17,7 @@ pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Resu
 
 /// `x / sqrt(mean(x^2) + eps)` over the last dim.
 pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
-    let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
-    x.broadcast_div(&(ms + eps)?.sqrt()?)
+    crate::fused::rms_normalize(x, eps)
 }
 
 /// Gemma's RMSNorm: the weight is stored zero-centred and applied as `(1 + w)`.
@@ -35,7 +35,7 @@ impl RmsNorm {
 
 impl Module for RmsNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        rms_normalize(x, self.eps)?.broadcast_mul(&(self.weight.clone() + 1.0)?)
+        crate::fused::rms_norm(x, &(self.weight.clone() + 1.0)?, self.eps)
     }
 }
 
@@ -121,18 +121,13 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mean = x.mean_keepdim(D::Minus1)?;
-        let xc = x.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+        crate::fused::layer_norm(x, &self.weight, &self.bias, self.eps)
     }
 }
 
-/// tanh-approximate GELU from mul/tanh (cheaper backward than candle's `gelu`).
+/// tanh-approximate GELU (fused; candle's `gelu` backward goes through `powf`).
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    const C: f64 = 0.797_884_560_802_865_4; // sqrt(2/pi)
-    let inner = ((x.sqr()? * 0.044715)? + 1.0)?.mul(x)?.affine(C, 0.0)?;
-    (x * 0.5)?.mul(&(inner.tanh()? + 1.0)?)
+    crate::fused::gelu_tanh(x)
 }
 
 /// Gemma's gated MLP: `down(gelu(gate(x)) * up(x))` (GeGLU).
@@ -155,8 +150,8 @@ impl GeGlu {
 
 impl Module for GeGlu {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let g = gelu_tanh(&self.gate_proj.forward(x)?)?;
-        self.down_proj.forward(&(g * self.up_proj.forward(x)?)?)
+        let h = crate::fused::geglu(&self.gate_proj.forward(x)?, &self.up_proj.forward(x)?)?;
+        self.down_proj.forward(&h)
     }
 }
 

@@ -92,7 +92,7 @@ impl AdamW {
         let mut sq = 0f64;
         for (_, var) in &self.vars {
             if let Some(g) = grads.get(var.as_tensor()) {
-                sq += g.sqr()?.sum_all()?.to_scalar::<f32>()? as f64;
+                sq += crate::fused::sum_sq(g)?;
             }
         }
         Ok(sq.sqrt())
@@ -116,11 +116,16 @@ impl AdamW {
         let c2 = 1.0 - b2.powi(t);
         for (i, (_, var)) in self.vars.iter().enumerate() {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let decay = if var.rank() >= 2 { 1.0 - lr * self.weight_decay } else { 1.0 };
+            if crate::fused::enabled() && var.dtype() == DType::F32 && var.device().is_cpu() && var.is_contiguous() {
+                let step = crate::fused::AdamWStep { lr, beta1: b1, beta2: b2, c1, c2, eps: self.eps, decay, factor };
+                crate::fused::adamw_update(var.as_tensor(), g, &self.m[i], &self.v[i], &step)?;
+                continue;
+            }
             let g = (g * factor)?;
             self.m[i] = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?;
             self.v[i] = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
             let upd = (&self.m[i] / c1)?.div(&((&self.v[i] / c2)?.sqrt()? + self.eps)?)?;
-            let decay = if var.rank() >= 2 { 1.0 - lr * self.weight_decay } else { 1.0 };
             let theta = ((var.as_tensor() * decay)? - (upd * lr)?)?;
             var.set(&theta)?;
         }
@@ -144,7 +149,8 @@ impl AdamW {
                 if t.shape() != var.shape() {
                     bail!("optimizer state '{key}': shape {:?}, variable has {:?}", t.shape(), var.shape());
                 }
-                *slot = t.to_dtype(DType::F32)?;
+                // A copy of its own: the fused step updates the moments in place.
+                *slot = t.to_dtype(DType::F32)?.contiguous()?.copy()?;
             }
         }
         self.step = step;

@@ -26,3 +26,32 @@ pub use schema::{Bindings, Dim, NodeSchema, PortSpec};
 pub use tensor::{Element, TensorMsg};
 
 pub use dora_node_api::{MetadataParameters, Parameter};
+
+#[doc(hidden)]
+pub use mimalloc as __mimalloc;
+
+/// CPU thread settings for every unimpa process, applied at start unless the user set them:
+/// `CANDLE_NUM_THREADS=1`. candle 0.11 runs large elementwise ops on a barrier pool whose
+/// threads spin while they wait; on 2 cores shared with other processes (a dora graph has six
+/// operators, training shares the machine with the sim) that spin was ~40% of a training step
+/// (`perf`, README "CPU speed"), and one candle thread made the step ~1.7x faster. Matrix products
+/// keep their own (rayon) pool of all cores. Call before any tensor work (first thing in `main`).
+pub fn init_cpu_threads() {
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY (edition 2021: a safe call): at the start of main, before threads exist.
+        std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+}
+
+/// Makes mimalloc the global allocator of the binary that invokes it (one line at the top of
+/// every unimpa `main.rs`). candle allocates a fresh buffer for nearly every tensor; with the
+/// system allocator each large one is an `mmap` + page faults + `munmap`, which costs ~20% of a
+/// training step on this machine (`../shared/notes/platform.md`). mimalloc keeps and reuses the
+/// pages. Numerics are unchanged.
+#[macro_export]
+macro_rules! global_allocator {
+    () => {
+        #[global_allocator]
+        static GLOBAL_ALLOCATOR: $crate::__mimalloc::MiMalloc = $crate::__mimalloc::MiMalloc;
+    };
+}

@@ -386,6 +386,7 @@ pub const EXIT_LINGER: std::time::Duration = std::time::Duration::from_millis(30
 
 /// Runs `Op` as a dora node: `--schema` prints its schema; otherwise the event loop.
 pub fn run<Op: Operator>() -> anyhow::Result<()> {
+    crate::init_cpu_threads();
     if std::env::args().any(|a| a == "--schema") {
         print!("{}", Op::schema().to_yaml());
         return Ok(());

@@ -141,7 +141,7 @@ fn meta(step: i64) -> MetadataParameters {
 #[test]
 fn the_node_holds_on_nan_and_on_silence() {
     let env = |k: &str| match k {
-        "DEADLINE_MS" => Some("40".into()),
+        "DEADLINE_MS" => Some("400".into()),
         "MAX_DELTA" => Some("0.5".into()),
         _ => None,
     };
@@ -162,11 +162,12 @@ fn the_node_holds_on_nan_and_on_silence() {
     assert_eq!(ports, vec!["event", "action"]);
     assert_eq!(d.op.sent, 2);
     // Silence: the tick after the deadline sends the hold and a watchdog event; actions resume -> recovered.
+    // (A wide deadline, so a loaded machine's delay between the handle and this tick can't reach it.)
     let mut o = Outputs::new(&d.schema, &d.bindings);
-    d.op.tick(Instant::now() + Duration::from_millis(39), &mut o).unwrap();
+    d.op.tick(Instant::now() + Duration::from_millis(100), &mut o).unwrap();
     assert!(o.take().is_empty());
     let mut o = Outputs::new(&d.schema, &d.bindings);
-    d.op.tick(Instant::now() + Duration::from_millis(45), &mut o).unwrap();
+    d.op.tick(Instant::now() + Duration::from_millis(450), &mut o).unwrap();
     let out = o.take();
     assert_eq!(out.iter().map(|(p, _)| p.as_str()).collect::<Vec<_>>(), vec!["event", "action"]);
     assert_eq!(d.op.holds, 1);

@@ -1,0 +1,224 @@
+//! `unimpa bench train-step` / `unimpa bench infer`: the real policy at a preset (baseline
+//! `small` or full UniMPA `unimpa-small`, random weights, synthetic inputs of the trained shapes),
+//! timed with the fused kernels (`unimpa_model::fused`) and with the compositions of primitive ops
+//! they replace, interleaved in one run so the ratio is measured under the same machine load.
+//!
+//! - train-step: forward (L_act, plus L_lat for UniMPA) + backward + AdamW at batch `--batch`;
+//! - infer: one plan at batch 1, as the deploy graph runs it: prefix K/V, World Expert (UniMPA),
+//!   `denoise_steps` Euler steps of the action expert reading the cache.
+//!
+//! With `--reference FILE` (the JSON `benches/pytorch_reference.py` writes for the same preset)
+//! the table gets a column "vs PyTorch" (> 1: we are faster).
+
+use anyhow::Context;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use serde_json::json;
+use std::path::PathBuf;
+use std::time::Instant;
+use unimpa_model::policy::{Observation, Policy};
+use unimpa_model::{fused, train, PolicyConfig, Rng};
+
+pub struct BenchModelArgs {
+    pub preset: String,
+    pub batch: usize,
+    pub reps: usize,
+    pub reference: Option<PathBuf>,
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, PartialEq)]
+pub enum Kind {
+    TrainStep,
+    Infer,
+}
+
+/// The model preset a bench preset names: `small` / `tiny` -> full UniMPA (`unimpa-small` /
+/// `unimpa-tiny`), `baseline-small` / `baseline-tiny` -> the pi0.5-style baseline; any model
+/// preset name (`unimpa-paper`, ...) is taken as it is.
+fn model_preset(p: &str) -> anyhow::Result<PolicyConfig> {
+    let name = match p {
+        "small" => "unimpa-small",
+        "tiny" => "unimpa-tiny",
+        other => other.strip_prefix("baseline-").unwrap_or(other),
+    };
+    PolicyConfig::preset(name).with_context(|| format!("--preset {p}"))
+}
+
+fn uniform(rng: &mut Rng, shape: &[usize], lo: f32, hi: f32) -> anyhow::Result<Tensor> {
+    let n: usize = shape.iter().product();
+    let v: Vec<f32> = (0..n).map(|_| lo + (hi - lo) * rng.uniform() as f32).collect();
+    Ok(Tensor::from_vec(v, shape, &Device::Cpu)?)
+}
+
+struct Inputs {
+    obs: Observation,
+    actions: Tensor,
+    noise: Tensor,
+    rho: Tensor,
+    future: Option<Tensor>,
+}
+
+fn inputs(cfg: &PolicyConfig, b: usize, rng: &mut Rng) -> anyhow::Result<Inputs> {
+    let s = cfg.vision.image_size;
+    let t = cfg.max_text_tokens;
+    let obs = Observation {
+        images: uniform(rng, &[b, cfg.views, 3, s, s], -1.0, 1.0)?,
+        text: (0..b * t).map(|i| (i % cfg.vocab_size.max(1)) as u32).collect(),
+        text_valid: (0..b * t).map(|i| i % t < t.div_ceil(2)).collect(),
+        state: uniform(rng, &[b, cfg.state_dim], -1.0, 1.0)?,
+    };
+    let future = match &cfg.world {
+        Some(w) => Some(uniform(rng, &[b, w.latent_views, w.latent_tokens, w.latent_dim], -1.0, 1.0)?),
+        None => None,
+    };
+    Ok(Inputs {
+        obs,
+        actions: uniform(rng, &[b, cfg.chunk, cfg.action_dim], -1.0, 1.0)?,
+        noise: uniform(rng, &[b, cfg.chunk, cfg.action_dim], -1.0, 1.0)?,
+        rho: uniform(rng, &[b], 0.05, 0.95)?,
+        future,
+    })
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Machine facts for the table header.
+pub fn machine() -> serde_json::Value {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    #[cfg(target_arch = "x86_64")]
+    let simd = if std::arch::is_x86_feature_detected!("avx512f") {
+        "avx512 (gemm x86-v4 kernels)"
+    } else if std::arch::is_x86_feature_detected!("avx2") {
+        "avx2"
+    } else {
+        "sse"
+    };
+    #[cfg(not(target_arch = "x86_64"))]
+    let simd = "non-x86";
+    json!({
+        "cpu": cpu,
+        "matmul_threads": candle_core::utils::get_num_threads(),
+        "elementwise_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "default (all cores)".into()),
+        "simd": simd,
+        "allocator": "mimalloc",
+    })
+}
+
+pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
+    let cfg = model_preset(&a.preset)?;
+    let vm = VarMap::new();
+    let policy = Policy::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, &Device::Cpu))?;
+    let params: usize = vm.all_vars().iter().map(|v| v.elem_count()).sum();
+    let mut rng = Rng::new(7);
+    let b = if kind == Kind::Infer { 1 } else { a.batch };
+    let x = inputs(&cfg, b, &mut rng)?;
+    let mut opt = train::AdamW::new(&vm, 0.9, 0.95, 1e-8, 1e-4)?;
+    // One timed run: total ms and its phases (train: forward, backward, optimizer).
+    let mut once = |fused_on: bool| -> anyhow::Result<(f64, [f64; 3])> {
+        fused::set_enabled(fused_on);
+        let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
+        let t0 = Instant::now();
+        let mut phases = [0.0; 3];
+        match kind {
+            Kind::TrainStep => {
+                let (l_act, l_lat) = policy.unimpa_loss(&x.obs, &x.actions, &x.noise, &x.rho, x.future.as_ref())?;
+                let loss = match l_lat {
+                    Some(l) => (l_act + l)?,
+                    None => l_act,
+                };
+                loss.to_scalar::<f32>()?;
+                phases[0] = ms(t0);
+                let t1 = Instant::now();
+                let grads = loss.backward()?;
+                phases[1] = ms(t1);
+                let t2 = Instant::now();
+                // A tiny learning rate: the weights stay where they are, the work is the same.
+                opt.step(&grads, 1e-7, Some(1.0))?;
+                phases[2] = ms(t2);
+            }
+            Kind::Infer => {
+                let cache = policy.plan_cache(&x.obs)?;
+                let chunk = policy.sample(&cache, &x.obs.state, &x.noise)?;
+                chunk.flatten_all()?.to_vec1::<f32>()?;
+            }
+        }
+        Ok((ms(t0), phases))
+    };
+    // Warm-up (page faults, thread pools), then alternate the two modes.
+    for _ in 0..2 {
+        once(true)?;
+        once(false)?;
+    }
+    let (mut on, mut off) = (Vec::new(), Vec::new());
+    for _ in 0..a.reps {
+        off.push(once(false)?);
+        on.push(once(true)?);
+    }
+    fused::set_enabled(true);
+    let phase = |v: &[(f64, [f64; 3])], i: usize| median(v.iter().map(|r| r.1[i]).collect());
+    let phases_on = [phase(&on, 0), phase(&on, 1), phase(&on, 2)];
+    let phases_off = [phase(&off, 0), phase(&off, 1), phase(&off, 2)];
+    let (on, off): (Vec<f64>, Vec<f64>) = (on.iter().map(|r| r.0).collect(), off.iter().map(|r| r.0).collect());
+    let (m_on, m_off) = (median(on.clone()), median(off.clone()));
+    let what = match kind {
+        Kind::TrainStep => "train step (fwd + bwd + AdamW)",
+        Kind::Infer => "inference (one plan: prefix + world + Euler steps)",
+    };
+    let unit = if kind == Kind::TrainStep { "samples/s" } else { "plans/s" };
+    let rate = |ms: f64| b as f64 * 1e3 / ms;
+    let reference = match &a.reference {
+        Some(p) => {
+            let t = std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+            let v: serde_json::Value = serde_json::from_str(&t).with_context(|| format!("{}: not JSON", p.display()))?;
+            let key = if kind == Kind::TrainStep { "train_step_ms" } else { "infer_ms" };
+            Some(v[key].as_f64().with_context(|| format!("{}: no number '{key}'", p.display()))?)
+        }
+        None => None,
+    };
+    let m = machine();
+    println!(
+        "{what}: preset {} ({} params), batch {b}, {} reps, matmul threads {}, candle elementwise threads {}, {}, {}",
+        cfg.preset,
+        params,
+        a.reps,
+        m["matmul_threads"],
+        m["elementwise_threads"].as_str().unwrap_or(""),
+        m["simd"].as_str().unwrap_or(""),
+        m["cpu"].as_str().unwrap_or("")
+    );
+    let train = kind == Kind::TrainStep;
+    println!(
+        "| kernels | ms (median) | {unit} | speed-up vs composed |{}{}",
+        if train { " fwd / bwd / AdamW ms |" } else { "" },
+        if reference.is_some() { " vs PyTorch |" } else { "" }
+    );
+    println!("|---|---|---|---|{}{}", if train { "---|" } else { "" }, if reference.is_some() { "---|" } else { "" });
+    for (name, ms, ph) in [("composed (primitive candle ops)", m_off, phases_off), ("fused", m_on, phases_on)] {
+        let split = if train { format!(" {:.1} / {:.1} / {:.1} |", ph[0], ph[1], ph[2]) } else { String::new() };
+        let vs = reference.map(|r| format!(" {:.2}x |", r / ms)).unwrap_or_default();
+        println!("| {name} | {ms:.1} | {:.1} | {:.2}x |{split}{vs}", rate(ms), m_off / ms);
+    }
+    if let Some(r) = reference {
+        println!("| PyTorch reference | {r:.1} | {:.1} | {:.2}x |{} 1.00x |", rate(r), m_off / r, if train { " |" } else { "" });
+    }
+    if let Some(p) = &a.json {
+        let doc = json!({
+            "bench": if kind == Kind::TrainStep { "train-step" } else { "infer" },
+            "preset": cfg.preset, "params": params, "batch": b, "reps": a.reps, "machine": m,
+            "composed_ms": m_off, "fused_ms": m_on, "composed_all_ms": off, "fused_all_ms": on,
+            "phases_ms": {"names": ["forward", "backward", "adamw"], "composed": phases_off, "fused": phases_on},
+            "pytorch_ms": reference,
+        });
+        std::fs::write(p, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", p.display()))?;
+    }
+    Ok(())
+}

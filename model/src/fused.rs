@@ -1,0 +1,702 @@
+//! Fused CPU kernels with hand-written backward passes.
+//!
+//! candle composes a norm, a GELU or a softmax from 5-10 primitive ops, each one allocating a
+//! tensor and walking memory again, and their backward doubles that. candle's own fused
+//! `rms_norm` / `layer_norm` / `softmax_last_dim` kernels have no backward at all (gradients
+//! upstream of them silently vanish). The ops here do one pass forward and one pass backward:
+//!
+//! | op | forward | backward (per row of width D) |
+//! |---|---|---|
+//! | [`rms_norm`] | `y = x * s * w`, `s = (mean(x^2) + eps)^-1/2` | `dx = s (g w - x^ mean(g w x^))`, `dw = sum g x^` |
+//! | [`layer_norm`] | `y = (x - mu) s w + b` | `dx = s (g w - mean(g w) - x^ mean(g w x^))`, `dw = sum g x^`, `db = sum g` |
+//! | [`gelu_tanh`] | `0.5 x (1 + tanh(c (x + 0.044715 x^3)))` | `dx = g gelu'(x)` |
+//! | [`geglu`] | `gelu_tanh(a) * b` (Gemma's MLP) | `da = g b gelu'(a)`, `db = g gelu(a)` |
+//! | [`softmax_last_dim`], [`masked_softmax`] | `softmax(x [+ mask])` | `dx = y (g - sum g y)` |
+//! | [`adamw_update`] | one in-place pass over theta, m, v, g | (an optimizer step) |
+//!
+//! They run for contiguous f32 tensors on the CPU (every model of the project); any other
+//! dtype or device takes the composition of primitive ops ([`reference`]), which the tests
+//! compare them against (values and gradients) and check with finite differences.
+
+use candle_core::backend::BackendStorage;
+use candle_core::{
+    bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, InplaceOp2, InplaceOp3, Layout, Result, Shape, Tensor, D,
+};
+
+const GELU_C: f32 = 0.797_884_6; // sqrt(2/pi)
+const GELU_A: f32 = 0.044_715;
+
+fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let Some((a, b)) = l.contiguous_offsets() else { bail!("{op}: input is not contiguous") };
+    match s {
+        CpuStorage::F32(v) => Ok(&v[a..b]),
+        other => bail!("{op}: f32 only, got {:?}", other.dtype()),
+    }
+}
+
+fn last_dim(l: &Layout, op: &str) -> Result<usize> {
+    match l.dims().last() {
+        Some(&d) if d > 0 => Ok(d),
+        _ => bail!("{op}: needs a non-empty last dimension, got shape {:?}", l.dims()),
+    }
+}
+
+static ENABLED: std::sync::atomic::AtomicU8 = std::sync::atomic::AtomicU8::new(2);
+
+/// Whether the fused kernels are used: on unless the environment sets `UNIMPA_FUSED=0` (read
+/// once), or [`set_enabled`] says otherwise. Off, every op takes its composition: the
+/// benchmarks' "before" column and the closed-loop check use that.
+pub fn enabled() -> bool {
+    use std::sync::atomic::Ordering;
+    match ENABLED.load(Ordering::Relaxed) {
+        2 => {
+            let on = std::env::var("UNIMPA_FUSED").map(|v| v.trim() != "0").unwrap_or(true);
+            if !on {
+                tracing::info!("fused kernels off (UNIMPA_FUSED=0): norms, GELU, softmax and AdamW use primitive ops");
+            }
+            ENABLED.store(on as u8, Ordering::Relaxed);
+            on
+        }
+        v => v == 1,
+    }
+}
+
+/// Turns the fused kernels on or off for the whole process (benchmarks compare both).
+pub fn set_enabled(on: bool) {
+    ENABLED.store(on as u8, std::sync::atomic::Ordering::Relaxed);
+}
+
+/// True when the fused kernels apply (enabled, f32 on the CPU).
+fn fusable(ts: &[&Tensor]) -> bool {
+    enabled() && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+}
+
+#[inline]
+fn gelu_and_grad(x: f32) -> (f32, f32) {
+    let x2 = x * x;
+    let t = (GELU_C * x * (1.0 + GELU_A * x2)).tanh();
+    let y = 0.5 * x * (1.0 + t);
+    let dy = 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * GELU_A * x2);
+    (y, dy)
+}
+
+#[inline]
+fn rms_scale(row: &[f32], eps: f32) -> f32 {
+    let ms = row.iter().map(|v| v * v).sum::<f32>() / row.len() as f32;
+    1.0 / (ms + eps).sqrt()
+}
+
+#[inline]
+fn mean_and_scale(row: &[f32], eps: f32) -> (f32, f32) {
+    let n = row.len() as f32;
+    let mu = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|v| (v - mu) * (v - mu)).sum::<f32>() / n;
+    (mu, 1.0 / (var + eps).sqrt())
+}
+
+// ---------------------------------------------------------------- RMSNorm
+
+/// `x * (mean(x^2) + eps)^-1/2 [* w]` over the last dim.
+struct RmsNorm {
+    eps: f32,
+}
+
+/// Backward of [`RmsNorm`]: inputs (x, w, g) -> `[dx (N) | dw (D)]` (w = None: `[dx]`).
+struct RmsNormBwd {
+    eps: f32,
+    weighted: bool,
+}
+
+fn rms_fwd(x: &[f32], w: Option<&[f32]>, d: usize, eps: f32) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    for (xr, yr) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+        let s = rms_scale(xr, eps);
+        match w {
+            Some(w) => yr.iter_mut().zip(xr).zip(w).for_each(|((y, x), w)| *y = x * s * w),
+            None => yr.iter_mut().zip(xr).for_each(|(y, x)| *y = x * s),
+        }
+    }
+    out
+}
+
+impl CustomOp1 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "fused-rms-normalize"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l, "fused-rms-normalize")?;
+        Ok((CpuStorage::F32(rms_fwd(slice(s, l, "fused-rms-normalize")?, None, d, self.eps)), l.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let dx = x.apply_op2_no_bwd(&g.contiguous()?, &RmsNormBwd { eps: self.eps, weighted: false })?;
+        Ok(Some(dx.reshape(x.shape())?))
+    }
+}
+
+impl CustomOp2 for RmsNorm {
+    fn name(&self) -> &'static str {
+        "fused-rms-norm"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l1, "fused-rms-norm")?;
+        let w = slice(s2, l2, "fused-rms-norm")?;
+        if w.len() != d {
+            bail!("fused-rms-norm: weight has {} elements, the last dim is {d}", w.len());
+        }
+        Ok((CpuStorage::F32(rms_fwd(slice(s1, l1, "fused-rms-norm")?, Some(w), d, self.eps)), l1.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let out = x.apply_op3_no_bwd(w, &g.contiguous()?, &RmsNormBwd { eps: self.eps, weighted: true })?;
+        let n = x.elem_count();
+        Ok((Some(out.narrow(0, 0, n)?.reshape(x.shape())?), Some(out.narrow(0, n, w.elem_count())?.reshape(w.shape())?)))
+    }
+}
+
+fn rms_bwd(x: &[f32], w: Option<&[f32]>, g: &[f32], d: usize, eps: f32) -> Vec<f32> {
+    let n = x.len();
+    let mut out = vec![0f32; n + if w.is_some() { d } else { 0 }];
+    let (dx, dw) = out.split_at_mut(n);
+    let mut gw = vec![0f32; d];
+    for ((xr, gr), dxr) in x.chunks_exact(d).zip(g.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
+        let s = rms_scale(xr, eps);
+        match w {
+            Some(w) => gw.iter_mut().zip(gr).zip(w).for_each(|((o, g), w)| *o = g * w),
+            None => gw.copy_from_slice(gr),
+        }
+        // c = mean(g_w * x^)
+        let c = gw.iter().zip(xr).map(|(g, x)| g * x * s).sum::<f32>() / d as f32;
+        for i in 0..d {
+            let xh = xr[i] * s;
+            dxr[i] = s * (gw[i] - xh * c);
+            if w.is_some() {
+                dw[i] += gr[i] * xh;
+            }
+        }
+    }
+    out
+}
+
+impl CustomOp2 for RmsNormBwd {
+    fn name(&self) -> &'static str {
+        "fused-rms-normalize-bwd"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l1, "fused-rms-normalize-bwd")?;
+        let (x, g) = (slice(s1, l1, "fused-rms-normalize-bwd")?, slice(s2, l2, "fused-rms-normalize-bwd")?);
+        let out = rms_bwd(x, None, g, d, self.eps);
+        let n = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(n)))
+    }
+}
+
+impl CustomOp3 for RmsNormBwd {
+    fn name(&self) -> &'static str {
+        "fused-rms-norm-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l1, "fused-rms-norm-bwd")?;
+        let x = slice(s1, l1, "fused-rms-norm-bwd")?;
+        let w = if self.weighted { Some(slice(s2, l2, "fused-rms-norm-bwd")?) } else { None };
+        let out = rms_bwd(x, w, slice(s3, l3, "fused-rms-norm-bwd")?, d, self.eps);
+        let n = out.len();
+        Ok((CpuStorage::F32(out), Shape::from(n)))
+    }
+}
+
+/// `x / sqrt(mean(x^2) + eps)` over the last dim (the norm of pi0.5's adaptive RMSNorm).
+pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+    if !fusable(&[x]) {
+        return reference::rms_normalize(x, eps);
+    }
+    x.contiguous()?.apply_op1(RmsNorm { eps: eps as f32 })
+}
+
+/// `rms_normalize(x) * w`, `w` [D] (Gemma passes `1 + weight`).
+pub fn rms_norm(x: &Tensor, w: &Tensor, eps: f64) -> Result<Tensor> {
+    if !fusable(&[x, w]) {
+        return reference::rms_normalize(x, eps)?.broadcast_mul(w);
+    }
+    x.contiguous()?.apply_op2(&w.contiguous()?, RmsNorm { eps: eps as f32 })
+}
+
+// ---------------------------------------------------------------- LayerNorm
+
+struct LayerNorm {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l1, self.name())?;
+        let (x, w, b) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        if w.len() != d || b.len() != d {
+            bail!("fused-layer-norm: weight/bias have {}/{} elements, the last dim is {d}", w.len(), b.len());
+        }
+        let mut out = vec![0f32; x.len()];
+        for (xr, yr) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
+            let (mu, s) = mean_and_scale(xr, self.eps);
+            for i in 0..d {
+                yr[i] = (xr[i] - mu) * s * w[i] + b[i];
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let out = x.apply_op3_no_bwd(w, &g.contiguous()?, &LayerNormBwd { eps: self.eps })?;
+        let (n, d) = (x.elem_count(), w.elem_count());
+        Ok((
+            Some(out.narrow(0, 0, n)?.reshape(x.shape())?),
+            Some(out.narrow(0, n, d)?.reshape(w.shape())?),
+            Some(out.narrow(0, n + d, d)?.reshape(b.shape())?),
+        ))
+    }
+}
+
+/// Backward of [`LayerNorm`]: (x, w, g) -> `[dx (N) | dw (D) | db (D)]`.
+struct LayerNormBwd {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNormBwd {
+    fn name(&self) -> &'static str {
+        "fused-layer-norm-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l1, self.name())?;
+        let (x, w, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let n = x.len();
+        let mut out = vec![0f32; n + 2 * d];
+        let (dx, rest) = out.split_at_mut(n);
+        let (dw, db) = rest.split_at_mut(d);
+        let inv_d = 1.0 / d as f32;
+        for ((xr, gr), dxr) in x.chunks_exact(d).zip(g.chunks_exact(d)).zip(dx.chunks_exact_mut(d)) {
+            let (mu, s) = mean_and_scale(xr, self.eps);
+            let (mut a, mut c) = (0f32, 0f32);
+            for i in 0..d {
+                let gw = gr[i] * w[i];
+                a += gw;
+                c += gw * (xr[i] - mu) * s;
+            }
+            a *= inv_d;
+            c *= inv_d;
+            for i in 0..d {
+                let xh = (xr[i] - mu) * s;
+                dxr[i] = s * (gr[i] * w[i] - a - xh * c);
+                dw[i] += gr[i] * xh;
+                db[i] += gr[i];
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(n + 2 * d)))
+    }
+}
+
+/// LayerNorm over the last dim with weight and bias, `w`, `b` [D].
+pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+    if !fusable(&[x, w, b]) {
+        return reference::layer_norm(x, w, b, eps);
+    }
+    x.contiguous()?.apply_op3(&w.contiguous()?, &b.contiguous()?, LayerNorm { eps: eps as f32 })
+}
+
+// ---------------------------------------------------------------- GELU / GeGLU
+
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "fused-gelu-tanh"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = slice(s, l, self.name())?;
+        Ok((CpuStorage::F32(x.iter().map(|&v| gelu_and_grad(v).0).collect()), l.shape().clone()))
+    }
+    fn bwd(&self, x: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(x.apply_op2_no_bwd(&g.contiguous()?, &GeluBwd)?))
+    }
+}
+
+/// (x, g) -> `g * gelu'(x)`.
+struct GeluBwd;
+
+impl CustomOp2 for GeluBwd {
+    fn name(&self) -> &'static str {
+        "fused-gelu-tanh-bwd"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?);
+        Ok((CpuStorage::F32(x.iter().zip(g).map(|(&x, g)| g * gelu_and_grad(x).1).collect()), l1.shape().clone()))
+    }
+}
+
+/// tanh-approximate GELU.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    if !fusable(&[x]) {
+        return reference::gelu_tanh(x);
+    }
+    x.contiguous()?.apply_op1(Gelu)
+}
+
+struct GeGlu;
+
+impl CustomOp2 for GeGlu {
+    fn name(&self) -> &'static str {
+        "fused-geglu"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?);
+        if l1.dims() != l2.dims() {
+            bail!("fused-geglu: gate {:?} and up {:?} differ in shape", l1.dims(), l2.dims());
+        }
+        Ok((CpuStorage::F32(a.iter().zip(b).map(|(&a, b)| gelu_and_grad(a).0 * b).collect()), l1.shape().clone()))
+    }
+    fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let out = a.apply_op3_no_bwd(b, &g.contiguous()?, &GeGluBwd)?;
+        let n = a.elem_count();
+        Ok((Some(out.narrow(0, 0, n)?.reshape(a.shape())?), Some(out.narrow(0, n, n)?.reshape(b.shape())?)))
+    }
+}
+
+/// (a, b, g) -> `[da | db]`.
+struct GeGluBwd;
+
+impl CustomOp3 for GeGluBwd {
+    fn name(&self) -> &'static str {
+        "fused-geglu-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let n = a.len();
+        let mut out = vec![0f32; 2 * n];
+        let (da, db) = out.split_at_mut(n);
+        for i in 0..n {
+            let (y, dy) = gelu_and_grad(a[i]);
+            da[i] = g[i] * b[i] * dy;
+            db[i] = g[i] * y;
+        }
+        Ok((CpuStorage::F32(out), Shape::from(2 * n)))
+    }
+}
+
+/// Gemma's gated activation `gelu_tanh(gate) * up` (the inside of its MLP).
+pub fn geglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if !fusable(&[gate, up]) || gate.shape() != up.shape() {
+        return reference::gelu_tanh(gate)? * up;
+    }
+    gate.contiguous()?.apply_op2(&up.contiguous()?, GeGlu)
+}
+
+// ---------------------------------------------------------------- softmax
+
+/// Softmax over the last dim of `x` `[..., S]`, optionally of `x + mask` where the mask has the
+/// same rank and each of its dims equals x's or is 1 (broadcast; e.g. `[B, 1, T, S]` over the heads
+/// of `[B, H, T, S]`). The mask is a constant: it gets no gradient.
+struct Softmax;
+
+/// Maps a row of x to the row of a broadcast mask.
+struct MaskRows {
+    /// x's dims without the last, outermost first
+    dims: Vec<usize>,
+    /// the mask's row stride per dim (0 where the mask broadcasts)
+    strides: Vec<usize>,
+}
+
+impl MaskRows {
+    fn new(x: &[usize], m: &[usize], op: &str) -> Result<Self> {
+        if x.len() != m.len() || x.last() != m.last() || x.iter().zip(m).any(|(a, b)| a != b && *b != 1) {
+            bail!("{op}: mask {m:?} does not broadcast to {x:?} (same rank, each dim equal or 1, same last dim)");
+        }
+        let r = x.len() - 1;
+        let mut strides = vec![0; r];
+        let mut acc = 1;
+        for i in (0..r).rev() {
+            strides[i] = if m[i] == 1 { 0 } else { acc };
+            acc *= m[i];
+        }
+        Ok(Self { dims: x[..r].to_vec(), strides })
+    }
+    fn row(&self, mut r: usize) -> usize {
+        let mut out = 0;
+        for i in (0..self.dims.len()).rev() {
+            out += (r % self.dims[i]) * self.strides[i];
+            r /= self.dims[i];
+        }
+        out
+    }
+}
+
+fn softmax_rows(x: &[f32], mask: Option<(&[f32], &MaskRows)>, d: usize) -> Vec<f32> {
+    let mut out = vec![0f32; x.len()];
+    for (r, (xr, yr)) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)).enumerate() {
+        match mask {
+            Some((m, rows)) => {
+                let mr = rows.row(r);
+                let mrow = &m[mr * d..(mr + 1) * d];
+                yr.iter_mut().zip(xr).zip(mrow).for_each(|((y, x), m)| *y = x + m);
+            }
+            None => yr.copy_from_slice(xr),
+        }
+        let max = yr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for y in yr.iter_mut() {
+            *y = (*y - max).exp();
+            sum += *y;
+        }
+        // A fully masked row (all -inf) gives NaN, as the composition does (0/0).
+        let inv = 1.0 / sum;
+        yr.iter_mut().for_each(|y| *y *= inv);
+    }
+    out
+}
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "fused-softmax"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l, "fused-softmax")?;
+        Ok((CpuStorage::F32(softmax_rows(slice(s, l, "fused-softmax")?, None, d)), l.shape().clone()))
+    }
+    fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(y.apply_op2_no_bwd(&g.contiguous()?, &SoftmaxBwd)?))
+    }
+}
+
+impl CustomOp2 for Softmax {
+    fn name(&self) -> &'static str {
+        "fused-masked-softmax"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = "fused-masked-softmax";
+        let d = last_dim(l1, op)?;
+        let rows = MaskRows::new(l1.dims(), l2.dims(), op)?;
+        let y = softmax_rows(slice(s1, l1, op)?, Some((slice(s2, l2, op)?, &rows)), d);
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+    fn bwd(&self, _x: &Tensor, _mask: &Tensor, y: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(y.apply_op2_no_bwd(&g.contiguous()?, &SoftmaxBwd)?), None))
+    }
+}
+
+/// (y, g) -> `y * (g - sum(g * y))` per row.
+struct SoftmaxBwd;
+
+impl CustomOp2 for SoftmaxBwd {
+    fn name(&self) -> &'static str {
+        "fused-softmax-bwd"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let d = last_dim(l1, self.name())?;
+        let (y, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?);
+        let mut out = vec![0f32; y.len()];
+        for ((yr, gr), dr) in y.chunks_exact(d).zip(g.chunks_exact(d)).zip(out.chunks_exact_mut(d)) {
+            let dot = yr.iter().zip(gr).map(|(y, g)| y * g).sum::<f32>();
+            dr.iter_mut().zip(yr).zip(gr).for_each(|((o, y), g)| *o = y * (g - dot));
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+}
+
+/// Softmax over the last dim.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if !fusable(&[x]) {
+        return candle_nn::ops::softmax(x, D::Minus1);
+    }
+    x.contiguous()?.apply_op1(Softmax)
+}
+
+/// `softmax(x + mask)` over the last dim in one pass (attention scores plus an additive mask that
+/// broadcasts over the heads); the mask gets no gradient.
+pub fn masked_softmax(x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    if !fusable(&[x, mask]) || mask.rank() != x.rank() {
+        return candle_nn::ops::softmax(&x.broadcast_add(mask)?, D::Minus1);
+    }
+    x.contiguous()?.apply_op2(&mask.contiguous()?, Softmax)
+}
+
+/// The attention core `softmax(q k^T * scale + mask) v` for `q` [B, H, T, Dh], `k`, `v`
+/// [B, H, S, Dh] and `mask` [B, 1 | H, T, S]: two matmuls around the fused masked softmax.
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+    let scores = (q * scale)?.matmul(&k.t()?)?;
+    let p = match mask {
+        Some(m) => masked_softmax(&scores, m)?,
+        None => softmax_last_dim(&scores)?,
+    };
+    p.matmul(v)
+}
+
+// ---------------------------------------------------------------- AdamW
+
+/// One fused AdamW step, in place and without allocating: `m = b1 m + (1 - b1) g'`,
+/// `v = b2 v + (1 - b2) g'^2`, `theta = decay * theta - lr * (m / c1) / (sqrt(v / c2) + eps)`,
+/// with `g' = factor * g` (gradient clipping). Two passes: the moments (each updated in place
+/// from g), then the parameter (in place from m and v).
+#[derive(Debug, Clone, Copy)]
+pub struct AdamWStep {
+    pub lr: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    /// bias corrections `1 - beta^t`
+    pub c1: f64,
+    pub c2: f64,
+    pub eps: f64,
+    /// `1 - lr * weight_decay` for decayed variables, 1 otherwise
+    pub decay: f64,
+    /// gradient scale (clipping)
+    pub factor: f64,
+}
+
+fn slice_mut<'a>(s: &'a mut CpuStorage, l: &Layout, op: &str) -> Result<&'a mut [f32]> {
+    let Some((a, b)) = l.contiguous_offsets() else { bail!("{op}: tensor is not contiguous") };
+    match s {
+        CpuStorage::F32(v) => Ok(&mut v[a..b]),
+        other => bail!("{op}: f32 only, got {:?}", other.dtype()),
+    }
+}
+
+/// `moment = keep * moment + scale * g^(1 or 2)`, in place (`keep = beta`,
+/// `scale = (1 - beta) factor^(1 or 2)`, computed in f64 by the caller).
+struct Moment {
+    keep: f32,
+    scale: f32,
+    square: bool,
+}
+
+impl InplaceOp2 for Moment {
+    fn name(&self) -> &'static str {
+        "fused-adamw-moment"
+    }
+    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+        let g = slice(s2, l2, self.name())?;
+        let m = slice_mut(s1, l1, self.name())?;
+        if m.len() != g.len() {
+            bail!("fused-adamw: moment has {} elements, the gradient {}", m.len(), g.len());
+        }
+        let (b, c) = (self.keep, self.scale);
+        if self.square {
+            m.iter_mut().zip(g).for_each(|(m, g)| *m = b * *m + c * (g * g));
+        } else {
+            m.iter_mut().zip(g).for_each(|(m, g)| *m = b * *m + c * g);
+        }
+        Ok(())
+    }
+}
+
+impl InplaceOp3 for AdamWStep {
+    fn name(&self) -> &'static str {
+        "fused-adamw"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<()> {
+        let (m, v) = (slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let theta = slice_mut(s1, l1, self.name())?;
+        if theta.len() != m.len() || theta.len() != v.len() {
+            bail!("fused-adamw: sizes differ: theta {}, m {}, v {}", theta.len(), m.len(), v.len());
+        }
+        let (ic1, ic2) = ((1.0 / self.c1) as f32, (1.0 / self.c2) as f32);
+        let (decay, lr, eps) = (self.decay as f32, self.lr as f32, self.eps as f32);
+        for i in 0..theta.len() {
+            theta[i] = decay * theta[i] - lr * (m[i] * ic1) / ((v[i] * ic2).sqrt() + eps);
+        }
+        Ok(())
+    }
+}
+
+/// Applies one AdamW step to a variable's tensor `theta` with gradient `grad` and the optimizer's
+/// moment tensors `m`, `v` (all updated in place; same shape, contiguous f32 on the CPU).
+pub fn adamw_update(theta: &Tensor, grad: &Tensor, m: &Tensor, v: &Tensor, step: &AdamWStep) -> Result<()> {
+    for (name, t) in [("variable", theta), ("m", m), ("v", v)] {
+        if !(t.device().is_cpu() && t.dtype() == DType::F32 && t.is_contiguous()) {
+            bail!("fused-adamw: the {name} must be a contiguous f32 CPU tensor (got {:?} on {:?})", t.dtype(), t.device());
+        }
+    }
+    let g = grad.contiguous()?;
+    let f = step.factor;
+    m.inplace_op2(&g, &Moment { keep: step.beta1 as f32, scale: ((1.0 - step.beta1) * f) as f32, square: false })?;
+    v.inplace_op2(&g, &Moment { keep: step.beta2 as f32, scale: ((1.0 - step.beta2) * f * f) as f32, square: true })?;
+    theta.inplace_op3(m, v, step)
+}
+
+/// Sum of squares of an f32 CPU tensor in one pass (the gradient norm), f64 accumulation.
+pub fn sum_sq(t: &Tensor) -> Result<f64> {
+    if !(t.device().is_cpu() && t.dtype() == DType::F32) {
+        return Ok(t.to_dtype(DType::F32)?.sqr()?.sum_all()?.to_scalar::<f32>()? as f64);
+    }
+    let t = t.contiguous()?;
+    let (st, l) = t.storage_and_layout();
+    match &*st {
+        candle_core::Storage::Cpu(s) => Ok(slice(s, l, "sum-sq")?.iter().map(|&v| (v as f64) * (v as f64)).sum()),
+        _ => bail!("sum-sq: CPU tensors only"),
+    }
+}
+
+/// The compositions of primitive candle ops the fused kernels replace (and are tested against).
+pub mod reference {
+    use candle_core::{Result, Tensor, D};
+
+    pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
+        let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+        x.broadcast_div(&(ms + eps)?.sqrt()?)
+    }
+
+    pub fn layer_norm(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Result<Tensor> {
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(w)?.broadcast_add(b)
+    }
+
+    pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+        const C: f64 = 0.797_884_560_802_865_4; // sqrt(2/pi)
+        let inner = ((x.sqr()? * 0.044715)? + 1.0)?.mul(x)?.affine(C, 0.0)?;
+        (x * 0.5)?.mul(&(inner.tanh()? + 1.0)?)
+    }
+}

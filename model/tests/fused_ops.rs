@@ -1,0 +1,246 @@
+//! The fused kernels (`unimpa_model::fused`) against the compositions of primitive candle ops
+//! they replace: forward values and gradients to <= 1e-5 (relative to the largest magnitude),
+//! and a central finite-difference check of the hand-written backward passes.
+
+use candle_core::{DType, Device, Tensor, Var, D};
+use unimpa_model::fused::{self, reference};
+
+/// Deterministic uniform values in [-scale, scale) (a small LCG; no global RNG in tests).
+fn values(n: usize, seed: u64, scale: f32) -> Vec<f32> {
+    let mut s = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((s >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0) * scale
+        })
+        .collect()
+}
+
+fn tensor(shape: &[usize], seed: u64, scale: f32) -> Tensor {
+    let n = shape.iter().product();
+    Tensor::from_vec(values(n, seed, scale), shape, &Device::Cpu).unwrap()
+}
+
+fn flat(t: &Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_dtype(DType::F32).unwrap().to_vec1().unwrap()
+}
+
+/// max |a - b| / max(|b|, 1e-6)
+fn rel(a: &Tensor, b: &Tensor) -> f32 {
+    assert_eq!(a.dims(), b.dims(), "shapes differ");
+    let (a, b) = (flat(a), flat(b));
+    let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-6);
+    a.iter().zip(&b).fold(0f32, |m, (x, y)| m.max((x - y).abs())) / scale
+}
+
+/// Loss `sum(y * r)` with a fixed random `r`, so every output element carries gradient.
+fn loss(y: &Tensor, seed: u64) -> Tensor {
+    let r = tensor(y.dims(), seed, 1.0);
+    (y * r).unwrap().sum_all().unwrap()
+}
+
+fn loss_f64(y: &Tensor, seed: u64) -> f64 {
+    let r = values(y.elem_count(), seed, 1.0);
+    flat(y).iter().zip(&r).map(|(a, b)| *a as f64 * *b as f64).sum()
+}
+
+/// Runs `f` on fresh variables made from `inputs` (fused and reference), compares the outputs and
+/// every input's gradient, then checks the fused gradients against central differences at a
+/// few coordinates of each input.
+fn check(name: &str, inputs: &[Tensor], fused: impl Fn(&[Tensor]) -> Tensor, reference: impl Fn(&[Tensor]) -> Tensor) {
+    let vars: Vec<Var> = inputs.iter().map(|t| Var::from_tensor(t).unwrap()).collect();
+    let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let yf = fused(&ts);
+    let yr = reference(&ts);
+    let e = rel(&yf, &yr);
+    assert!(e <= 1e-5, "{name}: forward differs from the composition by {e:e}");
+    let gf = loss(&yf, 99).backward().unwrap();
+    let gr = loss(&yr, 99).backward().unwrap();
+    for (i, v) in vars.iter().enumerate() {
+        let a = gf.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no fused gradient for input {i}"));
+        let b = gr.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no reference gradient for input {i}"));
+        let e = rel(a, b);
+        assert!(e <= 1e-5, "{name}: gradient of input {i} differs from the composition by {e:e}");
+        // Finite differences on the fused forward.
+        let g = flat(a);
+        let n = inputs[i].elem_count();
+        let gmax = g.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+        for k in [0, n / 3, n / 2, n - 1] {
+            let h = 1e-2f32;
+            let at = |delta: f32| -> f64 {
+                let mut x = flat(&inputs[i]);
+                x[k] += delta;
+                let mut args = inputs.to_vec();
+                args[i] = Tensor::from_vec(x, inputs[i].dims(), &Device::Cpu).unwrap();
+                loss_f64(&fused(&args), 99)
+            };
+            let fd = (at(h) - at(-h)) / (2.0 * h as f64);
+            let err = (fd - g[k] as f64).abs() / gmax.max(1e-3);
+            assert!(err < 2e-3, "{name}: input {i}[{k}]: analytic {} vs finite difference {fd} ({err:e})", g[k]);
+        }
+    }
+}
+
+#[test]
+fn rms_norm_matches_the_composition_and_finite_differences() {
+    let x = tensor(&[3, 5, 24], 1, 2.0);
+    let w = tensor(&[24], 2, 1.0);
+    check(
+        "rms_norm",
+        &[x.clone(), w],
+        |t| fused::rms_norm(&t[0], &t[1], 1e-6).unwrap(),
+        |t| reference::rms_normalize(&t[0], 1e-6).unwrap().broadcast_mul(&t[1]).unwrap(),
+    );
+    check(
+        "rms_normalize",
+        &[x],
+        |t| fused::rms_normalize(&t[0], 1e-6).unwrap(),
+        |t| reference::rms_normalize(&t[0], 1e-6).unwrap(),
+    );
+}
+
+#[test]
+fn layer_norm_matches_the_composition_and_finite_differences() {
+    let x = (tensor(&[4, 7, 32], 3, 2.0) + 0.5).unwrap();
+    check(
+        "layer_norm",
+        &[x, tensor(&[32], 4, 1.0), tensor(&[32], 5, 0.5)],
+        |t| fused::layer_norm(&t[0], &t[1], &t[2], 1e-5).unwrap(),
+        |t| reference::layer_norm(&t[0], &t[1], &t[2], 1e-5).unwrap(),
+    );
+}
+
+#[test]
+fn gelu_and_geglu_match_the_composition_and_finite_differences() {
+    let a = tensor(&[6, 40], 6, 4.0);
+    let b = tensor(&[6, 40], 7, 2.0);
+    check("gelu_tanh", &[a.clone()], |t| fused::gelu_tanh(&t[0]).unwrap(), |t| reference::gelu_tanh(&t[0]).unwrap());
+    check("geglu", &[a, b], |t| fused::geglu(&t[0], &t[1]).unwrap(), |t| (reference::gelu_tanh(&t[0]).unwrap() * &t[1]).unwrap());
+}
+
+#[test]
+fn softmax_and_masked_softmax_match_the_composition_and_finite_differences() {
+    let x = tensor(&[2, 3, 4, 9], 8, 3.0);
+    check(
+        "softmax",
+        &[x.clone()],
+        |t| fused::softmax_last_dim(&t[0]).unwrap(),
+        |t| candle_nn::ops::softmax(&t[0], D::Minus1).unwrap(),
+    );
+    // A causal-style mask [B, 1, T, S] with -inf entries, broadcast over the 3 heads.
+    let mut m = vec![0f32; 2 * 4 * 9];
+    for (i, v) in m.iter_mut().enumerate() {
+        let (t, s) = ((i / 9) % 4, i % 9);
+        if s > t + 5 {
+            *v = f32::NEG_INFINITY;
+        } else if (i / 36) == 1 && s == 0 {
+            *v = -2.5;
+        }
+    }
+    let mask = Tensor::from_vec(m, (2, 1, 4, 9), &Device::Cpu).unwrap();
+    let ms = mask.clone();
+    let y = fused::masked_softmax(&x, &mask).unwrap();
+    // Masked entries are exactly zero and rows sum to one.
+    let yv = flat(&y);
+    assert_eq!(yv[8], 0.0, "a -inf mask entry must give probability 0");
+    for r in yv.chunks(9) {
+        assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+    }
+    // The finite-difference probe avoids -inf cells by construction (k = 0, n/3, n/2, n-1 are
+    // unmasked or zero-probability, where both sides agree on a zero gradient).
+    check(
+        "masked_softmax",
+        &[x],
+        move |t| fused::masked_softmax(&t[0], &mask).unwrap(),
+        move |t| candle_nn::ops::softmax(&t[0].broadcast_add(&ms).unwrap(), D::Minus1).unwrap(),
+    );
+}
+
+#[test]
+fn attention_core_matches_the_composition() {
+    let (q, k, v) = (tensor(&[2, 2, 5, 8], 10, 1.0), tensor(&[2, 2, 7, 8], 11, 1.0), tensor(&[2, 2, 7, 8], 12, 1.0));
+    let mask = tensor(&[2, 2, 5, 7], 13, 1.0);
+    check(
+        "attention",
+        &[q, k, v],
+        |t| fused::attention(&t[0], &t[1], &t[2], Some(&mask), 0.35).unwrap(),
+        |t| {
+            let s = (&t[0] * 0.35).unwrap().matmul(&t[1].t().unwrap()).unwrap().broadcast_add(&mask).unwrap();
+            candle_nn::ops::softmax(&s, D::Minus1).unwrap().matmul(&t[2]).unwrap()
+        },
+    );
+}
+
+#[test]
+fn bad_shapes_are_errors_and_other_dtypes_use_the_composition() {
+    let x = tensor(&[2, 3, 4, 9], 8, 3.0);
+    let bad = Tensor::zeros((2, 1, 4, 8), DType::F32, &Device::Cpu).unwrap();
+    let e = fused::masked_softmax(&x, &bad).unwrap_err().to_string();
+    assert!(e.contains("does not broadcast"), "{e}");
+    let w = Tensor::ones(5, DType::F32, &Device::Cpu).unwrap();
+    let e = fused::rms_norm(&tensor(&[2, 4], 1, 1.0), &w, 1e-6).unwrap_err().to_string();
+    assert!(e.contains("weight has 5 elements"), "{e}");
+    // f64 and non-contiguous inputs.
+    let x64 = tensor(&[3, 16], 9, 1.0).to_dtype(DType::F64).unwrap();
+    let a = fused::rms_normalize(&x64, 1e-6).unwrap();
+    assert_eq!(a.dtype(), DType::F64);
+    assert_eq!(rel(&a, &reference::rms_normalize(&x64, 1e-6).unwrap()), 0.0);
+    let xt = tensor(&[16, 3], 9, 1.0).t().unwrap();
+    assert!(rel(&fused::softmax_last_dim(&xt).unwrap(), &candle_nn::ops::softmax(&xt, D::Minus1).unwrap()) <= 1e-6);
+}
+
+/// The AdamW update written with tensor ops (the optimizer before the fused step).
+fn adamw_reference(theta: &Tensor, m: &Tensor, v: &Tensor, g: &Tensor, t: i32, lr: f64, wd: f64, factor: f64) -> [Tensor; 3] {
+    let (b1, b2, eps) = (0.9, 0.999, 1e-8);
+    let g = (g * factor).unwrap();
+    let m = ((m * b1).unwrap() + (&g * (1.0 - b1)).unwrap()).unwrap();
+    let v = ((v * b2).unwrap() + (g.sqr().unwrap() * (1.0 - b2)).unwrap()).unwrap();
+    let upd =
+        (&m / (1.0 - b1.powi(t))).unwrap().div(&((&v / (1.0 - b2.powi(t))).unwrap().sqrt().unwrap() + eps).unwrap()).unwrap();
+    let theta = ((theta * (1.0 - lr * wd)).unwrap() - (upd * lr).unwrap()).unwrap();
+    [theta, m, v]
+}
+
+#[test]
+fn fused_adamw_equals_the_tensor_op_update() {
+    let theta = tensor(&[12, 9], 20, 1.0);
+    let (mut rt, mut rm, mut rv) = (theta.clone(), theta.zeros_like().unwrap(), theta.zeros_like().unwrap());
+    let var = Var::from_tensor(&theta).unwrap();
+    let (m, v) = (theta.zeros_like().unwrap(), theta.zeros_like().unwrap());
+    for t in 1..=4 {
+        let g = tensor(&[12, 9], 30 + t as u64, 0.5);
+        let (lr, wd, factor) = (1e-2, 1e-2, if t == 2 { 0.3 } else { 1.0 });
+        [rt, rm, rv] = adamw_reference(&rt, &rm, &rv, &g, t, lr, wd, factor);
+        let step = fused::AdamWStep {
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            c1: 1.0 - 0.9f64.powi(t),
+            c2: 1.0 - 0.999f64.powi(t),
+            eps: 1e-8,
+            decay: 1.0 - lr * wd,
+            factor,
+        };
+        fused::adamw_update(var.as_tensor(), &g, &m, &v, &step).unwrap();
+    }
+    assert!(rel(var.as_tensor(), &rt) <= 1e-6, "theta: {:e}", rel(var.as_tensor(), &rt));
+    assert!(rel(&m, &rm) <= 1e-6, "m: {:e}", rel(&m, &rm));
+    assert!(rel(&v, &rv) <= 1e-5, "v: {:e}", rel(&v, &rv));
+    // The parameters moved (the test would pass trivially on a no-op otherwise).
+    assert!(rel(var.as_tensor(), &theta) > 1e-3);
+    // A non-contiguous variable is refused, not silently copied.
+    let e = fused::adamw_update(
+        &var.as_tensor().t().unwrap(),
+        &g_t(),
+        &m,
+        &v,
+        &fused::AdamWStep { lr: 0.1, beta1: 0.9, beta2: 0.999, c1: 0.1, c2: 0.001, eps: 1e-8, decay: 1.0, factor: 1.0 },
+    );
+    assert!(e.unwrap_err().to_string().contains("contiguous"));
+    let g = tensor(&[12, 9], 40, 0.5);
+    assert!((fused::sum_sq(&g).unwrap() - g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() as f64).abs() < 1e-3);
+}
+
+fn g_t() -> Tensor {
+    tensor(&[9, 12], 41, 0.5)
+}
