@@ -596,13 +596,15 @@ fn every_ablation_row_runs_end_to_end_at_tiny_and_resumes() {
     require_dora();
     let work = tempfile::tempdir().unwrap();
     let results = work.path().join("results");
+    // `--results results`, relative, as a user types it: the runner must hand the graph's nodes
+    // (which run in dora's working directory) absolute bank and memory paths.
     let run = |extra: &[&str]| {
         let out = Command::new(env!("CARGO_BIN_EXE_unimpa"))
+            .current_dir(work.path())
             .args(["experiment", "run"])
             .arg(root().join("graphs/ablation"))
             .arg(root().join("graphs/baseline"))
-            .args(["--preset", "tiny", "--seeds", "1", "--episodes", "1", "--results"])
-            .arg(&results)
+            .args(["--preset", "tiny", "--seeds", "1", "--episodes", "1", "--results", "results"])
             .args(extra)
             .output()
             .unwrap();
@@ -644,7 +646,7 @@ fn every_ablation_row_runs_end_to_end_at_tiny_and_resumes() {
         let v: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(results.join(format!("{table}.json"))).unwrap()).unwrap();
         let r = v["rows"].as_array().unwrap().iter().find(|r| r["row"] == row).unwrap().clone();
-        let dir = PathBuf::from(r["seeds"][0]["dir"].as_str().unwrap());
+        let dir = work.path().join(r["seeds"][0]["dir"].as_str().unwrap());
         let m = std::fs::read_to_string(dir.join("run/metrics.jsonl")).unwrap();
         serde_json::from_str(m.lines().last().unwrap()).unwrap()
     };

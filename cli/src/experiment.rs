@@ -579,10 +579,11 @@ fn run_seed(row: &Row, a: &RunArgs, preset: &Value, inputs: &Inputs, seed: u64, 
         a.episodes.to_string(),
         "--json".into(),
         s(&eval_json.with_extension("partial.json")),
+        // Absolute: the graph's nodes run in dora's working directory, not ours.
         "--set".into(),
-        format!("MEMORY={}", s(&inputs.memory)),
+        format!("MEMORY={}", s(&absolute(&inputs.memory))),
         "--set".into(),
-        format!("BANK={}", s(&inputs.bank)),
+        format!("BANK={}", s(&absolute(&inputs.bank))),
         "--set".into(),
         format!("RETRIEVAL={}", row.retrieval()),
         "--set".into(),
@@ -612,12 +613,17 @@ fn run_seed(row: &Row, a: &RunArgs, preset: &Value, inputs: &Inputs, seed: u64, 
             "--set".into(),
             format!("REPLAN_STEPS={}", chunk.min(5)),
             "--set".into(),
-            format!("STATS={}", s(&inputs.data.join("meta/stats.json"))),
+            format!("STATS={}", s(&absolute(&inputs.data.join("meta/stats.json")))),
         ]);
     }
     unimpa(&args)?;
     std::fs::rename(eval_json.with_extension("partial.json"), &eval_json)?;
     Ok(serde_json::from_str(&std::fs::read_to_string(&eval_json)?)?)
+}
+
+/// `p` made absolute against the current directory (unchanged when that fails).
+fn absolute(p: &Path) -> PathBuf {
+    std::path::absolute(p).unwrap_or_else(|_| p.to_path_buf())
 }
 
 fn mean_std(x: &[f64]) -> (f64, f64) {
