@@ -12,7 +12,7 @@
 //! | [`gelu_tanh`] | `0.5 x (1 + tanh(c (x + 0.044715 x^3)))` | `dx = g gelu'(x)` |
 //! | [`geglu`] | `gelu_tanh(a) * b` (Gemma's MLP) | `da = g b gelu'(a)`, `db = g gelu(a)` |
 //! | [`softmax_last_dim`], [`masked_softmax`] | `softmax(x [+ mask])` | `dx = y (g - sum g y)` |
-//! | [`adamw_update`] | one in-place pass over theta, m, v, g | (an optimizer step) |
+//! | [`adamw_update`] | in place, no allocation: the moments from g, then theta from m, v | (an optimizer step) |
 //!
 //! They run for contiguous f32 tensors on the CPU (every model of the project); any other
 //! dtype or device takes the composition of primitive ops ([`reference`]), which the tests

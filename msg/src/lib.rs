@@ -34,7 +34,7 @@ pub use mimalloc as __mimalloc;
 /// `CANDLE_NUM_THREADS=1`. candle 0.11 runs large elementwise ops on a barrier pool whose
 /// threads spin while they wait; on 2 cores shared with other processes (a dora graph has six
 /// operators, training shares the machine with the sim) that spin was ~40% of a training step
-/// (`perf`, README "CPU speed"), and one candle thread made the step ~1.7x faster. Matrix products
+/// (`perf`, README "CPU speed"), and one candle thread made the step ~1.45x faster. Matrix products
 /// keep their own (rayon) pool of all cores. Call before any tensor work (first thing in `main`).
 pub fn init_cpu_threads() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
