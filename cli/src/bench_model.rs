@@ -60,14 +60,7 @@ struct Inputs {
 }
 
 fn inputs(cfg: &PolicyConfig, b: usize, rng: &mut Rng) -> anyhow::Result<Inputs> {
-    let s = cfg.vision.image_size;
-    let t = cfg.max_text_tokens;
-    let obs = Observation {
-        images: uniform(rng, &[b, cfg.views, 3, s, s], -1.0, 1.0)?,
-        text: (0..b * t).map(|i| (i % cfg.vocab_size.max(1)) as u32).collect(),
-        text_valid: (0..b * t).map(|i| i % t < t.div_ceil(2)).collect(),
-        state: uniform(rng, &[b, cfg.state_dim], -1.0, 1.0)?,
-    };
+    let obs = crate::policy::random_obs(cfg, b, rng)?;
     let future = match &cfg.world {
         Some(w) => Some(uniform(rng, &[b, w.latent_views, w.latent_tokens, w.latent_dim], -1.0, 1.0)?),
         None => None,
@@ -88,12 +81,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Machine facts for the table header.
 pub fn machine() -> serde_json::Value {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
-        .ok()
-        .and_then(|t| {
-            t.lines().find(|l| l.starts_with("model name")).map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
-        })
-        .unwrap_or_else(|| "unknown".into());
+    let cpu = crate::bench_step::cpu_model();
     #[cfg(target_arch = "x86_64")]
     let simd = if std::arch::is_x86_feature_detected!("avx512f") {
         "avx512 (gemm x86-v4 kernels)"

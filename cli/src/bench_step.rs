@@ -179,15 +179,19 @@ impl InProcess {
     }
 }
 
-/// CPU model and core count, for the report.
-fn machine() -> String {
-    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+/// The CPU model from /proc/cpuinfo.
+pub(crate) fn cpu_model() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
         .ok()
         .and_then(|t| {
             t.lines().find(|l| l.starts_with("model name")).and_then(|l| l.split(':').nth(1)).map(|s| s.trim().to_string())
         })
-        .unwrap_or_else(|| "unknown CPU".into());
-    format!("{cpu}, {} threads", std::thread::available_parallelism().map_or(0, |n| n.get()))
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+/// CPU model and core count, for the report.
+fn machine() -> String {
+    format!("{}, {} threads", cpu_model(), std::thread::available_parallelism().map_or(0, |n| n.get()))
 }
 
 /// One observation group, as the sim sends it.

@@ -81,17 +81,18 @@ pub fn model_info(preset: &str, keys: bool) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn random_obs(cfg: &PolicyConfig, rng: &mut Rng) -> anyhow::Result<Observation> {
+/// A random observation batch of `b` (images in [-1, 1], one instruction, normal state).
+pub(crate) fn random_obs(cfg: &PolicyConfig, b: usize, rng: &mut Rng) -> anyhow::Result<Observation> {
     let s = cfg.vision.image_size;
-    let n = cfg.views * 3 * s * s;
+    let n = b * cfg.views * 3 * s * s;
     let images = Tensor::from_vec(
         rng.normals(n).iter().map(|v| v.clamp(-1.0, 1.0)).collect::<Vec<_>>(),
-        (1, cfg.views, 3, s, s),
+        (b, cfg.views, 3, s, s),
         &Device::Cpu,
     )?;
     let t = WordHashTokenizer::new(cfg.text_vocab(), cfg.max_text_tokens).encode("pick up the puck and place it at the goal");
-    let state = Tensor::from_vec(rng.normals(cfg.state_dim), (1, cfg.state_dim), &Device::Cpu)?;
-    Ok(Observation { images, text: t.ids, text_valid: t.valid, state })
+    let state = Tensor::from_vec(rng.normals(b * cfg.state_dim), (b, cfg.state_dim), &Device::Cpu)?;
+    Ok(Observation { images, text: t.ids.repeat(b), text_valid: t.valid.repeat(b), state })
 }
 
 pub(crate) fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {
@@ -129,7 +130,7 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
     let vb = VarBuilder::from_backend(Box::new(unimpa_model::shapes::RandomWeights { seed: 0 }), DType::F32, Device::Cpu);
     let p = Policy::new(&cfg, vb)?;
     let mut rng = Rng::new(1);
-    let obs = random_obs(&cfg, &mut rng)?;
+    let obs = random_obs(&cfg, 1, &mut rng)?;
     let noise = Tensor::from_vec(rng.normals(cfg.chunk * cfg.action_dim), (1, cfg.chunk, cfg.action_dim), &Device::Cpu)?;
     let rho = Tensor::new(&[0.5f32], &Device::Cpu)?;
     // Big presets (paper: seconds per forward on 2 cores) are timed once, and
