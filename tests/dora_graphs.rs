@@ -639,7 +639,7 @@ fn every_ablation_row_runs_end_to_end_at_tiny_and_resumes() {
             assert!((0.0..=1.0).contains(&m) && r["tasks"]["reach"]["mean"].as_f64().is_some(), "{r}");
         }
     }
-    assert_eq!(ran, 24, "every row but the one whose switch is missing");
+    assert_eq!(ran, 25, "every row of the six tables and the baseline");
     // "w/o Visual-Action Bank" trains the pixel head on a zero memory: nothing retrieved
     // (retrieval_sim 0), while the full model retrieves (cosine of the best key, != 0).
     let last_metrics = |table: &str, row: &str| -> serde_json::Value {
@@ -654,8 +654,8 @@ fn every_ablation_row_runs_end_to_end_at_tiny_and_resumes() {
     assert_eq!(wo["retrieval_sim"].as_f64(), Some(0.0), "{wo}");
     assert!(full["retrieval_sim"].as_f64().is_some_and(|s| s != 0.0), "{full}");
     let runs = std::fs::read_dir(results.join("work/tiny/runs")).unwrap().count();
-    assert_eq!(runs, 19, "24 rows, the six '(Ours)' rows sharing one run");
-    assert!(first.matches("== unimpa eval ").count() == 19, "one closed loop per distinct run");
+    assert_eq!(runs, 20, "25 rows, the six '(Ours)' rows sharing one run");
+    assert!(first.matches("== unimpa eval ").count() == 20, "one closed loop per distinct run");
     // Everything is done: the second invocation runs no step.
     let second = run(&[]);
     assert!(!second.contains("== unimpa "), "{second}");

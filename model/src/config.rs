@@ -125,6 +125,17 @@ pub struct PolicyConfig {
     /// The World Expert; `None` is the pi0.5 baseline (the paper's "General" row).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub world: Option<WorldConfig>,
+    /// The action prior P_a [K, D] enters the action expert as a condition
+    /// (`prior_in_proj`, added to the action tokens) and the flow source stays
+    /// plain Gaussian: Tab. ablation_action_prior, "Prior as Condition Only".
+    /// Off in every preset (UniMPA biases the source instead, Eq.
+    /// prototype_source_distribution).
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub prior_condition: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
 }
 
 fn default_state_bins() -> usize {
@@ -167,6 +178,7 @@ impl PolicyConfig {
             denoise_steps: 10,
             rope_theta: 10_000.0,
             world: None,
+            prior_condition: false,
         };
         if let Some(base_name) = name.strip_prefix("unimpa-") {
             // The baseline preset plus a World Expert shaped like its action

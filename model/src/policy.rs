@@ -41,6 +41,10 @@ pub struct Observation {
     pub text_valid: Vec<bool>,
     /// [B, state_dim], normalised
     pub state: Tensor,
+    /// The action prior P_a [B, K, D] (normalised) as a condition of the
+    /// action expert, for a policy with `prior_condition` ("Prior as
+    /// Condition Only"); None for every other policy.
+    pub prior: Option<Tensor>,
 }
 
 impl Observation {
@@ -66,6 +70,8 @@ pub struct Policy {
     action_out_proj: Linear,
     time: TimeMlp,
     state_proj: Option<Linear>,
+    /// `prior_condition`: P_a [B, K, D] -> the action tokens' width, added to them.
+    prior_in_proj: Option<Linear>,
     world: Option<WorldParts>,
 }
 
@@ -146,6 +152,7 @@ impl Policy {
             action_out_proj: linear(wa, cfg.action_dim, true, vb.pp("action_out_proj"))?,
             time,
             state_proj,
+            prior_in_proj: cfg.prior_condition.then(|| linear(cfg.action_dim, wa, true, vb.pp("prior_in_proj"))).transpose()?,
             world,
         })
     }
@@ -267,12 +274,35 @@ impl Policy {
         Ok(self.world_step(&self.prefix_cache(obs)?)?.1)
     }
 
-    /// Action-block tokens for noisy actions `x` [B, K, D] at flow time `rho` [B].
-    pub fn embed_suffix(&self, state: &Tensor, x: &Tensor, rho: &Tensor) -> Result<StreamTokens> {
+    /// Whether this policy reads the action prior as a condition (`prior_condition`).
+    pub fn reads_prior(&self) -> bool {
+        self.prior_in_proj.is_some()
+    }
+
+    /// Action-block tokens for noisy actions `x` [B, K, D] at flow time `rho`
+    /// [B]; `prior` P_a [B, K, D] is required by, and only accepted by, a
+    /// policy with `prior_condition` (added to the action tokens through
+    /// `prior_in_proj`).
+    pub fn embed_suffix(&self, state: &Tensor, prior: Option<&Tensor>, x: &Tensor, rho: &Tensor) -> Result<StreamTokens> {
         let c = &self.cfg;
         let wa = c.action_expert.width;
         let (b, k, _) = x.dims3()?;
-        let act = self.action_in_proj.forward(x)?;
+        let mut act = self.action_in_proj.forward(x)?;
+        match (&self.prior_in_proj, prior) {
+            (Some(proj), Some(p)) => {
+                if p.dims() != x.dims() {
+                    candle_core::bail!("action prior: shape {:?}, expected the chunk's {:?}", p.dims(), x.dims());
+                }
+                act = (act + proj.forward(p)?)?;
+            }
+            (Some(_), None) => {
+                candle_core::bail!("this policy reads the action prior as a condition (model.prior_condition): no prior given")
+            }
+            (None, Some(_)) => candle_core::bail!(
+                "an action prior was given as a condition, but this policy has no prior input (model.prior_condition is off)"
+            ),
+            (None, None) => {}
+        }
         let temb = sincos_time_embedding(rho, wa, 4e-3, 4.0)?;
         let (mut tokens, cond) = match &self.time {
             TimeMlp::Ada { mlp_in, mlp_out } => {
@@ -301,7 +331,19 @@ impl Policy {
 
     /// Velocity from the cached prefix (only action tokens are computed).
     pub fn velocity(&self, cache: &KvCache, state: &Tensor, x: &Tensor, rho: &Tensor) -> Result<Tensor> {
-        let out = self.transformer.forward(&[self.embed_suffix(state, x, rho)?], Some(cache))?;
+        self.velocity_with_prior(cache, state, None, x, rho)
+    }
+
+    /// [`velocity`](Self::velocity) with the action prior as a condition (`prior_condition`).
+    pub fn velocity_with_prior(
+        &self,
+        cache: &KvCache,
+        state: &Tensor,
+        prior: Option<&Tensor>,
+        x: &Tensor,
+        rho: &Tensor,
+    ) -> Result<Tensor> {
+        let out = self.transformer.forward(&[self.embed_suffix(state, prior, x, rho)?], Some(cache))?;
         self.head(out.hidden[0].as_ref())
     }
 
@@ -317,7 +359,7 @@ impl Policy {
         if let Some(w) = self.embed_world(obs.batch()?)? {
             inputs.push(w);
         }
-        inputs.push(self.embed_suffix(&obs.state, x, rho)?);
+        inputs.push(self.embed_suffix(&obs.state, obs.prior.as_ref(), x, rho)?);
         let out = self.transformer.forward(&inputs, None)?;
         let n = out.hidden.len();
         let z = if n == 3 { out.hidden[1].clone() } else { None };
@@ -339,7 +381,13 @@ impl Policy {
 
     /// A_t from noise by `denoise_steps` Euler steps, reading `cache` every step.
     pub fn sample(&self, cache: &KvCache, state: &Tensor, noise: &Tensor) -> Result<Tensor> {
-        self.euler(noise, |x, rho| self.velocity(cache, state, x, rho))
+        self.sample_with_prior(cache, state, None, noise)
+    }
+
+    /// [`sample`](Self::sample) with the action prior P_a [B, K, D] as a
+    /// condition at every step (`prior_condition`; the source stays `noise`).
+    pub fn sample_with_prior(&self, cache: &KvCache, state: &Tensor, prior: Option<&Tensor>, noise: &Tensor) -> Result<Tensor> {
+        self.euler(noise, |x, rho| self.velocity_with_prior(cache, state, prior, x, rho))
     }
 
     /// The same integration recomputing the whole forward at every step (reference / benchmark).

@@ -124,6 +124,12 @@ pub struct Stage2Config {
     pub prior: Option<std::path::PathBuf>,
     #[serde(default = "default_lambda")]
     pub lambda_p: f64,
+    /// How the prior enters: `bias` (default, Eq. prototype_source_distribution:
+    /// eps + lambda_p P_a) or `condition` (Tab. ablation_action_prior, "Prior as
+    /// Condition Only": P_a is an input of the action expert, the source stays
+    /// eps; needs `model.prior_condition: true`).
+    #[serde(default, skip_serializing_if = "PriorUse::is_bias")]
+    pub prior_use: PriorUse,
     /// L_pix weight (Memory-Grounded Pixel Future Calibration; paper 1.0); 0 = off.
     /// Needs `model.world.pixel`, `memory` and `bank`.
     #[serde(default)]
@@ -142,6 +148,23 @@ pub struct Stage2Config {
     /// retrieved (Tab. ablation_memory, "w/o Visual-Action Bank").
     #[serde(default = "default_true", skip_serializing_if = "is_true")]
     pub visual_memory: bool,
+}
+
+/// How stage 2 uses the per-frame priors (key `stage2.prior_use`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PriorUse {
+    /// The flow source is `eps + lambda_p P_a` (UniMPA).
+    #[default]
+    Bias,
+    /// P_a conditions the action expert; the source is `eps`.
+    Condition,
+}
+
+impl PriorUse {
+    fn is_bias(&self) -> bool {
+        *self == Self::Bias
+    }
 }
 
 fn default_true() -> bool {
@@ -215,12 +238,23 @@ impl TrainConfig {
         if !matches!(self.data.norm.as_str(), "mean_std" | "quantile") {
             anyhow::bail!("key 'data.norm' = {:?}: expected mean_std or quantile", self.data.norm);
         }
+        let conditioned = self.stage2.as_ref().is_some_and(|s2| s2.prior_use == PriorUse::Condition);
+        if self.model.prior_condition && !conditioned {
+            anyhow::bail!(
+                "key 'model.prior_condition': true needs 'stage2.prior_use': condition (the prior must be given in training)"
+            );
+        }
         if let Some(s2) = &self.stage2 {
             if self.model.world.is_none() {
                 anyhow::bail!("key 'stage2' needs a model with a World Expert (key 'model.preset': unimpa-tiny / unimpa-small / unimpa-paper)");
             }
             if ![s2.lambda_lat, s2.lambda_p, s2.lambda_pix].iter().all(|l| l.is_finite() && *l >= 0.0) {
                 anyhow::bail!("keys 'stage2.lambda_lat' / 'stage2.lambda_p' / 'stage2.lambda_pix' must be numbers >= 0");
+            }
+            if s2.prior_use == PriorUse::Condition && (s2.prior.is_none() || !self.model.prior_condition) {
+                anyhow::bail!(
+                    "key 'stage2.prior_use' = condition needs a priors file (key 'stage2.prior') and a policy with a prior input (key 'model.prior_condition': true)"
+                );
             }
             if s2.lambda_pix > 0.0 {
                 if self.model.world.as_ref().and_then(|w| w.pixel.as_ref()).is_none() {

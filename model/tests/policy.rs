@@ -39,7 +39,7 @@ fn obs(cfg: &PolicyConfig, b: usize, seed: u64) -> Observation {
         &Device::Cpu,
     )
     .unwrap();
-    Observation { images, text, text_valid: valid, state }
+    Observation { images, text, text_valid: valid, state, prior: None }
 }
 
 fn randn(shape: (usize, usize, usize), seed: u64) -> Tensor {
@@ -97,7 +97,7 @@ fn prefix_outputs_do_not_see_action_tokens() {
     let pre = p.embed_prefix(&o).unwrap();
     let rho = Tensor::new(&[0.3f32, 0.9], &Device::Cpu).unwrap();
     let run = |seed| {
-        let suf = p.embed_suffix(&o.state, &randn((2, cfg.chunk, cfg.action_dim), seed), &rho).unwrap();
+        let suf = p.embed_suffix(&o.state, None, &randn((2, cfg.chunk, cfg.action_dim), seed), &rho).unwrap();
         p.transformer.forward(&[pre.clone(), suf], None).unwrap()
     };
     let (a, b) = (run(10), run(11));
@@ -465,4 +465,51 @@ fn pixel_head_in_the_policy_trains_through_l_pix_and_a_closed_gate_passes_nothin
     let chw: Vec<f32> =
         (0..3).flat_map(|c| (0..s * s).map(move |j| (c, j))).map(|(c, j)| f32::from(rgb[j * 3 + c]) / 127.5 - 1.0).collect();
     assert_eq!(unpatchify_rgb8(&patchify(&chw, s, 4), s, 4), rgb);
+}
+
+/// "Prior as Condition Only" (Tab. ablation_action_prior): with
+/// `prior_condition` the prior P_a enters the action tokens through
+/// `prior_in_proj`; the world tokens do not see it, the cached sampler
+/// equals the joint forward, the projection gets gradients, and a missing or
+/// unexpected prior is an error.
+#[test]
+fn prior_condition_enters_the_action_expert_only() {
+    let mut cfg = PolicyConfig::preset("unimpa-tiny").unwrap();
+    cfg.prior_condition = true;
+    let (vm, p) = build(&cfg, 31);
+    assert!(p.reads_prior());
+    let proj = train::sorted_vars(&vm).into_iter().find(|(n, _)| n == "prior_in_proj.weight").unwrap().1;
+    assert_eq!(proj.dims(), &[cfg.action_expert.width, cfg.action_dim]);
+    let shape = (2, cfg.chunk, cfg.action_dim);
+    let (mut o1, mut o2) = (obs(&cfg, 2, 32), obs(&cfg, 2, 32));
+    o1.prior = Some(randn(shape, 33));
+    o2.prior = Some(randn(shape, 34));
+    let rho = Tensor::new(&[0.4f32, 0.7], &Device::Cpu).unwrap();
+    let x = randn(shape, 35);
+    let (v1, z1) = p.forward_full(&o1, &x, &rho).unwrap();
+    let (v2, z2) = p.forward_full(&o2, &x, &rho).unwrap();
+    assert!(max_abs_diff(&v1, &v2) > 1e-4, "the prior must change the velocity");
+    assert_eq!(max_abs_diff(&z1.unwrap(), &z2.unwrap()), 0.0, "world tokens saw the prior");
+    // Cached sampling with the prior == the joint forward at every step.
+    let cache = p.plan_cache(&o1).unwrap();
+    let noise = randn(shape, 36);
+    let a = p.sample_with_prior(&cache, &o1.state, o1.prior.as_ref(), &noise).unwrap();
+    let b = p.sample_uncached(&o1, &noise).unwrap();
+    assert!(max_abs_diff(&a, &b) < 1e-5, "cached {}", max_abs_diff(&a, &b));
+    // L_act reaches the projection.
+    let actions = randn(shape, 37);
+    let loss = p.flow_loss(&o1, &actions, &noise, &rho).unwrap();
+    let g = loss.backward().unwrap();
+    let gp = g.get(proj.as_tensor()).expect("no gradient for prior_in_proj.weight");
+    assert!(gp.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    // Without a prior, with a wrong shape, or a prior given to a policy without the input: errors.
+    let e = p.sample(&cache, &o1.state, &noise).unwrap_err().to_string();
+    assert!(e.contains("prior_condition"), "{e}");
+    let wrong = randn((2, cfg.chunk + 1, cfg.action_dim), 38);
+    let e = p.sample_with_prior(&cache, &o1.state, Some(&wrong), &noise).unwrap_err().to_string();
+    assert!(e.contains("action prior: shape"), "{e}");
+    cfg.prior_condition = false;
+    let (_vm2, plain) = build(&cfg, 31);
+    let e = plain.forward_full(&o1, &x, &rho).unwrap_err().to_string();
+    assert!(e.contains("no prior input"), "{e}");
 }

@@ -10,9 +10,11 @@
 //! - `biased-flow` (default) and `condition-only`: `prior` = the Action
 //!   Proposer's `P_a = h_prior([phi_prev(H_t), u_bar_a])` [K, D] in raw action
 //!   units; the flow denoiser normalises it with its own statistics and
-//!   starts from `x_1 = eps + lambda_p P_a` (biased flow) — `condition-only`
-//!   is refused there until a policy that reads the prior as a condition
-//!   exists (stage 2);
+//!   starts from `x_1 = eps + lambda_p P_a` (biased flow, `PRIOR=bias`), or
+//!   (`condition-only`, `PRIOR=condition`) feeds it to a checkpoint trained
+//!   with `stage2.prior_use: condition` as the action expert's input while
+//!   the source stays `eps`. The variant travels as metadata `variant`, and
+//!   the denoiser refuses a prior of the other kind;
 //! - `none`: a zero prior (the denoiser's plain Gaussian source);
 //! - `nn-copy`: the nearest entry's stored chunk A_t, sent as `action_chunk`
 //!   (normalised like the policy's) straight to the chunk broker.

@@ -16,7 +16,15 @@
 //! `x_1 = eps + LAMBDA_P * P_a`, `P_a` normalised with the checkpoint's
 //! statistics. The `action-prior` answers every plan request (a zero prior
 //! when its retrieval fails); a prefix whose prior has not come when the
-//! next prefix arrives is denoised from plain noise (logged). A prior node
+//! next prefix arrives is denoised from plain noise (logged).
+//!
+//! Prior as a condition (Tab. ablation_action_prior, "Prior as Condition
+//! Only"): with `PRIOR=condition` and a checkpoint trained with
+//! `stage2.prior_use: condition` (`model.prior_condition`), the prior is
+//! paired the same way but enters the action expert as an input at every
+//! Euler step, and the source stays `x_1 = eps`; a plan whose prior is late
+//! reads the zero prior (what the `action-prior` sends when retrieval
+//! fails). Such a checkpoint is refused with any other `PRIOR`. A prior node
 //! that dies leaves the plan waiting: the broker sends no action, and on a
 //! robot the safety envelope's watchdog holds the arm.
 //!
@@ -54,13 +62,16 @@ pub struct FlowDenoiser {
     run: LoadedRun,
     seed: u64,
     pub chunks: usize,
-    /// Chunks that started from a prototype-biased source.
+    /// Chunks that used a prior (a prototype-biased source or, with
+    /// `PRIOR=condition`, the prior as the action expert's condition).
     pub biased: usize,
     /// Chunks that read world K/V from the `world-expert` node.
     pub world_from_input: usize,
     dev: Device,
     /// `Some(lambda_p)` with `PRIOR=bias`.
     lambda_p: Option<f32>,
+    /// `PRIOR=condition`: the prior is an input of the action expert.
+    prior_condition: bool,
     action_norm: Option<Normalizer>,
     /// `WORLD=input`: world K/V come from the `world-expert` node instead of being computed here.
     world_input: bool,
@@ -82,6 +93,7 @@ impl FlowDenoiser {
             world_from_input: 0,
             dev,
             lambda_p: None,
+            prior_condition: false,
             action_norm: None,
             world_input: false,
             plans: BTreeMap::new(),
@@ -92,14 +104,42 @@ impl FlowDenoiser {
     /// Turns on prototype-biased flow with strength `lambda_p`; priors arrive
     /// in raw units and are normalised with the checkpoint's `stats.json`.
     pub fn with_prior(mut self, lambda_p: f32) -> anyhow::Result<Self> {
+        if self.run.policy.reads_prior() {
+            bail!(
+                "env PRIOR = bias: this checkpoint reads the prior as a condition (model.prior_condition); use PRIOR=condition"
+            );
+        }
+        self.load_action_norm()?;
+        self.lambda_p = Some(lambda_p);
+        Ok(self)
+    }
+
+    /// The prior as the action expert's condition (a checkpoint trained with
+    /// `stage2.prior_use: condition`); the flow source stays plain Gaussian.
+    pub fn with_prior_condition(mut self) -> anyhow::Result<Self> {
+        if !self.run.policy.reads_prior() {
+            bail!(
+                "env PRIOR = condition: this checkpoint has no prior input (train it with model.prior_condition: true and stage2.prior_use: condition)"
+            );
+        }
+        self.load_action_norm()?;
+        self.prior_condition = true;
+        Ok(self)
+    }
+
+    fn uses_prior(&self) -> bool {
+        self.lambda_p.is_some() || self.prior_condition
+    }
+
+    /// The checkpoint's action statistics: priors arrive in raw units.
+    fn load_action_norm(&mut self) -> anyhow::Result<()> {
         let path = self.run.dir.join(unimpa_model::run::files::STATS);
         let stats = unimpa_datasets::reader::read_stats_json(&path)?;
         let feature = &self.run.cfg.data.action;
         let s = stats.get(feature).with_context(|| format!("{}: no stats for '{feature}'", path.display()))?;
         let mode = if self.run.cfg.data.norm == "quantile" { NormMode::Quantile } else { NormMode::MeanStd };
         self.action_norm = Some(Normalizer::from_stats(feature, s, mode)?);
-        self.lambda_p = Some(lambda_p);
-        Ok(self)
+        Ok(())
     }
 
     /// World K/V from the `world-expert` node's `world` port (a UniMPA checkpoint only).
@@ -119,7 +159,8 @@ impl FlowDenoiser {
     }
 
     /// Euler integration from `x_1 = eps (+ lambda_p P_a)` reading `cache`
-    /// (prefix, plus world K/V for UniMPA) every step; `prior` normalised `[K * D]`.
+    /// (prefix, plus world K/V for UniMPA) every step; `prior` normalised `[K * D]`,
+    /// read as the action expert's condition with `PRIOR=condition`.
     fn denoise_from(
         &self,
         cache: &KvCache,
@@ -135,7 +176,11 @@ impl FlowDenoiser {
             x1.iter_mut().zip(p).for_each(|(x, p)| *x += l * p);
         }
         let noise = Tensor::from_vec(x1, (1, m.chunk, m.action_dim), &self.dev)?;
-        let a = self.run.policy.sample(cache, state, &noise)?;
+        let cond = match (prior, self.prior_condition) {
+            (Some(p), true) => Some(Tensor::from_slice(p, (1, m.chunk, m.action_dim), &self.dev)?),
+            _ => None,
+        };
+        let a = self.run.policy.sample_with_prior(cache, state, cond.as_ref(), &noise)?;
         let v = a.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|x| !x.is_finite()) {
             bail!("denoised chunk for episode {episode} step {step} is not finite; not sent");
@@ -144,15 +189,24 @@ impl FlowDenoiser {
     }
 
     fn complete(&self, p: &Plan) -> bool {
-        p.prefix.is_some() && (!self.world_input || p.world.is_some()) && (self.lambda_p.is_none() || p.prior.is_some())
+        p.prefix.is_some() && (!self.world_input || p.world.is_some()) && (!self.uses_prior() || p.prior.is_some())
     }
 
     /// Denoises one plan; a missing prior means plain noise, missing world K/V are computed here.
     fn emit(&mut self, key: (i64, i64), plan: Plan, out: &mut Outputs) -> anyhow::Result<()> {
         let Some((prefix, state, meta)) = plan.prefix else { return Ok(()) };
         let (e, t) = key;
-        if self.lambda_p.is_some() && plan.prior.is_none() {
+        let mut prior = plan.prior;
+        if self.lambda_p.is_some() && prior.is_none() {
             tracing::warn!(episode = e, step = t, "no prior came for this plan before the next one; denoising from plain noise");
+        }
+        if self.prior_condition && prior.is_none() {
+            tracing::warn!(
+                episode = e,
+                step = t,
+                "no prior came for this plan before the next one; conditioning on the zero prior"
+            );
+            prior = Some(self.zero_prior()?);
         }
         let cache = match (&plan.world, self.world_input) {
             (Some(w), _) => {
@@ -168,12 +222,23 @@ impl FlowDenoiser {
                 self.run.policy.world_step(&prefix)?.1
             }
         };
-        let v = self.denoise_from(&cache, &state, e, t, plan.prior.as_deref())?;
+        let v = self.denoise_from(&cache, &state, e, t, prior.as_deref())?;
         let m = &self.run.cfg.model;
         out.tensor("action_chunk", &TensorMsg::from_vec(&[m.chunk, m.action_dim], v)?, &meta)?;
         self.chunks += 1;
-        self.biased += usize::from(plan.prior.is_some());
+        self.biased += usize::from(prior.is_some());
         Ok(())
+    }
+
+    /// The normalised zero prior (raw zeros, the `action-prior`'s answer when retrieval fails).
+    fn zero_prior(&self) -> anyhow::Result<Vec<f32>> {
+        let norm = self.action_norm.as_ref().context("no action statistics loaded")?;
+        let m = &self.run.cfg.model;
+        let mut v = vec![0f32; m.chunk * m.action_dim];
+        for row in v.chunks_exact_mut(norm.dim()) {
+            norm.normalize(row);
+        }
+        Ok(v)
     }
 
     /// Stores a world/prior part for `key`, refusing parts of plans already denoised.
@@ -216,7 +281,7 @@ impl Operator for FlowDenoiser {
                 "prior",
                 PortSpec::tensor(DType::Float32, &[Dim::Sym("K".into()), Dim::Sym("D".into())])
                     .optional()
-                    .describe("action-prior's P_a (raw units, metadata episode/step); used with env PRIOR=bias"),
+                    .describe("action-prior's P_a (raw units, metadata episode/step); used with env PRIOR=bias or condition"),
             )
             .output(
                 "action_chunk",
@@ -238,7 +303,11 @@ impl Operator for FlowDenoiser {
                 }
                 me = me.with_prior(l)?;
             }
-            other => bail!("env PRIOR = {other:?}: expected off or bias"),
+            "condition" => me = me.with_prior_condition()?,
+            other => bail!("env PRIOR = {other:?}: expected off, bias or condition"),
+        }
+        if me.run.policy.reads_prior() && !me.prior_condition {
+            bail!("env PRIOR = off: this checkpoint reads the prior as a condition (model.prior_condition); use PRIOR=condition with an action-prior node");
         }
         match env("WORLD").unwrap_or_default().as_str() {
             "" | "local" => {}
@@ -288,11 +357,17 @@ impl Operator for FlowDenoiser {
             }
             ("prior", Payload::Tensor(tm)) => {
                 let key = ids(p, "prior")?;
-                let (Some(norm), Some(_)) = (&self.action_norm, self.lambda_p) else {
-                    bail!("port 'prior': a prior arrived but env PRIOR is not 'bias'; dropped");
+                let (Some(norm), true) = (&self.action_norm, self.uses_prior()) else {
+                    bail!("port 'prior': a prior arrived but env PRIOR is off; dropped");
                 };
-                if get_str(p, "prior", "variant")? == Some("condition-only") {
-                    bail!("port 'prior': variant condition-only needs a policy that reads P_a as a condition (a stage-2 UniMPA checkpoint); this checkpoint biases the source only — prior dropped");
+                match (get_str(p, "prior", "variant")?, self.prior_condition) {
+                    (Some("condition-only"), false) => bail!(
+                        "port 'prior': variant condition-only needs PRIOR=condition and a checkpoint that reads P_a as a condition (stage2.prior_use: condition); this one biases the source — prior dropped"
+                    ),
+                    (Some(v), true) if v != "condition-only" => bail!(
+                        "port 'prior': variant {v} biases the source, but this checkpoint reads P_a as a condition (PRIOR=condition): set the action-prior's VARIANT to condition-only — prior dropped"
+                    ),
+                    _ => {}
                 }
                 let mut v = tm.values::<f32>()?.into_owned();
                 if v.iter().any(|x| !x.is_finite()) {
@@ -342,6 +417,7 @@ mod tests {
             text: t.ids,
             text_valid: t.valid,
             state: Tensor::from_slice(&state, (1, 4), &Device::Cpu).unwrap(),
+            prior: None,
         };
         let cache = op.run.policy.prefix_cache(&obs).unwrap();
         let (mut store, mut valid) = (Vec::new(), Vec::new());
@@ -477,22 +553,101 @@ mod tests {
         assert_eq!((disp.op.chunks, disp.op.biased), (4, 3));
     }
 
+    /// A UniMPA-tiny run trained with `stage2.prior_use: condition` (model.prior_condition).
+    fn condition_run() -> tempfile::TempDir {
+        let d = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_train_config();
+        cfg.model = unimpa_model::PolicyConfig::preset("unimpa-tiny").unwrap();
+        cfg.model.prior_condition = true;
+        cfg.stage2 = Some(serde_yaml::from_str("{prior: priors.safetensors, prior_use: condition}").unwrap());
+        init_run(d.path(), &cfg, 3, &unit_stats_json(&[("observation.state", 4), ("action", 4)])).unwrap();
+        d
+    }
+
+    /// The env of a node on the run in `dir` (chunk 4) with one more key set.
+    fn env_with(dir: &std::path::Path, key: &'static str, value: &str) -> impl Fn(&str) -> Option<String> {
+        let (path, value) = (dir.to_string_lossy().to_string(), value.to_string());
+        move |k: &str| match k {
+            "CHECKPOINT" => Some(path.clone()),
+            "CHUNK" => Some("4".into()),
+            _ if k == key => Some(value.clone()),
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn condition_only_reads_the_prior_in_the_action_expert_from_a_plain_source() {
+        let d = condition_run();
+        // Such a checkpoint needs PRIOR=condition; a source-biasing checkpoint refuses it.
+        for bad in ["off", "bias"] {
+            let err = Dispatcher::<FlowDenoiser>::new(&env_with(d.path(), "PRIOR", bad)).err().unwrap().to_string();
+            assert!(err.contains("PRIOR") && err.contains("condition"), "{bad}: {err}");
+        }
+        let (_d2, plain_disp) = setup();
+        let err = Dispatcher::<FlowDenoiser>::new(&env_with(_d2.path(), "PRIOR", "condition")).err().unwrap().to_string();
+        assert!(err.contains("no prior input"), "{err}");
+        drop(plain_disp);
+
+        let mut disp = Dispatcher::<FlowDenoiser>::new(&env_with(d.path(), "PRIOR", "condition")).unwrap();
+        let (buf, p) = prefix_bytes(&disp.op, [0.1, 0.2, -0.3, 0.0]);
+        let prefix = || Arc::new(UInt8Array::from(buf.clone())) as arrow::array::ArrayRef;
+        let prior: Vec<f32> = (0..16).map(|i| (i as f32 - 8.0) * 0.2).collect();
+        let prior_msg = |step: i64, variant: &str| {
+            let mut m = TensorMsg::from_vec(&[4, 4], prior.clone()).unwrap().params();
+            m.insert("episode".into(), Parameter::Integer(2));
+            m.insert("step".into(), Parameter::Integer(step));
+            m.insert("variant".into(), Parameter::String(variant.into()));
+            m
+        };
+        let arr = |v: &[f32]| Arc::new(Float32Array::from(v.to_vec())) as arrow::array::ArrayRef;
+        // A biased-flow prior is refused (its source would be wrong for this checkpoint).
+        assert!(disp.handle("prior", arr(&prior), &prior_msg(7, "biased-flow")).is_empty());
+        assert_eq!(disp.counters.failed.values().sum::<u64>() + disp.counters.rejected.values().sum::<u64>(), 1);
+        assert!(disp.handle("prefix", prefix(), &p).is_empty(), "the plan waits for its prior");
+        let a = chunk_of(&disp.handle("prior", arr(&prior), &prior_msg(7, "condition-only")));
+        // The chunk is the Euler integration from plain eps with P_a as the condition.
+        let (cache, state) =
+            vlm_prefix::decode_prefix(&Bundle::decode("prefix", prefix(), &p).unwrap(), &disp.op.run.cfg.model, &Device::Cpu)
+                .unwrap();
+        let cache = disp.op.run.policy.world_step(&cache).unwrap().1;
+        let eps = Tensor::from_vec(Rng::derive(0, 2, 7).normals(16), (1, 4, 4), &Device::Cpu).unwrap();
+        let sample = |pr: &[f32]| {
+            let pt = Tensor::from_slice(pr, (1, 4, 4), &Device::Cpu).unwrap();
+            disp.op
+                .run
+                .policy
+                .sample_with_prior(&cache, &state, Some(&pt), &eps)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        };
+        let want = sample(&prior);
+        assert!(want.iter().zip(&a).all(|(x, y)| (x - y).abs() < 1e-5), "{want:?} vs {a:?}");
+        // The condition matters: the zero prior gives another chunk, and it is what a
+        // plan whose prior is late reads (unit stats: raw zeros stay zeros).
+        let zero = sample(&[0.0; 16]);
+        assert!(zero.iter().zip(&a).any(|(x, y)| (x - y).abs() > 1e-3), "the prior must move the chunk");
+        let mut p8 = p.clone();
+        p8.insert("step".into(), Parameter::Integer(8));
+        let mut p9 = p.clone();
+        p9.insert("step".into(), Parameter::Integer(9));
+        assert!(disp.handle("prefix", prefix(), &p8).is_empty());
+        let late = chunk_of(&disp.handle("prefix", prefix(), &p9));
+        let eps8 = Tensor::from_vec(Rng::derive(0, 2, 8).normals(16), (1, 4, 4), &Device::Cpu).unwrap();
+        let z = Tensor::zeros((1, 4, 4), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let want8 = disp.op.run.policy.sample_with_prior(&cache, &state, Some(&z), &eps8).unwrap();
+        let want8 = want8.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert!(want8.iter().zip(&late).all(|(x, y)| (x - y).abs() < 1e-5), "{want8:?} vs {late:?}");
+        assert_eq!((disp.op.chunks, disp.op.biased), (2, 2));
+    }
+
     /// A bundle output as the array a receiving node gets.
     fn raw(out: &[(String, Outgoing)]) -> (MetadataParameters, arrow::array::ArrayRef) {
         match &out[0].1 {
             Outgoing::Raw(m, b) => (m.clone(), Arc::new(UInt8Array::from(b.clone()))),
             Outgoing::Array(m, a) => (m.clone(), a.clone()),
-        }
-    }
-
-    fn unimpa_env(dir: &std::path::Path, world: &str) -> impl Fn(&str) -> Option<String> {
-        let path = dir.to_string_lossy().to_string();
-        let world = world.to_string();
-        move |k: &str| match k {
-            "CHECKPOINT" => Some(path.clone()),
-            "CHUNK" => Some("4".into()),
-            "WORLD" => Some(world.clone()),
-            _ => None,
         }
     }
 
@@ -502,8 +657,8 @@ mod tests {
         let mut cfg = tiny_train_config();
         cfg.model = unimpa_model::PolicyConfig::preset("unimpa-tiny").unwrap();
         init_run(d.path(), &cfg, 3, &unit_stats_json(&[("observation.state", 4), ("action", 4)])).unwrap();
-        let mut local = Dispatcher::<FlowDenoiser>::new(&unimpa_env(d.path(), "local")).unwrap();
-        let mut input = Dispatcher::<FlowDenoiser>::new(&unimpa_env(d.path(), "input")).unwrap();
+        let mut local = Dispatcher::<FlowDenoiser>::new(&env_with(d.path(), "WORLD", "local")).unwrap();
+        let mut input = Dispatcher::<FlowDenoiser>::new(&env_with(d.path(), "WORLD", "input")).unwrap();
         let path = d.path().to_string_lossy().to_string();
         let mut world =
             Dispatcher::<world_expert::WorldExpert>::new(&move |k: &str| (k == "CHECKPOINT").then(|| path.clone())).unwrap();
@@ -548,7 +703,7 @@ mod tests {
         // WORLD=input on a baseline checkpoint is a config error naming the key.
         let d2 = tempfile::tempdir().unwrap();
         init_run(d2.path(), &tiny_train_config(), 3, &unit_stats_json(&[("observation.state", 4), ("action", 4)])).unwrap();
-        let err = Dispatcher::<FlowDenoiser>::new(&unimpa_env(d2.path(), "input")).err().unwrap().to_string();
+        let err = Dispatcher::<FlowDenoiser>::new(&env_with(d2.path(), "WORLD", "input")).err().unwrap().to_string();
         assert!(err.contains("WORLD"), "{err}");
     }
 }

@@ -29,7 +29,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 use unimpa_datasets::{BatchSampler, LeRobotDataset, NormMode, Normalizer, SamplerConfig};
 use unimpa_model::preprocess::resize_rgb8;
-use unimpa_model::run::{files, TrainConfig};
+use unimpa_model::run::{files, PriorUse, TrainConfig};
 use unimpa_model::tokenizer::WordHashTokenizer;
 use unimpa_model::{train, Observation, Policy, Rng};
 
@@ -561,6 +561,7 @@ impl Learner {
             text,
             text_valid,
             state: Tensor::from_vec(state, (b, m.state_dim), dev)?,
+            prior: None,
         };
         Ok((
             obs,
@@ -575,12 +576,15 @@ impl Learner {
         let t = &self.cfg.train;
         let lr = train::lr_at(self.step, t.lr, t.warmup, t.steps, t.final_lr_ratio);
         let clip = (t.grad_clip > 0.0).then_some(t.grad_clip);
-        let (obs, actions, mut noise, rho) = self.tensors(raw)?;
+        let (mut obs, actions, mut noise, rho) = self.tensors(raw)?;
         let loss = match (&self.stage2, &self.cfg.stage2) {
             (Some(sd), Some(s2)) => {
                 let (future, prior) = self.stage2_tensors(sd, s2, raw)?;
-                if let Some(p) = prior {
-                    noise = (noise + (p * s2.lambda_p)?)?;
+                match (prior, s2.prior_use) {
+                    (Some(p), PriorUse::Bias) => noise = (noise + (p * s2.lambda_p)?)?,
+                    (Some(p), PriorUse::Condition) => obs.prior = Some(p),
+                    (None, PriorUse::Condition) => bail!("stage 2: prior_use condition, but no priors were attached"),
+                    (None, PriorUse::Bias) => {}
                 }
                 let t2 = self.policy.unimpa_terms(&obs, &actions, &noise, &rho, Some(&future))?;
                 let l_lat = t2.l_lat.context("stage 2: the model gave no latent prediction")?;

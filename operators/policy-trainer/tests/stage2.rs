@@ -70,6 +70,22 @@ fn stage2_trains_the_latent_head_and_uses_the_priors() {
     // And the run loads for inference with its World Expert.
     let run = unimpa_model::run::load_run(&a, &candle_core::Device::Cpu).unwrap();
     assert!(run.policy.has_world() && run.cfg.stage2.is_some());
+    assert!(!run.policy.reads_prior());
+    // "Prior as Condition Only": the same priors enter the action expert, the
+    // source stays plain; the run differs from both others, L_lat still
+    // falls, and the checkpoint keeps its prior input.
+    let c = tmp.path().join("c");
+    let cond = config(
+        &format!("stage2: {{lambda_lat: 1.0, horizon: 2, prior: {}, prior_use: condition}}\n", ppath.display()),
+        "unimpa-tiny, prior_condition: true",
+    )
+    .unwrap();
+    let mc = Trainer::new(cond, &ds, &c).unwrap().run(None).unwrap();
+    assert!(mc.iter().all(|x| x.l_act.is_some_and(f64::is_finite)));
+    assert!(mc[0].l_act != m[0].l_act && mc[0].l_act != mb[0].l_act);
+    assert!(mc[3].l_lat.unwrap() < 0.8 * mc[0].l_lat.unwrap());
+    let run = unimpa_model::run::load_run(&c, &candle_core::Device::Cpu).unwrap();
+    assert!(run.policy.reads_prior());
 }
 
 #[test]
@@ -78,6 +94,15 @@ fn misconfigured_stage2_is_refused() {
     assert!(e.contains("'stage2' needs a model with a World Expert"), "{e}");
     let e = config("stage2: {lambda_lat: -1.0}\n", "unimpa-tiny").unwrap_err().to_string();
     assert!(e.contains("lambda_lat"), "{e}");
+    // The prior as a condition needs both the model input and the priors, and vice versa.
+    let e = config("stage2: {prior: p.safetensors, prior_use: condition}\n", "unimpa-tiny").unwrap_err().to_string();
+    assert!(e.contains("'stage2.prior_use'") && e.contains("'model.prior_condition'"), "{e}");
+    let e = config("stage2: {prior_use: condition}\n", "unimpa-tiny, prior_condition: true").unwrap_err().to_string();
+    assert!(e.contains("'stage2.prior'"), "{e}");
+    let e = config("stage2: {prior: p.safetensors}\n", "unimpa-tiny, prior_condition: true").unwrap_err().to_string();
+    assert!(e.contains("'model.prior_condition'") && e.contains("condition"), "{e}");
+    let e = config("stage2: {prior_use: sideways}\n", "unimpa-tiny").unwrap_err().to_string();
+    assert!(e.contains("sideways") || e.contains("prior_use"), "{e}");
     let tmp = tempfile::tempdir().unwrap();
     let root = dataset(tmp.path());
     let ds = LeRobotDataset::open(&root).unwrap();

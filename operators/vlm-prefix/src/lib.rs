@@ -202,6 +202,7 @@ impl VlmPrefix {
             text: tk.ids,
             text_valid: tk.valid,
             state: Tensor::from_slice(&state, (1, m.state_dim), &self.dev)?,
+            prior: None,
         };
         Ok((self.run.policy.prefix_cache(&obs)?, state))
     }
