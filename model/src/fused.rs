@@ -12,6 +12,7 @@
 //! | [`gelu_tanh`] | `0.5 x (1 + tanh(c (x + 0.044715 x^3)))` | `dx = g gelu'(x)` |
 //! | [`geglu`] | `gelu_tanh(a) * b` (Gemma's MLP) | `da = g b gelu'(a)`, `db = g gelu(a)` |
 //! | [`softmax_last_dim`], [`masked_softmax`] | `softmax(x [+ mask])` | `dx = y (g - sum g y)` |
+//! | [`rope`] | `x cos + [-x2, x1] sin` (tables broadcast over heads) | `dx = g cos + rot^T(g sin)` |
 //! | [`adamw_update`] | in place, no allocation: the moments from g, then theta from m, v | (an optimizer step) |
 //!
 //! They run for contiguous f32 tensors on the CPU (every model of the project); any other
@@ -552,7 +553,7 @@ pub fn masked_softmax(x: &Tensor, mask: &Tensor) -> Result<Tensor> {
     if !fusable(&[x, mask]) || mask.rank() != x.rank() {
         return candle_nn::ops::softmax(&x.broadcast_add(mask)?, D::Minus1);
     }
-    x.contiguous()?.apply_op2(&mask.contiguous()?, Softmax)
+    copies::contiguous(x, "attention.scores")?.apply_op2(&copies::contiguous(mask, "attention.mask")?, Softmax)
 }
 
 /// The attention core `softmax(q k^T * scale + mask) v` for `q` [B, H, T, Dh], `k`, `v`
@@ -564,6 +565,145 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scal
         None => softmax_last_dim(&scores)?,
     };
     p.matmul(v)
+}
+
+// ---------------------------------------------------------------- RoPE
+
+/// Rotary position embedding over the last dim, rotating halves:
+/// `y = x * cos + rot(x) * sin`, `rot(x) = [-x2, x1]` (Gemma / openpi convention).
+/// `x` [B, H, T, Dh]; `cos`, `sin` [B or 1, 1, T, Dh] broadcast over the heads.
+struct Rope {
+    /// Backward: `dx = g * cos + rot^T(g * sin)` instead of the forward map.
+    transpose: bool,
+}
+
+/// Batch and head counts of `x` [B, H, T, Dh] against tables [Bc, 1, T, Dh] (Bc = 1 or B).
+fn rope_dims(x: &Layout, c: &Layout, op: &str) -> Result<(usize, usize, usize, usize, bool)> {
+    let (xd, cd) = (x.dims(), c.dims());
+    match (xd, cd) {
+        ([b, h, t, d], [bc, 1, tc, dc]) if t == tc && d == dc && d % 2 == 0 && (*bc == *b || *bc == 1) => {
+            Ok((*b, *h, *t, *d, *bc == 1))
+        }
+        _ => bail!("{op}: x {xd:?} must be [B, H, T, Dh] (Dh even) and cos/sin [B or 1, 1, T, Dh], got {cd:?}"),
+    }
+}
+
+impl CustomOp3 for Rope {
+    fn name(&self) -> &'static str {
+        if self.transpose {
+            "fused-rope-bwd"
+        } else {
+            "fused-rope"
+        }
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (b, h, t, d, shared) = rope_dims(l1, l2, op)?;
+        if l2.dims() != l3.dims() {
+            bail!("{op}: cos {:?} and sin {:?} differ", l2.dims(), l3.dims());
+        }
+        let (x, cos, sin) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
+        let half = d / 2;
+        let mut out = vec![0f32; x.len()];
+        for bi in 0..b {
+            let tb = if shared { 0 } else { bi * t * d };
+            for hi in 0..h {
+                let base = (bi * h + hi) * t * d;
+                for ti in 0..t {
+                    let (xr, yr) = (&x[base + ti * d..base + ti * d + d], &mut out[base + ti * d..base + ti * d + d]);
+                    let (c, s) = (&cos[tb + ti * d..tb + ti * d + d], &sin[tb + ti * d..tb + ti * d + d]);
+                    if self.transpose {
+                        // dx_j = g_j c_j + g_{j+h} s_{j+h} (j < h);  g_j c_j - g_{j-h} s_{j-h} (j >= h)
+                        for j in 0..half {
+                            yr[j] = xr[j] * c[j] + xr[j + half] * s[j + half];
+                            yr[j + half] = xr[j + half] * c[j + half] - xr[j] * s[j];
+                        }
+                    } else {
+                        for j in 0..half {
+                            yr[j] = xr[j] * c[j] - xr[j + half] * s[j];
+                            yr[j + half] = xr[j + half] * c[j + half] + xr[j] * s[j + half];
+                        }
+                    }
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        // The tables are constants of the positions: no gradient for them.
+        let dx = g.contiguous()?.apply_op3_no_bwd(cos, sin, &Rope { transpose: true })?;
+        Ok((Some(dx), None, None))
+    }
+}
+
+/// RoPE `x * cos + rot(x) * sin` in one pass (and one pass backward), `x` [B, H, T, Dh],
+/// tables [B or 1, 1, T, Dh] ([`crate::nn::Rope::tables`]).
+pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    if !fusable(&[x, cos, sin]) || x.rank() != 4 {
+        return reference::rope(x, cos, sin);
+    }
+    x.contiguous()?.apply_op3(&cos.contiguous()?, &sin.contiguous()?, Rope { transpose: false })
+}
+
+// ---------------------------------------------------------------- copies
+
+/// Contiguous copies at named sites of the attention (issue "CPU speed": no avoidable copies).
+///
+/// [`contiguous`](copies::contiguous) is `Tensor::contiguous` that, in debug builds, counts the
+/// calls that really copied (a non-contiguous input) per site and per thread; release builds
+/// count nothing. Tests read [`snapshot`](copies::snapshot) around one forward to check that the
+/// only copies are the head split and merge (a matmul cannot read a [B, T, H, Dh] view as
+/// [B, H, T, Dh]), and none at the K transpose, the K/V concatenation or the scores.
+pub mod copies {
+    use candle_core::{Result, Tensor};
+
+    #[cfg(debug_assertions)]
+    thread_local! {
+        static COUNTS: std::cell::RefCell<std::collections::BTreeMap<&'static str, usize>> =
+            const { std::cell::RefCell::new(std::collections::BTreeMap::new()) };
+    }
+
+    /// `t.contiguous()`, counting a real copy under `site` (debug builds).
+    pub fn contiguous(t: &Tensor, site: &'static str) -> Result<Tensor> {
+        #[cfg(debug_assertions)]
+        if !t.is_contiguous() {
+            COUNTS.with(|c| *c.borrow_mut().entry(site).or_default() += 1);
+        }
+        #[cfg(not(debug_assertions))]
+        let _ = site;
+        t.contiguous()
+    }
+
+    /// Copies counted on this thread since the last [`reset`] (always empty in release builds).
+    pub fn snapshot() -> std::collections::BTreeMap<&'static str, usize> {
+        #[cfg(debug_assertions)]
+        return COUNTS.with(|c| c.borrow().clone());
+        #[cfg(not(debug_assertions))]
+        std::collections::BTreeMap::new()
+    }
+
+    pub fn reset() {
+        #[cfg(debug_assertions)]
+        COUNTS.with(|c| c.borrow_mut().clear());
+    }
+
+    /// Whether this build counts (debug assertions on).
+    pub const COUNTING: bool = cfg!(debug_assertions);
 }
 
 // ---------------------------------------------------------------- AdamW
@@ -692,6 +832,15 @@ pub mod reference {
         let xc = x.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
         xc.broadcast_div(&(var + eps)?.sqrt()?)?.broadcast_mul(w)?.broadcast_add(b)
+    }
+
+    /// RoPE as primitive ops: `x * cos + [-x2, x1] * sin`.
+    pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+        let half = x.dim(D::Minus1)? / 2;
+        let x1 = x.narrow(D::Minus1, 0, half)?;
+        let x2 = x.narrow(D::Minus1, half, half)?;
+        let rot = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
+        x.broadcast_mul(cos)? + rot.broadcast_mul(sin)?
     }
 
     pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {

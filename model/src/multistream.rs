@@ -13,6 +13,7 @@
 //! passes the same prefix cache to all 10 Euler steps.
 
 use crate::config::GemmaConfig;
+use crate::fused::copies;
 use crate::nn::{gated_residual, linear, GeGlu, Norm, Rope};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
@@ -280,8 +281,9 @@ impl MultiStream {
                 let t = lens[i];
                 let (y, gate) = layer.input_layernorm.forward(&xs[i], s.cond.as_ref())?;
                 let (cos, sin) = &ropes[i];
+                // [B, T, n * Dh] -> [B, n, T, Dh]: the one copy per projection a batched matmul needs.
                 let heads = |p: &Linear, n: usize| -> Result<Tensor> {
-                    p.forward(&y)?.reshape((b, t, n, dh))?.transpose(1, 2)?.contiguous()
+                    copies::contiguous(&p.forward(&y)?.reshape((b, t, n, dh))?.transpose(1, 2)?, "attention.split_heads")
                 };
                 let k = Rope::apply(&heads(&layer.k_proj, hkv)?, cos, sin)?;
                 ks.push(k);
@@ -292,14 +294,16 @@ impl MultiStream {
                 });
                 gates.push(gate);
             }
-            let k_all = Tensor::cat(&ks, 2)?.contiguous()?; // [B, Hkv, T_all, Dh]
-            let v_all = Tensor::cat(&vs, 2)?.contiguous()?;
+            // cat writes a fresh contiguous tensor: these count no copy.
+            let k_all = copies::contiguous(&Tensor::cat(&ks, 2)?, "attention.kv_cat")?; // [B, Hkv, T_all, Dh]
+            let v_all = copies::contiguous(&Tensor::cat(&vs, 2)?, "attention.kv_cat")?;
             {
                 let k_new = k_all.narrow(2, t_cache, t_all - t_cache)?;
                 let v_new = v_all.narrow(2, t_cache, t_all - t_cache)?;
                 new_kv.push((k_new, v_new));
             }
-            let k_t = k_all.transpose(2, 3)?.contiguous()?; // [B, Hkv, Dh, T_all]
+            // K^T as a strided view: gemm reads the column-major rhs directly, no copy.
+            let k_t = k_all.transpose(2, 3)?; // [B, Hkv, Dh, T_all]
             for i in 0..inputs.len() {
                 let Some(q) = qs[i].take() else {
                     alive[i] = false;
@@ -312,7 +316,8 @@ impl MultiStream {
                 let qg = (q * scale)?.reshape((b, hkv, rep * t, dh))?;
                 let scores = qg.matmul(&k_t)?.reshape((b, h, t, t_all))?;
                 let p = crate::fused::masked_softmax(&scores, &masks[i])?.reshape((b, hkv, rep * t, t_all))?;
-                let att = p.matmul(&v_all)?.reshape((b, h, t, dh))?.transpose(1, 2)?.reshape((b, t, h * dh))?;
+                let att = p.matmul(&v_all)?.reshape((b, h, t, dh))?.transpose(1, 2)?;
+                let att = copies::contiguous(&att, "attention.merge_heads")?.reshape((b, t, h * dh))?;
                 let Some((o_proj, post_norm, mlp)) = &layer.post else {
                     alive[i] = false;
                     continue;

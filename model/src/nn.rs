@@ -206,11 +206,7 @@ impl Rope {
 
     /// `x` [B, H, T, Dh] -> rotated.
     pub fn apply(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-        let half = x.dim(D::Minus1)? / 2;
-        let x1 = x.narrow(D::Minus1, 0, half)?;
-        let x2 = x.narrow(D::Minus1, half, half)?;
-        let rot = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
-        x.broadcast_mul(cos)? + rot.broadcast_mul(sin)?
+        crate::fused::rope(x, cos, sin)
     }
 }
 

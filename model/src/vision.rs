@@ -92,7 +92,7 @@ impl VisionTower {
             let split =
                 |lin: &Linear| -> Result<Tensor> { lin.forward(&y)?.reshape((n, t, heads, dh))?.transpose(1, 2)?.contiguous() };
             let (q, k, v) = (split(&l.q_proj)?, split(&l.k_proj)?, split(&l.v_proj)?);
-            let att = crate::fused::softmax_last_dim(&(q * scale)?.matmul(&k.t()?.contiguous()?)?)?;
+            let att = crate::fused::softmax_last_dim(&(q * scale)?.matmul(&k.t()?)?)?;
             let o = att.matmul(&v)?.transpose(1, 2)?.reshape((n, t, w))?;
             x = (x + l.out_proj.forward(&o)?)?;
             let y = l.layer_norm2.forward(&x)?;

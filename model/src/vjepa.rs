@@ -272,7 +272,7 @@ impl RopeAttention {
         let q = rope.apply(&split(&self.query)?.contiguous()?)?;
         let k = rope.apply(&split(&self.key)?.contiguous()?)?;
         let v = split(&self.value)?.contiguous()?;
-        let scores = (q.matmul(&k.t()?.contiguous()?)? * (dh as f64).powf(-0.5))?;
+        let scores = (q.matmul(&k.t()?)? * (dh as f64).powf(-0.5))?;
         let att = crate::fused::softmax_last_dim(&scores)?;
         let o = att.matmul(&v)?.transpose(1, 2)?.reshape((b, n, w))?;
         self.proj.forward(&o)

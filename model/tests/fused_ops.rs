@@ -244,3 +244,21 @@ fn fused_adamw_equals_the_tensor_op_update() {
 fn g_t() -> Tensor {
     tensor(&[9, 12], 41, 0.5)
 }
+
+#[test]
+fn rope_matches_the_composition_and_finite_differences() {
+    // The real tables (positions per batch row, [B, 1, T, Dh]) and arbitrary ones shared
+    // over the batch ([1, 1, T, Dh]; the kernel must not rely on the duplicated halves).
+    let rope = unimpa_model::nn::Rope::new(16, 64, 10_000.0, &Device::Cpu).unwrap();
+    let pos: Vec<u32> = (0..2 * 5).map(|i| (i * 7 % 60) as u32).collect();
+    let (cos, sin) = rope.tables(&pos, 2, 5).unwrap();
+    let x = tensor(&[2, 3, 5, 16], 21, 2.0);
+    for (name, c, s) in
+        [("rope", cos, sin), ("rope shared tables", tensor(&[1, 1, 5, 16], 22, 1.0), tensor(&[1, 1, 5, 16], 23, 1.0))]
+    {
+        check(name, &[x.clone()], |t| fused::rope(&t[0], &c, &s).unwrap(), |t| reference::rope(&t[0], &c, &s).unwrap());
+    }
+    // Mismatched tables are an error naming the shapes.
+    let e = fused::rope(&x, &tensor(&[2, 1, 4, 16], 1, 1.0), &tensor(&[2, 1, 4, 16], 2, 1.0)).unwrap_err().to_string();
+    assert!(e.contains("fused-rope") && e.contains("[2, 1, 4, 16]"), "{e}");
+}

@@ -513,3 +513,39 @@ fn prior_condition_enters_the_action_expert_only() {
     let e = plain.forward_full(&o1, &x, &rho).unwrap_err().to_string();
     assert!(e.contains("no prior input"), "{e}");
 }
+
+/// The attention makes no avoidable contiguous copies (counted in debug builds): per layer and
+/// stream only the head split of Q, K and V and the head merge of the output copy; the K
+/// transpose, the K/V concatenation, the scores and the mask never do.
+#[test]
+fn attention_copies_only_to_split_and_merge_heads() {
+    use unimpa_model::fused::copies;
+    if !copies::COUNTING {
+        return; // release builds count nothing
+    }
+    // Two K/V heads, so the K/V head split is a real transpose ([B, T, 1, Dh] is already [B, 1, T, Dh]).
+    let mut cfg = PolicyConfig::preset("tiny").unwrap();
+    cfg.backbone.num_kv_heads = 2;
+    cfg.action_expert.num_kv_heads = 2;
+    let l = cfg.backbone.depth;
+    let (_vm, p) = build(&cfg, 41);
+    let o = obs(&cfg, 2, 42);
+    copies::reset();
+    let cache = p.prefix_cache(&o).unwrap();
+    let prefix = copies::snapshot();
+    copies::reset();
+    let x = randn((2, cfg.chunk, cfg.action_dim), 43);
+    let rho = Tensor::new(&[0.2f32, 0.6], &Device::Cpu).unwrap();
+    p.velocity(&cache, &o.state, &x, &rho).unwrap();
+    let suffix = copies::snapshot();
+    let get = |m: &std::collections::BTreeMap<&str, usize>, k: &str| m.get(k).copied().unwrap_or(0);
+    // Prefix: the backbone's last layer only makes K/V (no Q, no output).
+    assert_eq!(get(&prefix, "attention.split_heads"), 3 * l - 1, "{prefix:?}");
+    assert_eq!(get(&prefix, "attention.merge_heads"), l - 1, "{prefix:?}");
+    // Suffix on the cache: Q, K, V and the output at every layer of the action expert.
+    assert_eq!(get(&suffix, "attention.split_heads"), 3 * l, "{suffix:?}");
+    assert_eq!(get(&suffix, "attention.merge_heads"), l, "{suffix:?}");
+    for m in [&prefix, &suffix] {
+        assert_eq!(m.len(), 2, "copies outside the head split/merge: {m:?}");
+    }
+}
