@@ -8,7 +8,9 @@
 //!   `denoise_steps` Euler steps of the action expert reading the cache.
 //!
 //! With `--reference FILE` (the JSON `benches/pytorch_reference.py` writes for the same preset)
-//! the table gets a column "vs PyTorch" (> 1: we are faster).
+//! the table gets a column "vs PyTorch" (> 1: we are faster). `--export DIR` writes the bench's
+//! weights, inputs and the numbers they give here (losses, gradient norm, one inference chunk), so
+//! the PyTorch reference can show it computes the same network (`--parity DIR`) before it is timed.
 
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
@@ -25,6 +27,7 @@ pub struct BenchModelArgs {
     pub reps: usize,
     pub reference: Option<PathBuf>,
     pub json: Option<PathBuf>,
+    pub export: Option<PathBuf>,
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -74,6 +77,66 @@ fn inputs(cfg: &PolicyConfig, b: usize, rng: &mut Rng) -> anyhow::Result<Inputs>
     })
 }
 
+/// Parity data for `benches/pytorch_reference.py --parity DIR`: `weights.safetensors` (every
+/// variable, checkpoint names), `inputs.safetensors` and `expected.json` (L_act, L_lat, their
+/// sum, the gradient norm of the sum, and the inference chunk of sample 0), all from this build.
+fn export(
+    dir: &std::path::Path,
+    cfg: &PolicyConfig,
+    vm: &VarMap,
+    policy: &Policy,
+    opt: &train::AdamW,
+    x: &Inputs,
+) -> anyhow::Result<()> {
+    use std::collections::HashMap;
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let w: Vec<(String, Tensor)> = train::sorted_vars(vm).into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect();
+    let meta = HashMap::from([("preset".to_string(), cfg.preset.clone())]);
+    train::save_safetensors(&dir.join("weights.safetensors"), &w, meta.clone())?;
+    let b = x.obs.batch()?;
+    let l = cfg.max_text_tokens;
+    let ids: Vec<i64> = x.obs.text.iter().map(|&t| i64::from(t)).collect();
+    let valid: Vec<u8> = x.obs.text_valid.iter().map(|&v| u8::from(v)).collect();
+    let mut t = vec![
+        ("images".to_string(), x.obs.images.clone()),
+        ("text".to_string(), Tensor::from_vec(ids, (b, l), &Device::Cpu)?),
+        ("text_valid".to_string(), Tensor::from_vec(valid, (b, l), &Device::Cpu)?),
+        ("state".to_string(), x.obs.state.clone()),
+        ("actions".to_string(), x.actions.clone()),
+        ("noise".to_string(), x.noise.clone()),
+        ("rho".to_string(), x.rho.clone()),
+    ];
+    if let Some(f) = &x.future {
+        t.push(("future".to_string(), f.clone()));
+    }
+    train::save_safetensors(&dir.join("inputs.safetensors"), &t, meta)?;
+    let (l_act, l_lat) = policy.unimpa_loss(&x.obs, &x.actions, &x.noise, &x.rho, x.future.as_ref())?;
+    let loss = match &l_lat {
+        Some(l) => (&l_act + l)?,
+        None => l_act.clone(),
+    };
+    let grad_norm = opt.grad_norm(&loss.backward()?)?;
+    let one = Observation {
+        images: x.obs.images.narrow(0, 0, 1)?,
+        text: x.obs.text[..l].to_vec(),
+        text_valid: x.obs.text_valid[..l].to_vec(),
+        state: x.obs.state.narrow(0, 0, 1)?,
+        prior: None,
+    };
+    let chunk = policy.sample(&policy.plan_cache(&one)?, &one.state, &x.noise.narrow(0, 0, 1)?)?;
+    let scalar = |t: &Tensor| t.to_scalar::<f32>().map(f64::from);
+    let doc = json!({
+        "preset": cfg.preset, "batch": b,
+        "l_act": scalar(&l_act)?, "l_lat": l_lat.as_ref().map(scalar).transpose()?, "loss": scalar(&loss)?,
+        "grad_norm": grad_norm, "chunk0": chunk.flatten_all()?.to_vec1::<f32>()?,
+        "fused_kernels": fused::enabled(),
+    });
+    let p = dir.join("expected.json");
+    std::fs::write(&p, serde_json::to_string_pretty(&doc)?).with_context(|| format!("writing {}", p.display()))?;
+    println!("wrote {} (weights, inputs, expected: loss {:.6}, grad norm {grad_norm:.6})", dir.display(), scalar(&loss)?);
+    Ok(())
+}
+
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
     v[v.len() / 2]
@@ -97,7 +160,7 @@ pub fn machine() -> serde_json::Value {
         "matmul_threads": candle_core::utils::get_num_threads(),
         "elementwise_threads": std::env::var("CANDLE_NUM_THREADS").unwrap_or_else(|_| "default (all cores)".into()),
         "simd": simd,
-        "allocator": "mimalloc",
+        "allocator": format!("mimalloc (purge delay {} ms)", unimpa_msg::allocator_purge_delay()),
     })
 }
 
@@ -110,6 +173,9 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
     let b = if kind == Kind::Infer { 1 } else { a.batch };
     let x = inputs(&cfg, b, &mut rng)?;
     let mut opt = train::AdamW::new(&vm, 0.9, 0.95, 1e-8, 1e-4)?;
+    if let Some(dir) = &a.export {
+        return export(dir, &cfg, &vm, &policy, &opt, &x);
+    }
     // One timed run: total ms and its phases (train: forward, backward, optimizer).
     let mut once = |fused_on: bool| -> anyhow::Result<(f64, [f64; 3])> {
         fused::set_enabled(fused_on);

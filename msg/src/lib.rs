@@ -30,17 +30,56 @@ pub use dora_node_api::{MetadataParameters, Parameter};
 #[doc(hidden)]
 pub use mimalloc as __mimalloc;
 
-/// CPU thread settings for every unimpa process, applied at start unless the user set them:
-/// `CANDLE_NUM_THREADS=1`. candle 0.11 runs large elementwise ops on a barrier pool whose
-/// threads spin while they wait; on 2 cores shared with other processes (a dora graph has six
-/// operators, training shares the machine with the sim) that spin was ~40% of a training step
-/// (`perf`, README "CPU speed"), and one candle thread made the step ~1.45x faster. Matrix products
-/// keep their own (rayon) pool of all cores. Call before any tensor work (first thing in `main`).
+/// CPU settings for every unimpa process, applied at start unless the user set them:
+///
+/// - `CANDLE_NUM_THREADS=1`. candle 0.11 runs large elementwise ops on a barrier pool whose
+///   threads spin while they wait; on 2 cores shared with other processes (a dora graph has six
+///   operators, training shares the machine with the sim) that spin was ~40% of a training step
+///   (`perf`, README "CPU speed"), and one candle thread made the step ~1.45x faster. Matrix
+///   products keep their own (rayon) pool of all cores.
+/// - mimalloc's `purge_delay = -1` (`MIMALLOC_PURGE_DELAY`): by default mimalloc hands freed
+///   pages back to the OS (v3: 1 s after they empty; arenas and segments on their own clocks), and candle frees and re-allocates every
+///   activation each step, so the next step faults the pages in again and the kernel zeroes
+///   them (`clear_page_erms` was a third of a training step under `perf`). Kept, the pages are
+///   reused; the process keeps its peak memory instead.
+///
+/// Call before any tensor work (first thing in `main`).
 pub fn init_cpu_threads() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // SAFETY (edition 2021: a safe call): at the start of main, before threads exist.
         std::env::set_var("CANDLE_NUM_THREADS", "1");
     }
+    if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
+        allocator::keep_freed_pages();
+    }
+}
+
+mod allocator {
+    /// `mi_option_purge_delay` in mimalloc's `mi_option_e` (the same index in its v2 and v3 headers).
+    const MI_OPTION_PURGE_DELAY: std::os::raw::c_int = 15;
+
+    extern "C" {
+        // mimalloc's C API (statically linked through the `mimalloc` crate).
+        fn mi_option_set(option: std::os::raw::c_int, value: std::os::raw::c_long);
+        fn mi_option_get(option: std::os::raw::c_int) -> std::os::raw::c_long;
+    }
+
+    /// Never purge freed pages (`purge_delay = -1`).
+    pub fn keep_freed_pages() {
+        // SAFETY: plain option setters of the linked allocator; any value is valid for this option.
+        unsafe { mi_option_set(MI_OPTION_PURGE_DELAY, -1) }
+    }
+
+    /// The current purge delay in ms (-1: never).
+    pub fn purge_delay() -> i64 {
+        // SAFETY: a plain option getter.
+        i64::from(unsafe { mi_option_get(MI_OPTION_PURGE_DELAY) })
+    }
+}
+
+/// mimalloc's purge delay in ms (-1: freed pages are kept), as [`init_cpu_threads`] left it.
+pub fn allocator_purge_delay() -> i64 {
+    allocator::purge_delay()
 }
 
 /// Makes mimalloc the global allocator of the binary that invokes it (one line at the top of
