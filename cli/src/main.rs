@@ -380,6 +380,9 @@ enum BenchCmd {
         reference: Option<PathBuf>,
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Write the weights, inputs and expected numbers for `benches/pytorch_reference.py --parity DIR`, then exit.
+        #[arg(long)]
+        export: Option<PathBuf>,
     },
     /// One plan at batch 1 (prefix + World Expert + Euler steps), fused kernels vs composed ops.
     Infer {
@@ -581,12 +584,12 @@ fn main() -> anyhow::Result<()> {
             unimpa::future::future(&run, &data, episode, rows, &out)
         }
         Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
-        Cmd::Bench { cmd: BenchCmd::TrainStep { preset, batch, reps, reference, json } } => {
-            let a = bench_model::BenchModelArgs { preset, batch, reps, reference, json };
+        Cmd::Bench { cmd: BenchCmd::TrainStep { preset, batch, reps, reference, json, export } } => {
+            let a = bench_model::BenchModelArgs { preset, batch, reps, reference, json, export };
             bench_model::run(bench_model::Kind::TrainStep, &a)
         }
         Cmd::Bench { cmd: BenchCmd::Infer { preset, reps, reference, json } } => {
-            let a = bench_model::BenchModelArgs { preset, batch: 1, reps, reference, json };
+            let a = bench_model::BenchModelArgs { preset, batch: 1, reps, reference, json, export: None };
             bench_model::run(bench_model::Kind::Infer, &a)
         }
         Cmd::Bench { cmd: BenchCmd::Step { graph, checkpoint, task, episodes, max_steps, json, set } } => {
