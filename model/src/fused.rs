@@ -72,10 +72,19 @@ fn fusable(ts: &[&Tensor]) -> bool {
     enabled() && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
 }
 
+/// `tanh(u) = 1 - 2 / (exp(2u) + 1)`: one `expf` instead of glibc's `tanhf` (which goes through
+/// `expm1f`; the two were ~13% of a training step under `perf`). Saturates exactly to +-1 and
+/// keeps NaN; the absolute error is ~1e-7 (near 0 relative accuracy is lost, but GELU only uses
+/// `1 + tanh` and `1 - tanh^2`, where it is absolute error that counts).
+#[inline]
+fn tanh_via_exp(u: f32) -> f32 {
+    1.0 - 2.0 / ((2.0 * u).exp() + 1.0)
+}
+
 #[inline]
 fn gelu_and_grad(x: f32) -> (f32, f32) {
     let x2 = x * x;
-    let t = (GELU_C * x * (1.0 + GELU_A * x2)).tanh();
+    let t = tanh_via_exp(GELU_C * x * (1.0 + GELU_A * x2));
     let y = 0.5 * x * (1.0 + t);
     let dy = 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * GELU_C * (1.0 + 3.0 * GELU_A * x2);
     (y, dy)

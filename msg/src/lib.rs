@@ -42,12 +42,21 @@ pub use mimalloc as __mimalloc;
 ///   activation each step, so the next step faults the pages in again and the kernel zeroes
 ///   them (`clear_page_erms` was a third of a training step under `perf`). Kept, the pages are
 ///   reused; the process keeps its peak memory instead.
+/// - `RAYON_NUM_THREADS` = the matmul thread count candle picks (the physical cores): without
+///   it, candle 0.11 works that count out again for every matrix product, parsing
+///   `/proc/cpuinfo` each time (`num_cpus::get_physical`); under `perf` that was ~25% of one
+///   inference plan. The count is the same, read once.
 ///
 /// Call before any tensor work (first thing in `main`).
 pub fn init_cpu_threads() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
         // SAFETY (edition 2021: a safe call): at the start of main, before threads exist.
         std::env::set_var("CANDLE_NUM_THREADS", "1");
+    }
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        let n = candle_core::utils::get_num_threads();
+        // SAFETY: as above.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
     }
     if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
         allocator::keep_freed_pages();
