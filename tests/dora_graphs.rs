@@ -659,7 +659,7 @@ fn every_ablation_row_runs_end_to_end_at_tiny_and_resumes() {
     // Everything is done: the second invocation runs no step.
     let second = run(&[]);
     assert!(!second.contains("== unimpa "), "{second}");
-    assert_eq!(second.matches("done before").count(), 19 + 5, "{second}");
+    assert_eq!(second.matches("done before").count(), 20 + 5, "{second}");
     // A lost result: only that run's training (already at its last step) and loop run again.
     let victim =
         std::fs::read_dir(results.join("work/tiny/runs")).unwrap().next().unwrap().unwrap().path().join("seed0/eval.json");
@@ -674,7 +674,8 @@ fn every_ablation_row_runs_end_to_end_at_tiny_and_resumes() {
         assert!(md.contains(&format!("## {t}")), "{md}");
         assert!(work.path().join(format!("report/figures/{t}.png")).is_file());
     }
-    assert!(md.contains("| NN Action Copy |") && md.contains("not run: ") && md.contains("| 94.6 |"), "{md}");
+    assert!(md.contains("| NN Action Copy |") && md.contains("| Prior as Condition Only |") && md.contains("| 94.6 |"), "{md}");
+    assert!(!md.contains("not run: "), "every row runs: {md}");
 }
 
 /// The robot-side Python (openpi-client + Meta-World, numpy < 2 as openpi-client pins it),
