@@ -32,6 +32,8 @@ pub mod fused;
 pub mod jepa;
 pub mod mamba;
 pub mod memory;
+#[cfg(feature = "mkl")]
+mod mkl_shim;
 pub mod multistream;
 pub mod nn;
 pub mod pixel;
