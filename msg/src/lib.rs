@@ -88,9 +88,7 @@ mod allocator {
 }
 
 /// mimalloc's purge delay in ms (-1: freed pages are kept), as [`init_cpu_threads`] left it.
-pub fn allocator_purge_delay() -> i64 {
-    allocator::purge_delay()
-}
+pub use allocator::purge_delay as allocator_purge_delay;
 
 /// Makes mimalloc the global allocator of the binary that invokes it (one line at the top of
 /// every unimpa `main.rs`). candle allocates a fresh buffer for nearly every tensor; with the

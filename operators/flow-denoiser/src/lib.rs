@@ -230,15 +230,19 @@ impl FlowDenoiser {
         Ok(())
     }
 
-    /// The normalised zero prior (raw zeros, the `action-prior`'s answer when retrieval fails).
-    fn zero_prior(&self) -> anyhow::Result<Vec<f32>> {
+    /// A prior in raw action units, normalised with the checkpoint's statistics.
+    fn normalise_prior(&self, mut v: Vec<f32>) -> anyhow::Result<Vec<f32>> {
         let norm = self.action_norm.as_ref().context("no action statistics loaded")?;
-        let m = &self.run.cfg.model;
-        let mut v = vec![0f32; m.chunk * m.action_dim];
         for row in v.chunks_exact_mut(norm.dim()) {
             norm.normalize(row);
         }
         Ok(v)
+    }
+
+    /// The normalised zero prior (raw zeros, the `action-prior`'s answer when retrieval fails).
+    fn zero_prior(&self) -> anyhow::Result<Vec<f32>> {
+        let m = &self.run.cfg.model;
+        self.normalise_prior(vec![0f32; m.chunk * m.action_dim])
     }
 
     /// Stores a world/prior part for `key`, refusing parts of plans already denoised.
@@ -357,9 +361,9 @@ impl Operator for FlowDenoiser {
             }
             ("prior", Payload::Tensor(tm)) => {
                 let key = ids(p, "prior")?;
-                let (Some(norm), true) = (&self.action_norm, self.uses_prior()) else {
+                if !self.uses_prior() {
                     bail!("port 'prior': a prior arrived but env PRIOR is off; dropped");
-                };
+                }
                 match (get_str(p, "prior", "variant")?, self.prior_condition) {
                     (Some("condition-only"), false) => bail!(
                         "port 'prior': variant condition-only needs PRIOR=condition and a checkpoint that reads P_a as a condition (stage2.prior_use: condition); this one biases the source — prior dropped"
@@ -369,13 +373,11 @@ impl Operator for FlowDenoiser {
                     ),
                     _ => {}
                 }
-                let mut v = tm.values::<f32>()?.into_owned();
+                let v = tm.values::<f32>()?.into_owned();
                 if v.iter().any(|x| !x.is_finite()) {
                     bail!("port 'prior': non-finite values for episode {} step {}; dropped", key.0, key.1);
                 }
-                for row in v.chunks_exact_mut(norm.dim()) {
-                    norm.normalize(row);
-                }
+                let v = self.normalise_prior(v)?;
                 self.part("prior", key)?.prior = Some(v);
                 self.try_complete(key, out)
             }
