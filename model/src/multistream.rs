@@ -294,9 +294,9 @@ impl MultiStream {
                 });
                 gates.push(gate);
             }
-            // cat writes a fresh contiguous tensor: these count no copy.
-            let k_all = copies::contiguous(&Tensor::cat(&ks, 2)?, "attention.kv_cat")?; // [B, Hkv, T_all, Dh]
-            let v_all = copies::contiguous(&Tensor::cat(&vs, 2)?, "attention.kv_cat")?;
+            // cat writes a fresh contiguous tensor: no further copy.
+            let k_all = Tensor::cat(&ks, 2)?; // [B, Hkv, T_all, Dh]
+            let v_all = Tensor::cat(&vs, 2)?;
             {
                 let k_new = k_all.narrow(2, t_cache, t_all - t_cache)?;
                 let v_new = v_all.narrow(2, t_cache, t_all - t_cache)?;
