@@ -673,46 +673,41 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 
 /// Contiguous copies at named sites of the attention (issue "CPU speed": no avoidable copies).
 ///
-/// [`contiguous`](copies::contiguous) is `Tensor::contiguous` that, in debug builds, counts the
-/// calls that really copied (a non-contiguous input) per site and per thread; release builds
-/// count nothing. Tests read [`snapshot`](copies::snapshot) around one forward to check that the
-/// only copies are the head split and merge (a matmul cannot read a [B, T, H, Dh] view as
-/// [B, H, T, Dh]), and none at the K transpose, the K/V concatenation or the scores.
+/// [`contiguous`](copies::contiguous) is `Tensor::contiguous` that counts the calls that really
+/// copied (a non-contiguous input) per site and per thread. Counting costs one thread-local map
+/// update per real copy (the copy itself costs far more), so every build counts: the tests and
+/// the graphs run the same build. Tests read [`snapshot`](copies::snapshot) around one forward to
+/// check that the only copies are the head split and merge (a matmul cannot read a
+/// [B, T, H, Dh] view as [B, H, T, Dh]), and none at the K transpose, the K/V concatenation or
+/// the scores.
 pub mod copies {
     use candle_core::{Result, Tensor};
 
-    #[cfg(debug_assertions)]
     thread_local! {
         static COUNTS: std::cell::RefCell<std::collections::BTreeMap<&'static str, usize>> =
             const { std::cell::RefCell::new(std::collections::BTreeMap::new()) };
     }
 
-    /// `t.contiguous()`, counting a real copy under `site` (debug builds).
+    /// `t.contiguous()`, counting a real copy under `site`.
     pub fn contiguous(t: &Tensor, site: &'static str) -> Result<Tensor> {
-        #[cfg(debug_assertions)]
         if !t.is_contiguous() {
             COUNTS.with(|c| *c.borrow_mut().entry(site).or_default() += 1);
         }
-        #[cfg(not(debug_assertions))]
-        let _ = site;
         t.contiguous()
     }
 
-    /// Copies counted on this thread since the last [`reset`] (always empty in release builds).
+    /// Copies counted on this thread since the last [`reset`].
     pub fn snapshot() -> std::collections::BTreeMap<&'static str, usize> {
-        #[cfg(debug_assertions)]
-        return COUNTS.with(|c| c.borrow().clone());
-        #[cfg(not(debug_assertions))]
-        std::collections::BTreeMap::new()
+        COUNTS.with(|c| c.borrow().clone())
     }
 
     pub fn reset() {
-        #[cfg(debug_assertions)]
         COUNTS.with(|c| c.borrow_mut().clear());
     }
 
-    /// Whether this build counts (debug assertions on).
-    pub const COUNTING: bool = cfg!(debug_assertions);
+    /// Whether this build counts (always, since the dev profile builds the model without debug
+    /// assertions).
+    pub const COUNTING: bool = true;
 }
 
 // ---------------------------------------------------------------- AdamW
@@ -812,6 +807,16 @@ pub fn adamw_update(theta: &Tensor, grad: &Tensor, m: &Tensor, v: &Tensor, step:
     m.inplace_op2(&g, &Moment { keep: step.beta1 as f32, scale: ((1.0 - step.beta1) * f) as f32, square: false })?;
     v.inplace_op2(&g, &Moment { keep: step.beta2 as f32, scale: ((1.0 - step.beta2) * f * f) as f32, square: true })?;
     theta.inplace_op3(m, v, step)
+}
+
+/// `shadow = decay * shadow + (1 - decay) * theta`, in place (the exponential moving average of
+/// a variable; contiguous f32 CPU tensors of one shape).
+pub fn ema_update(shadow: &Tensor, theta: &Tensor, decay: f64) -> Result<()> {
+    if !(shadow.device().is_cpu() && shadow.dtype() == DType::F32 && shadow.is_contiguous()) {
+        bail!("ema: the average must be a contiguous f32 CPU tensor (got {:?} on {:?})", shadow.dtype(), shadow.device());
+    }
+    let theta = theta.contiguous()?;
+    shadow.inplace_op2(&theta, &Moment { keep: decay as f32, scale: (1.0 - decay) as f32, square: false })
 }
 
 /// Sum of squares of an f32 CPU tensor in one pass (the gradient norm), f64 accumulation.
