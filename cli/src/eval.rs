@@ -27,7 +27,34 @@ pub struct TaskResult {
     pub episodes: usize,
     pub successes: usize,
     pub success_rate: f64,
+    /// Wilson score 95% interval of the success rate.
+    pub ci95: [f64; 2],
     pub mean_steps: f64,
+}
+
+/// Wilson score interval of `k` successes in `n` trials at normal quantile `z`
+/// (1.96 for 95%): unlike the normal approximation it stays inside [0, 1] and
+/// is not empty at 0% or 100%.
+pub fn wilson(k: usize, n: usize, z: f64) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let (n, p) = (n as f64, k as f64 / n as f64);
+    let z2 = z * z;
+    let centre = (p + z2 / (2.0 * n)) / (1.0 + z2 / n);
+    let half = z / (1.0 + z2 / n) * (p * (1.0 - p) / n + z2 / (4.0 * n * n)).sqrt();
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// The average over tasks and its 95% interval (Wilson on all episodes pooled,
+/// which is the average when every task has the same number of episodes).
+pub fn average(per: &BTreeMap<String, TaskResult>) -> (f64, [f64; 2]) {
+    if per.is_empty() {
+        return (0.0, [0.0, 1.0]);
+    }
+    let avg = per.values().map(|e| e.success_rate).sum::<f64>() / per.len() as f64;
+    let (k, n) = per.values().fold((0, 0), |(k, n), e| (k + e.successes, n + e.episodes));
+    (avg, wilson(k, n, 1.96))
 }
 
 pub fn summarize(rows: &[serde_json::Value]) -> (BTreeMap<String, TaskResult>, f64) {
@@ -41,9 +68,10 @@ pub fn summarize(rows: &[serde_json::Value]) -> (BTreeMap<String, TaskResult>, f
     }
     for e in per.values_mut() {
         e.success_rate = e.successes as f64 / e.episodes.max(1) as f64;
+        e.ci95 = wilson(e.successes, e.episodes, 1.96);
         e.mean_steps /= e.episodes.max(1) as f64;
     }
-    let avg = if per.is_empty() { 0.0 } else { per.values().map(|e| e.success_rate).sum::<f64>() / per.len() as f64 };
+    let (avg, _) = average(&per);
     (per, avg)
 }
 
@@ -96,6 +124,9 @@ pub fn derive_eval_graph(a: &EvalArgs, work: &Path, results: &Path) -> anyhow::R
     }
     for kv in &a.set {
         let (k, v) = kv.split_once('=').with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+        if !has_env_key(&text, k.trim()) {
+            bail!("--set {kv}: no node of {} has env key '{}', so it would change nothing", a.graph.display(), k.trim());
+        }
         overrides.push((k.trim().to_string(), v.to_string()));
     }
     if let Some(m) = a.max_steps {
@@ -142,12 +173,8 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
         );
     }
     let (per, avg) = summarize(&rows);
-    println!("| task                    | episodes | success | mean steps |");
-    println!("|-------------------------|---------:|--------:|-----------:|");
-    for (t, r) in &per {
-        println!("| {t:<23} | {:>8} | {:>6.0}% | {:>10.1} |", r.episodes, 100.0 * r.success_rate, r.mean_steps);
-    }
-    println!("| {:<23} | {:>8} | {:>6.1}% |            |", "average", rows.len(), 100.0 * avg);
+    let (_, avg_ci) = average(&per);
+    print!("{}", table(&per, a.seed));
     let json = serde_json::json!({
         "graph": a.graph.display().to_string(),
         "checkpoint": ckpt.as_ref().map(|c| c.display().to_string()),
@@ -156,6 +183,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
         "episodes_per_task": a.episodes,
         "tasks": per,
         "average_success": avg,
+        "average_ci95": avg_ci,
         "wall_s": t0.elapsed().as_secs_f64(),
         "episodes": rows,
     });
@@ -165,6 +193,38 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     }
     let _ = std::fs::remove_dir_all(&work);
     Ok(json)
+}
+
+/// The success table `unimpa eval` prints: per task the success rate with its
+/// Wilson 95% interval and the mean episode length, then the average.
+pub fn table(per: &BTreeMap<String, TaskResult>, seed: u64) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "| task (seed {seed:<3})          | episodes | success | 95% interval | mean steps |");
+    let _ = writeln!(s, "|-------------------------|---------:|--------:|-------------:|-----------:|");
+    let pct = |ci: [f64; 2]| format!("{:.0}-{:.0}%", 100.0 * ci[0], 100.0 * ci[1]);
+    for (t, r) in per {
+        let _ = writeln!(
+            s,
+            "| {t:<23} | {:>8} | {:>6.0}% | {:>12} | {:>10.1} |",
+            r.episodes,
+            100.0 * r.success_rate,
+            pct(r.ci95),
+            r.mean_steps
+        );
+    }
+    let (avg, ci) = average(per);
+    let n: usize = per.values().map(|r| r.episodes).sum();
+    let steps = per.values().map(|r| r.mean_steps * r.episodes as f64).sum::<f64>() / n.max(1) as f64;
+    let _ = writeln!(s, "| {:<23} | {n:>8} | {:>6.1}% | {:>12} | {steps:>10.1} |", "average", 100.0 * avg, pct(ci));
+    s
+}
+
+/// Whether any node of a graph file has env key `key`.
+fn has_env_key(text: &str, key: &str) -> bool {
+    let Ok(doc) = serde_yaml::from_str::<serde_yaml::Value>(text) else { return false };
+    let nodes = doc.get("nodes").and_then(|n| n.as_sequence()).cloned().unwrap_or_default();
+    nodes.iter().any(|n| n.get("env").and_then(|e| e.get(key)).is_some())
 }
 
 /// Every value of env key `key` in a graph file (as strings).
@@ -232,4 +292,40 @@ pub fn curve(runs: &[String], out: Option<&Path>) -> anyhow::Result<()> {
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_interval_matches_known_values() {
+        // Reference values of the Wilson score interval at z = 1.96.
+        let close = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 5e-4 && (a[1] - b[1]).abs() < 5e-4;
+        assert!(close(wilson(5, 10, 1.96), [0.2366, 0.7634]), "{:?}", wilson(5, 10, 1.96));
+        assert!(close(wilson(0, 10, 1.96), [0.0, 0.2775]), "{:?}", wilson(0, 10, 1.96));
+        assert!(close(wilson(10, 10, 1.96), [0.7225, 1.0]), "{:?}", wilson(10, 10, 1.96));
+        assert!(close(wilson(45, 50, 1.96), [0.7864, 0.9565]), "{:?}", wilson(45, 50, 1.96));
+        // More episodes, a narrower interval around the same rate.
+        let (a, b) = (wilson(10, 20, 1.96), wilson(100, 200, 1.96));
+        assert!(b[1] - b[0] < a[1] - a[0]);
+        assert_eq!(wilson(0, 0, 1.96), [0.0, 1.0]);
+    }
+
+    #[test]
+    fn summary_has_rates_intervals_and_steps() {
+        let rows: Vec<serde_json::Value> = (0..10)
+            .map(|i| serde_json::json!({"task": "reach", "success": i < 3, "steps": if i < 3 { 50 } else { 200 }}))
+            .chain((0..10).map(|_| serde_json::json!({"task": "push", "success": true, "steps": 80})))
+            .collect();
+        let (per, avg) = summarize(&rows);
+        assert!((avg - 0.65).abs() < 1e-12);
+        assert_eq!(per["reach"].successes, 3);
+        assert!((per["reach"].mean_steps - 155.0).abs() < 1e-12);
+        assert_eq!(per["push"].ci95, wilson(10, 10, 1.96));
+        let (_, ci) = average(&per);
+        assert_eq!(ci, wilson(13, 20, 1.96));
+        let t = table(&per, 1);
+        assert!(t.contains("| reach") && t.contains("30%") && t.contains("65.0%") && t.contains("(seed 1"), "{t}");
+    }
 }
