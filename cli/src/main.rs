@@ -83,6 +83,13 @@ enum Cmd {
         /// Env override for every node that has the key, e.g. --set VARIANT=nn-copy (repeatable).
         #[arg(long)]
         set: Vec<String>,
+        /// Perturb the scene (issue M): camera,lighting,background,noise,robot,language or all;
+        /// one seeded draw per episode (nodes/metaworld-sim/perturb.py).
+        #[arg(long)]
+        perturb: Option<String>,
+        /// Scale of every perturbation (1 = the defaults in the README, 0 = clean).
+        #[arg(long)]
+        perturb_strength: Option<f64>,
     },
     /// Model presets.
     Model {
@@ -110,9 +117,20 @@ struct TrainArgs {
     /// Stop (with a checkpoint) at this step without changing the schedule; run again to resume.
     #[arg(long)]
     until: Option<usize>,
+    /// Override a config key, KEY=VALUE with a dotted KEY (e.g. data.augment.shift=0,
+    /// train.ema=0.999); repeatable. Policy training only.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    set: Vec<String>,
 }
 
 impl TrainArgs {
+    fn no_set(&self, what: &str) -> anyhow::Result<()> {
+        if !self.set.is_empty() {
+            anyhow::bail!("{what}: --set is for policy training only; edit the config file instead");
+        }
+        Ok(())
+    }
+
     fn paths(&self) -> anyhow::Result<(&PathBuf, &PathBuf, &PathBuf)> {
         match (&self.config, &self.data, &self.out) {
             (Some(c), Some(d), Some(o)) => Ok((c, d, o)),
@@ -462,6 +480,10 @@ enum DataCmd {
         /// Graph to run (default: the built-in graphs/data/generate.yml).
         #[arg(long)]
         graph: Option<PathBuf>,
+        /// Parallel sim/expert/recorder graphs; each records every N-th episode and the
+        /// shards are merged in episode order (the same dataset as one worker, byte for byte).
+        #[arg(long, default_value_t = 1)]
+        workers: usize,
     },
     /// Print episodes, frames, tasks and features of a dataset.
     Info {
@@ -511,23 +533,31 @@ fn main() -> anyhow::Result<()> {
             print!("{}", s.to_yaml());
             Ok(())
         }
-        Cmd::Data { cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph } } => {
-            data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph })
+        Cmd::Data { cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph, workers } } => {
+            data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph, workers })
         }
         Cmd::Curve { run, out } => eval::curve(&run, out.as_deref()),
-        Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json, set } => {
+        Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json, mut set, perturb, perturb_strength } => {
+            if let Some(p) = perturb {
+                set.push(format!("PERTURB={p}"));
+            }
+            if let Some(s) = perturb_strength {
+                set.push(format!("PERTURB_STRENGTH={s}"));
+            }
             eval::eval(&eval::EvalArgs { graph, checkpoint, tasks, episodes, seed, max_steps, json, set }).map(|_| ())
         }
         Cmd::Train { what: None, args } => {
             let (c, d, o) = args.paths()?;
-            policy::train(c, d, o, args.steps, args.until)
+            policy::train(c, d, o, args.steps, args.until, &args.set)
         }
         Cmd::Train { what: Some(TrainCmd::Vjepa { args }), .. } => {
             let (c, d, o) = args.paths()?;
+            args.no_set("train vjepa")?;
             vjepa::train(c, d, o, args.steps, args.until)
         }
         Cmd::Train { what: Some(TrainCmd::Memory { args, bank }), .. } => {
             let (c, d, o) = args.paths()?;
+            args.no_set("train memory")?;
             unimpa::memory::train(c, d, o, args.steps, args.until, bank.as_deref())
         }
         Cmd::Memory { cmd: MemoryCmd::DeployBank { bank, out } } => {

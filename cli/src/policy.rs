@@ -10,8 +10,16 @@ use unimpa_model::tokenizer::WordHashTokenizer;
 use unimpa_model::{Observation, Policy, PolicyConfig, Rng};
 
 /// `unimpa train --config <yml> --data <dir> --out <run>` (resumes when `<run>` has a checkpoint).
-pub fn train(config: &Path, data: &Path, out: &Path, steps: Option<usize>, until: Option<usize>) -> anyhow::Result<()> {
-    let mut cfg = TrainConfig::from_file(config)?;
+pub fn train(
+    config: &Path,
+    data: &Path,
+    out: &Path,
+    steps: Option<usize>,
+    until: Option<usize>,
+    set: &[String],
+) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(config).map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
+    let mut cfg = TrainConfig::from_yaml_with_overrides(&text, &config.display().to_string(), set)?;
     if let Some(s) = steps {
         cfg.train.steps = s;
     }

@@ -31,6 +31,10 @@ pub struct SamplerConfig {
     /// Decode images (off for trainers that use cached features only).
     #[serde(default = "yes")]
     pub load_images: bool,
+    /// Train on the first N episodes of each task only (in dataset order), e.g.
+    /// 10 of a 100-per-task dataset; `None` = every episode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes_per_task: Option<usize>,
 }
 
 fn default_state() -> String {
@@ -127,19 +131,41 @@ impl<'a> BatchSampler<'a> {
                 *slot = (ei, t);
             }
         }
+        let order = match cfg.episodes_per_task {
+            None => (0..ds.num_frames()).collect(),
+            Some(0) => return Err(DatasetError::Frame("sampler: episodes_per_task must be >= 1".into())),
+            Some(n) => {
+                let mut per_task: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+                let mut order = Vec::new();
+                for e in &ds.episodes {
+                    let task = e.tasks.first().map_or("", String::as_str);
+                    let seen = per_task.entry(task).or_default();
+                    if *seen < n {
+                        *seen += 1;
+                        order.extend(e.from..e.to);
+                    }
+                }
+                order
+            }
+        };
         let mut s = Self {
             ds,
             rng: SplitMix64(cfg.seed),
             cfg,
             views,
             action_dim,
-            order: (0..ds.num_frames()).collect(),
+            order,
             pos: 0,
             epoch: 0,
             frame_ep,
         };
         s.reshuffle();
         Ok(s)
+    }
+
+    /// The frames an epoch visits (every frame unless `episodes_per_task` limits them).
+    pub fn frames(&self) -> usize {
+        self.order.len()
     }
 
     pub fn action_dim(&self) -> usize {

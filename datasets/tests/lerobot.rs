@@ -279,6 +279,7 @@ fn sampler_cfg(batch: usize) -> SamplerConfig {
         seed: 7,
         shuffle: true,
         load_images: true,
+        episodes_per_task: None,
     }
 }
 
@@ -338,6 +339,25 @@ fn sampler_epochs_cover_every_frame_and_are_reproducible() {
         .unwrap()
         .to_string()
         .contains("view 'observation.images.top' is not an image feature"));
+}
+
+#[test]
+fn sampler_keeps_the_first_episodes_of_each_task() {
+    let dir = tempfile::tempdir().unwrap();
+    write_dataset(dir.path()); // episodes 0 (reach, frames 0..5), 1 (push, 5..8), 2 (reach, 8..15)
+    let ds = LeRobotDataset::open(dir.path()).unwrap();
+    let mut cfg = sampler_cfg(4);
+    cfg.episodes_per_task = Some(1);
+    let mut s = BatchSampler::new(&ds, cfg.clone()).unwrap();
+    assert_eq!(s.frames(), 8);
+    let mut seen: Vec<usize> = (0..4).flat_map(|_| s.next_batch().unwrap()).map(|x| x.index).collect();
+    seen.sort();
+    seen.dedup();
+    assert_eq!(seen, (0..8).collect::<Vec<_>>(), "reach's first episode and push's only one");
+    cfg.episodes_per_task = Some(2);
+    assert_eq!(BatchSampler::new(&ds, cfg.clone()).unwrap().frames(), 15);
+    cfg.episodes_per_task = Some(0);
+    assert!(BatchSampler::new(&ds, cfg).err().unwrap().to_string().contains("episodes_per_task must be >= 1"));
 }
 
 #[test]

@@ -26,6 +26,7 @@
 //! adaptive RMSNorm in all presets (switch `time_conditioning: mlp` for pi0).
 //! `tiny` is the same structure at test size.
 
+pub mod augment;
 pub mod bank;
 pub mod config;
 pub mod fused;

@@ -19,6 +19,13 @@ pub struct DataConfig {
     /// `mean_std` or `quantile` (state and action), from the dataset's stats.
     #[serde(default = "default_norm")]
     pub norm: String,
+    /// Train on the first N episodes of each task only (a data-scaling run on a
+    /// bigger dataset); every episode when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub episodes_per_task: Option<usize>,
+    /// Training-time image augmentation (random shift); off when absent.
+    #[serde(default, skip_serializing_if = "crate::augment::AugmentConfig::is_off")]
+    pub augment: crate::augment::AugmentConfig,
 }
 
 fn default_views() -> Vec<String> {
@@ -36,7 +43,14 @@ fn default_norm() -> String {
 
 impl Default for DataConfig {
     fn default() -> Self {
-        Self { views: default_views(), state: default_state(), action: default_action(), norm: default_norm() }
+        Self {
+            views: default_views(),
+            state: default_state(),
+            action: default_action(),
+            norm: default_norm(),
+            episodes_per_task: None,
+            augment: Default::default(),
+        }
     }
 }
 
@@ -67,6 +81,15 @@ pub struct OptimConfig {
     pub log_every: usize,
     #[serde(default = "default_ckpt")]
     pub checkpoint_every: usize,
+    /// Decay of the exponential moving average of the weights (0 = off; e.g.
+    /// 0.999). With it, `checkpoint/ema.safetensors` holds the average and the
+    /// deploy nodes load it (see [`load_run`]).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ema: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 fn default_final() -> f64 {
@@ -212,6 +235,45 @@ impl TrainConfig {
         Ok(c)
     }
 
+    /// The config in `text` with `KEY=VALUE` overrides applied first (`--set
+    /// data.augment.shift=0`, `train.ema=0.999`): KEY is a dotted path into the
+    /// YAML document (missing maps are created), VALUE is read as YAML.
+    pub fn from_yaml_with_overrides(text: &str, origin: &str, overrides: &[String]) -> anyhow::Result<Self> {
+        if overrides.is_empty() {
+            return Self::from_yaml_str(text, origin);
+        }
+        let mut doc: serde_yaml::Value = serde_yaml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
+        for kv in overrides {
+            let (k, v) = kv.split_once('=').ok_or_else(|| anyhow::anyhow!("--set {kv}: expected KEY=VALUE"))?;
+            let value: serde_yaml::Value =
+                serde_yaml::from_str(v).map_err(|e| anyhow::anyhow!("--set {kv}: the value is not YAML: {e}"))?;
+            let mut node = &mut doc;
+            let parts: Vec<&str> = k.trim().split('.').collect();
+            if parts.iter().any(|p| p.is_empty()) {
+                anyhow::bail!("--set {kv}: expected a dotted key like train.ema");
+            }
+            for (i, part) in parts.iter().enumerate() {
+                let map = match node {
+                    serde_yaml::Value::Mapping(m) => m,
+                    serde_yaml::Value::Null => {
+                        *node = serde_yaml::Value::Mapping(Default::default());
+                        let serde_yaml::Value::Mapping(m) = node else { unreachable!() };
+                        m
+                    }
+                    _ => anyhow::bail!("--set {kv}: '{}' is not a map in {origin}", parts[..i].join(".")),
+                };
+                let key = serde_yaml::Value::String(part.to_string());
+                if i + 1 == parts.len() {
+                    map.insert(key, value.clone());
+                    break;
+                }
+                node = map.entry(key).or_insert(serde_yaml::Value::Null);
+            }
+        }
+        let text = serde_yaml::to_string(&doc)?;
+        Self::from_yaml_str(&text, &format!("{origin} with --set {}", overrides.join(" ")))
+    }
+
     pub fn from_file(path: &Path) -> anyhow::Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
         Self::from_yaml_str(&text, &path.display().to_string())
@@ -233,6 +295,16 @@ impl TrainConfig {
                 "key 'data.views' lists {} image features, 'model.views' is {}",
                 self.data.views.len(),
                 self.model.views
+            );
+        }
+        if !(0.0..1.0).contains(&t.ema) {
+            anyhow::bail!("key 'train.ema' = {}: expected a decay in [0, 1) (0 = off, e.g. 0.999)", t.ema);
+        }
+        let half = self.model.vision.image_size / 2;
+        if self.data.augment.shift > half {
+            anyhow::bail!(
+                "key 'data.augment.shift' = {}: expected at most half the model's image size ({half})",
+                self.data.augment.shift
             );
         }
         if !matches!(self.data.norm.as_str(), "mean_std" | "quantile") {
@@ -281,6 +353,9 @@ pub mod files {
     pub const MODEL: &str = "checkpoint/model.safetensors";
     pub const OPTIMIZER: &str = "checkpoint/optimizer.safetensors";
     pub const STATE: &str = "checkpoint/state.json";
+    /// The exponential moving average of the weights (`train.ema` > 0); what
+    /// inference loads when present.
+    pub const EMA: &str = "checkpoint/ema.safetensors";
 }
 
 /// A trained policy loaded from a run directory, for inference.
@@ -289,9 +364,13 @@ pub struct LoadedRun {
     pub policy: crate::Policy,
     pub step: usize,
     pub dir: std::path::PathBuf,
+    /// The weights file loaded (`checkpoint/ema.safetensors` or `checkpoint/model.safetensors`).
+    pub weights: std::path::PathBuf,
 }
 
-/// Loads `<dir>/config.yml` and `<dir>/checkpoint/model.safetensors`; every
+/// Loads `<dir>/config.yml` and `<dir>/checkpoint/ema.safetensors` (the
+/// moving average of the weights, when the run kept one) or else
+/// `<dir>/checkpoint/model.safetensors`; every
 /// problem (missing file, truncated weights, a checkpoint of another config)
 /// is an error naming the file.
 pub fn load_run(dir: &Path, dev: &candle_core::Device) -> anyhow::Result<LoadedRun> {
@@ -302,13 +381,16 @@ pub fn load_run(dir: &Path, dev: &candle_core::Device) -> anyhow::Result<LoadedR
     let text = std::fs::read_to_string(&cfg_path).map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
     let cfg: TrainConfig = serde_yaml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
-    let mpath = dir.join(files::MODEL);
+    // The moving average of the weights when the run kept one (train.ema), the weights otherwise.
+    let ema = dir.join(files::EMA);
+    let mpath = if ema.exists() { ema } else { dir.join(files::MODEL) };
     let (tensors, meta) = crate::train::load_safetensors(&mpath, dev)?;
     let step = meta.get("step").and_then(|s| s.parse().ok()).unwrap_or(0);
+    tracing::info!(weights = %mpath.display(), step, "policy weights");
     let vm = candle_nn::VarMap::new();
     let policy = crate::Policy::new(&cfg.model, candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, dev))?;
     crate::train::assign_vars(&vm, &tensors, &mpath.display().to_string())?;
-    Ok(LoadedRun { cfg, policy, step, dir: dir.to_path_buf() })
+    Ok(LoadedRun { cfg, policy, step, dir: dir.to_path_buf(), weights: mpath })
 }
 
 /// Writes an untrained (seeded random) run directory: `config.yml`, the given
@@ -360,6 +442,7 @@ pub fn tiny_train_config() -> TrainConfig {
             seed: 0,
             log_every: 1,
             checkpoint_every: 10,
+            ema: 0.0,
         },
         stage2: None,
     }

@@ -158,6 +158,66 @@ impl AdamW {
     }
 }
 
+/// Exponential moving average of the weights (key `train.ema`), updated after
+/// every optimiser step: `w_bar = d_t w_bar + (1 - d_t) w` with the warm-up
+/// `d_t = min(decay, (1 + t) / (10 + t))` (t = updates so far), so early
+/// averages are not dominated by the random initialisation. Evaluation and
+/// the shipped checkpoints use `w_bar`.
+pub struct Ema {
+    pub decay: f64,
+    /// Updates applied so far.
+    pub updates: usize,
+    vars: Vec<(String, Var)>,
+    shadow: Vec<Tensor>,
+}
+
+impl Ema {
+    /// Starts the average at the current weights.
+    pub fn new(vm: &VarMap, decay: f64) -> candle_core::Result<Self> {
+        let vars = sorted_vars(vm);
+        let shadow = vars.iter().map(|(_, v)| v.as_tensor().contiguous()?.copy()).collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(Self { decay, updates: 0, vars, shadow })
+    }
+
+    /// The decay of the next update.
+    pub fn current_decay(&self) -> f64 {
+        let t = self.updates as f64;
+        self.decay.min((1.0 + t) / (10.0 + t))
+    }
+
+    /// Folds the current weights into the average.
+    pub fn update(&mut self) -> candle_core::Result<()> {
+        let d = self.current_decay();
+        for ((_, var), sh) in self.vars.iter().zip(&self.shadow) {
+            if var.dtype() == DType::F32 && var.device().is_cpu() {
+                crate::fused::ema_update(sh, var.as_tensor(), d)?;
+            } else {
+                candle_core::bail!("ema: f32 CPU variables only");
+            }
+        }
+        self.updates += 1;
+        Ok(())
+    }
+
+    /// The averaged weights under the variables' names.
+    pub fn weights(&self) -> Vec<(String, Tensor)> {
+        self.vars.iter().zip(&self.shadow).map(|((n, _), t)| (n.clone(), t.clone())).collect()
+    }
+
+    /// Restores the average from a checkpoint written by [`weights`](Self::weights).
+    pub fn load(&mut self, map: &HashMap<String, Tensor>, updates: usize, origin: &str) -> anyhow::Result<()> {
+        for ((name, var), slot) in self.vars.iter().zip(self.shadow.iter_mut()) {
+            let t = map.get(name).with_context(|| format!("{origin}: no '{name}'"))?;
+            if t.shape() != var.shape() {
+                bail!("{origin}: '{name}' has shape {:?}, the variable {:?}", t.shape(), var.shape());
+            }
+            *slot = t.to_dtype(DType::F32)?.contiguous()?.copy()?;
+        }
+        self.updates = updates;
+        Ok(())
+    }
+}
+
 /// Writes tensors + string metadata to `path` atomically (temp file, then rename).
 pub fn save_safetensors(path: &Path, tensors: &[(String, Tensor)], meta: HashMap<String, String>) -> anyhow::Result<()> {
     let tmp = path.with_extension("safetensors.tmp");

@@ -132,6 +132,8 @@ pub struct BatchSource<'a> {
     ds: &'a LeRobotDataset,
     sampler: BatchSampler<'a>,
     cache: FrameCache,
+    augment: unimpa_model::augment::AugmentConfig,
+    seed: u64,
     /// Batches handed out so far.
     pub position: usize,
 }
@@ -152,10 +154,11 @@ impl<'a> BatchSource<'a> {
                 seed: cfg.train.seed,
                 shuffle: true,
                 load_images: false,
+                episodes_per_task: d.episodes_per_task,
             },
         )?;
         let cache = FrameCache::build(ds, &d.views, m.vision.image_size)?;
-        Ok(Self { ds, sampler, cache, position: 0 })
+        Ok(Self { ds, sampler, cache, augment: d.augment.clone(), seed: cfg.train.seed, position: 0 })
     }
 
     pub fn epoch(&self) -> usize {
@@ -194,6 +197,8 @@ impl<'a> BatchSource<'a> {
             b.actions.extend_from_slice(&smp.action_chunk);
             b.instructions.push(self.ds.task_of(smp.index).to_string());
         }
+        // Seeded by (seed, batch number): the command, its resume and the training graph agree.
+        self.augment.apply(&mut b.images, self.cache.size, self.seed, self.position as u64);
         self.position += 1;
         Ok(b)
     }
@@ -285,6 +290,8 @@ pub struct Learner {
     pub last_terms: Option<(f64, f64)>,
     /// (L_pix, gate firing rate, mean best retrieval similarity) of the last step.
     pub last_pixel: Option<(f64, f64, f64)>,
+    /// The moving average of the weights (`train.ema` > 0).
+    pub ema: Option<train::Ema>,
 }
 
 /// What stage 2 reads per frame: the V-JEPA feature cache (and which of its
@@ -454,9 +461,42 @@ impl Learner {
             pixel: None,
             last_terms: None,
             last_pixel: None,
+            ema: None,
         };
         me.prepare_dir(stats_json)?;
+        me.attach_ema()?;
         Ok(me)
+    }
+
+    /// Starts the weight average (`train.ema` > 0) at the current weights, or
+    /// on resume restores it from `checkpoint/ema.safetensors`.
+    fn attach_ema(&mut self) -> anyhow::Result<()> {
+        let decay = self.cfg.train.ema;
+        if decay <= 0.0 {
+            return Ok(());
+        }
+        let mut ema = train::Ema::new(&self.vm, decay)?;
+        let path = self.out.join(files::EMA);
+        if self.step > 0 {
+            if path.exists() {
+                let (w, meta) = train::load_safetensors(&path, &self.dev)?;
+                let step: Option<usize> = meta.get("step").and_then(|s| s.parse().ok());
+                if step != Some(self.step) {
+                    bail!("{}: average of step {step:?}, the checkpoint is at step {}", path.display(), self.step);
+                }
+                let updates = meta.get("updates").and_then(|s| s.parse().ok()).unwrap_or(self.step);
+                ema.load(&w, updates, &path.display().to_string())?;
+            } else {
+                tracing::warn!(step = self.step, "{}: missing; the weight average starts at the resumed weights", path.display());
+            }
+        }
+        self.ema = Some(ema);
+        Ok(())
+    }
+
+    /// The current (raw, not averaged) weights by name.
+    pub fn weights(&self) -> Vec<(String, Tensor)> {
+        train::sorted_vars(&self.vm).into_iter().map(|(n, v)| (n, v.as_tensor().clone())).collect()
     }
 
     pub fn param_count(&self) -> usize {
@@ -504,6 +544,7 @@ impl Learner {
             std::fs::write(&cfg_path, serde_yaml::to_string(&self.cfg)?)
                 .with_context(|| format!("writing {}", cfg_path.display()))?;
             let _ = std::fs::remove_file(self.out.join(files::METRICS));
+            let _ = std::fs::remove_file(self.out.join(files::EMA));
         }
         std::fs::copy(stats_src, self.out.join(files::STATS)).with_context(|| format!("copying {}", stats_src.display()))?;
         Ok(())
@@ -614,6 +655,9 @@ impl Learner {
         }
         let grads = loss.backward()?;
         let gn = self.opt.step(&grads, lr, clip)?;
+        if let Some(e) = &mut self.ema {
+            e.update()?;
+        }
         self.step += 1;
         Ok((lv, gn, lr))
     }
@@ -722,6 +766,12 @@ impl Learner {
         // Optimizer first: a crash between the two writes leaves an older model with newer
         // moments rather than the reverse; the model file's step is the one resumed from.
         train::save_safetensors(&self.out.join(files::OPTIMIZER), &self.opt.state(), ometa)?;
+        if let Some(e) = &self.ema {
+            let mut emeta = meta.clone();
+            emeta.insert("updates".to_string(), e.updates.to_string());
+            emeta.insert("ema_decay".to_string(), e.decay.to_string());
+            train::save_safetensors(&self.out.join(files::EMA), &e.weights(), emeta)?;
+        }
         train::save_safetensors(&self.out.join(files::MODEL), &weights, meta)?;
         let state = serde_json::json!({"step": self.step, "epoch": epoch, "params": self.param_count()});
         std::fs::write(self.out.join(files::STATE), serde_json::to_string_pretty(&state)?)?;

@@ -1,0 +1,162 @@
+//! The training recipe's parts at tiny size: the exponential moving average of
+//! the weights (checked against the average computed by hand, saved, resumed
+//! bit-identically, and what inference loads), the random-shift augmentation
+//! (the batch holds each view shifted by its drawn offset), training on the
+//! first N episodes per task, and `--set` overrides of a config.
+
+use policy_trainer::{BatchSource, Trainer};
+use std::collections::HashMap;
+use unimpa_datasets::{synthetic, LeRobotDataset};
+use unimpa_model::augment::{shift_rgb8, AugmentConfig};
+use unimpa_model::run::{files, TrainConfig};
+
+fn config(extra_data: &str, extra_train: &str) -> TrainConfig {
+    let views = synthetic::VIEWS.iter().map(|v| format!("\"{v}\"")).collect::<Vec<_>>().join(", ");
+    TrainConfig::from_yaml_str(
+        &format!(
+            "model: {{preset: tiny, state_dim: 2, action_dim: 2}}\n\
+             data: {{views: [{views}], state: observation.state, action: action{extra_data}}}\n\
+             train: {{steps: 10, batch_size: 4, lr: 3.0e-3, warmup: 0, log_every: 5, checkpoint_every: 5{extra_train}}}\n"
+        ),
+        "recipe test",
+    )
+    .unwrap()
+}
+
+/// A synthetic dataset of `episodes` episodes of 10 frames at 32 px (in `tmp`, kept alive by it).
+fn dataset(tmp: &tempfile::TempDir, episodes: usize) -> LeRobotDataset {
+    let root = tmp.path().join("ds");
+    synthetic::moving_square(&root, episodes, 10, 32).unwrap();
+    LeRobotDataset::open(&root).unwrap()
+}
+
+fn to_map(w: Vec<(String, candle_core::Tensor)>) -> HashMap<String, Vec<f32>> {
+    w.into_iter().map(|(n, t)| (n, t.flatten_all().unwrap().to_vec1::<f32>().unwrap())).collect()
+}
+
+#[test]
+fn ema_is_the_warmed_up_moving_average_and_is_what_inference_loads() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 3);
+    let decay = 0.8;
+    let cfg = config("", &format!(", ema: {decay}"));
+    let run = tmp.path().join("run");
+    let mut t = Trainer::new(cfg.clone(), &ds, &run).unwrap();
+    // The average by hand, in f64: w_bar_0 = w_0, then w_bar = d_t w_bar + (1 - d_t) w with
+    // d_t = min(decay, (1 + t) / (10 + t)).
+    let mut expect: HashMap<String, Vec<f64>> =
+        to_map(t.learner.weights()).into_iter().map(|(n, v)| (n, v.into_iter().map(f64::from).collect())).collect();
+    for step in 0..10 {
+        let raw = t.source.next_batch().unwrap();
+        t.learner.train_step(&raw).unwrap();
+        let d = f64::min(decay, (1.0 + step as f64) / (10.0 + step as f64));
+        for (n, w) in to_map(t.learner.weights()) {
+            let e = expect.get_mut(&n).unwrap();
+            e.iter_mut().zip(w).for_each(|(a, w)| *a = d * *a + (1.0 - d) * f64::from(w));
+        }
+    }
+    let ema = to_map(t.learner.ema.as_ref().unwrap().weights());
+    let raw = to_map(t.learner.weights());
+    let mut moved = 0.0f64;
+    for (n, e) in &expect {
+        for ((a, b), w) in e.iter().zip(&ema[n]).zip(&raw[n]) {
+            assert!((a - f64::from(*b)).abs() < 1e-5, "{n}: average {b}, by hand {a}");
+            moved = moved.max((f64::from(*b) - f64::from(*w)).abs());
+        }
+    }
+    assert!(moved > 1e-4, "the average should lag the trained weights (max diff {moved})");
+    t.learner.save_checkpoint(0).unwrap();
+    // The file holds the average, and inference loads that file.
+    let (saved, _) = unimpa_model::train::load_safetensors(&run.join(files::EMA), &candle_core::Device::Cpu).unwrap();
+    let saved = to_map(saved.into_iter().collect());
+    assert_eq!(saved, ema);
+    let loaded = unimpa_model::run::load_run(&run, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(loaded.weights, run.join(files::EMA), "load_run gives the averaged weights");
+
+    // An interrupted run resumes to the same average, bit for bit.
+    let a = tmp.path().join("a");
+    Trainer::new(cfg.clone(), &ds, &a).unwrap().run(None).unwrap();
+    let b = tmp.path().join("b");
+    Trainer::new(cfg.clone(), &ds, &b).unwrap().run(Some(5)).unwrap();
+    Trainer::new(cfg.clone(), &ds, &b).unwrap().run(None).unwrap();
+    let load = |d: &std::path::Path| {
+        let (t, meta) = unimpa_model::train::load_safetensors(&d.join(files::EMA), &candle_core::Device::Cpu).unwrap();
+        (to_map(t.into_iter().collect()), meta.get("updates").cloned(), meta.get("step").cloned())
+    };
+    let (ea, eb) = (load(&a), load(&b));
+    assert_eq!(ea.1.as_deref(), Some("10"));
+    assert!(ea == eb, "resumed average differs from the uninterrupted one");
+    // Without train.ema there is no average file, and inference loads the weights.
+    let c = tmp.path().join("c");
+    Trainer::new(config("", ""), &ds, &c).unwrap().run(None).unwrap();
+    assert!(!c.join(files::EMA).exists());
+    assert_eq!(unimpa_model::run::load_run(&c, &candle_core::Device::Cpu).unwrap().weights, c.join(files::MODEL));
+}
+
+#[test]
+fn random_shift_moves_each_view_by_its_drawn_offset() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 3);
+    let plain = config("", "");
+    let shifted = config(", augment: {shift: 3}", "");
+    assert_eq!(shifted.data.augment, AugmentConfig { shift: 3 });
+    let mut a = BatchSource::new(&plain, &ds).unwrap();
+    let mut b = BatchSource::new(&shifted, &ds).unwrap();
+    let s = plain.model.vision.image_size;
+    let px = s * s * 3;
+    let mut any_moved = false;
+    for n in 0..3u64 {
+        let (ra, rb) = (a.next_batch().unwrap(), b.next_batch().unwrap());
+        assert_eq!(ra.frames, rb.frames, "augmentation does not change which frames are drawn");
+        assert_eq!((&ra.state, &ra.actions), (&rb.state, &rb.actions));
+        // The offsets the source drew for batch n, replayed on the plain images.
+        let mut replay = ra.images.clone();
+        let offsets = shifted.data.augment.apply(&mut replay, s, shifted.train.seed, n);
+        assert_eq!(offsets.len(), ra.batch * plain.model.views);
+        assert_eq!(replay, rb.images, "batch {n}");
+        for (i, &(dx, dy)) in offsets.iter().enumerate() {
+            let mut want = vec![0; px];
+            shift_rgb8(&ra.images[i * px..(i + 1) * px], s, dx, dy, &mut want);
+            assert_eq!(&rb.images[i * px..(i + 1) * px], &want[..], "batch {n} view {i}: shift ({dx}, {dy})");
+            any_moved |= (dx, dy) != (0, 0) && want != ra.images[i * px..(i + 1) * px];
+        }
+    }
+    assert!(any_moved, "no view was moved");
+}
+
+#[test]
+fn episodes_per_task_limits_the_frames_trained_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 4);
+    let firsts: Vec<usize> = {
+        // The first episode of each task.
+        let mut seen = std::collections::HashSet::new();
+        ds.episodes.iter().filter(|e| seen.insert(e.tasks[0].clone())).flat_map(|e| e.from..e.to).collect()
+    };
+    let cfg = config(", episodes_per_task: 1", "");
+    let mut src = BatchSource::new(&cfg, &ds).unwrap();
+    for _ in 0..10 {
+        for f in src.next_batch().unwrap().frames {
+            assert!(firsts.contains(&f), "frame {f} is not in the first episode of its task");
+        }
+    }
+}
+
+#[test]
+fn set_overrides_name_their_key() {
+    let text = "model: {preset: tiny}\ntrain: {steps: 10, batch_size: 2, lr: 1.0e-3}\n";
+    let c = TrainConfig::from_yaml_with_overrides(
+        text,
+        "t.yml",
+        &["data.augment.shift=4".into(), "train.ema=0.999".into(), "model.chunk=6".into()],
+    )
+    .unwrap();
+    assert_eq!((c.data.augment.shift, c.train.ema, c.model.chunk), (4, 0.999, 6));
+    let bad = TrainConfig::from_yaml_with_overrides(text, "t.yml", &["train.emma=0.9".into()]).err().unwrap().to_string();
+    assert!(bad.contains("emma") && bad.contains("t.yml"), "{bad}");
+    let bad = TrainConfig::from_yaml_with_overrides(text, "t.yml", &["train.ema=1.5".into()]).err().unwrap().to_string();
+    assert!(bad.contains("train.ema"), "{bad}");
+    let bad = TrainConfig::from_yaml_with_overrides(text, "t.yml", &["data.augment.shift=40".into()]).err().unwrap().to_string();
+    assert!(bad.contains("data.augment.shift"), "{bad}");
+    assert!(TrainConfig::from_yaml_with_overrides(text, "t.yml", &["train.ema".into()]).is_err());
+}
