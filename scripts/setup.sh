@@ -4,6 +4,10 @@
 # Rust workspace build. Safe to rerun (each step is skipped when done).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+T0=$SECONDS
+STEP_T=$SECONDS
+# Prints how long the step that just finished took.
+took() { echo "   ($1: $((SECONDS - STEP_T)) s)"; STEP_T=$SECONDS; }
 
 apt_pkgs=(libegl1 libegl-mesa0 libgl1-mesa-dri libopengl0 libosmesa6 libgles2)
 missing=()
@@ -13,6 +17,7 @@ if [ ${#missing[@]} -gt 0 ]; then
   SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO=sudo
   $SUDO apt-get update -qq
   DEBIAN_FRONTEND=noninteractive $SUDO apt-get install -y -qq "${missing[@]}"
+  took apt
 fi
 
 if [ ! -x .venv/bin/python ]; then
@@ -23,6 +28,7 @@ if ! .venv/bin/python -c "import dora, metaworld, mujoco, pyarrow, pandas, PIL, 
   echo "== pip install -r nodes/requirements.txt"
   .venv/bin/pip install -q --upgrade pip
   .venv/bin/pip install -q -r nodes/requirements.txt
+  took pip
 fi
 
 # A second environment plays a robot that knows nothing of dora (tests of the
@@ -33,6 +39,7 @@ if ! .venv-robot/bin/python -c "import openpi_client, iceoryx2, metaworld, mujoc
   python3 -m venv .venv-robot
   .venv-robot/bin/pip install -q --upgrade pip
   .venv-robot/bin/pip install -q -r nodes/robot-requirements.txt
+  took "robot venv"
 fi
 
 # Build outputs may live in a cache outside the clone (CI keeps it between runs):
@@ -42,6 +49,7 @@ if [ -n "${UNIMPA_TARGET_CACHE:-}" ] && [ ! -e target ]; then
   ln -s "$UNIMPA_TARGET_CACHE" target
 fi
 
-echo "== cargo build --workspace"
+echo "== cargo build --workspace (a cold build compiles ~740 crates: about 24 min on 2 cores)"
 cargo build --workspace --quiet
-echo "setup done: activate the environment with  . .venv/bin/activate"
+took "cargo build"
+echo "setup done in $((SECONDS - T0)) s: activate the environment with  . .venv/bin/activate"

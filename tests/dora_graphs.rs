@@ -213,6 +213,51 @@ fn data_generate_command_records_and_refuses_to_overwrite() {
     assert!(String::from_utf8_lossy(&second.stderr).contains("a dataset already exists there"));
 }
 
+/// Parallel generation: two workers, each recording every other episode, merged in
+/// episode order, give the dataset one worker records, file for file and byte for byte.
+#[test]
+fn data_generate_with_two_workers_writes_the_one_worker_dataset() {
+    require_dora();
+    let work = tempfile::tempdir().unwrap();
+    let gen = |out: &Path, workers: &str| {
+        let o = Command::new(env!("CARGO_BIN_EXE_unimpa"))
+            .args(["data", "generate", "--tasks", "reach,button-press-topdown", "--episodes-per-task", "2"])
+            .args(["--image-size", "32", "--max-steps", "100", "--workers", workers, "--out"])
+            .arg(out)
+            .output()
+            .unwrap();
+        let stdout = String::from_utf8_lossy(&o.stdout).to_string();
+        assert!(o.status.success(), "{stdout}\n{}", String::from_utf8_lossy(&o.stderr));
+        stdout
+    };
+    let (one, two) = (work.path().join("one"), work.path().join("two"));
+    gen(&one, "1");
+    let stdout = gen(&two, "2");
+    assert!(stdout.contains("4 episodes run") && stdout.contains("2 worker(s)") && stdout.contains("merged 2 shards"), "{stdout}");
+    assert!(stdout.contains("expert success at generation"), "{stdout}");
+    assert!(!work.path().join("two.shards").exists(), "the shards are removed after the merge");
+    fn files(root: &Path) -> Vec<PathBuf> {
+        let mut out = Vec::new();
+        for e in std::fs::read_dir(root).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                out.extend(files(&p));
+            } else {
+                out.push(p);
+            }
+        }
+        out.sort();
+        out
+    }
+    let (fa, fb) = (files(&one), files(&two));
+    let rel = |v: &[PathBuf], r: &Path| v.iter().map(|p| p.strip_prefix(r).unwrap().to_path_buf()).collect::<Vec<_>>();
+    assert_eq!(rel(&fa, &one), rel(&fb, &two));
+    for (a, b) in fa.iter().zip(&fb) {
+        assert!(std::fs::read(a).unwrap() == std::fs::read(b).unwrap(), "{} differs from {}", b.display(), a.display());
+    }
+    assert_eq!(LeRobotDataset::open(&two).unwrap().episodes.len(), 4);
+}
+
 #[test]
 fn dora_validate_strict_types_accepts_every_shipped_graph() {
     require_dora();

@@ -21,6 +21,8 @@ pub struct GenerateArgs {
     pub seed: u64,
     pub max_steps: usize,
     pub graph: Option<PathBuf>,
+    /// Parallel sim/expert/recorder graphs (each a shard of the episodes, merged after).
+    pub workers: usize,
 }
 
 /// Locates the repository's `graphs/` next to the binary's source tree, for
@@ -41,6 +43,10 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
     if tasks.is_empty() {
         bail!("--tasks: expected a comma-separated list of Meta-World tasks, e.g. {DEFAULT_TASKS}");
     }
+    let total = tasks.len() * a.episodes_per_task;
+    if a.workers == 0 || a.workers > total {
+        bail!("--workers {}: expected 1 to {total} (the number of episodes)", a.workers);
+    }
     let (text, dir) = match &a.graph {
         Some(g) => (
             std::fs::read_to_string(g).with_context(|| format!("{}", g.display()))?,
@@ -50,63 +56,156 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
     };
     std::fs::create_dir_all(&a.out).with_context(|| format!("{}", a.out.display()))?;
     let out_abs = a.out.canonicalize()?;
-    let overrides: Vec<(String, String)> = vec![
-        ("TASKS".into(), tasks.join(",")),
-        ("EPISODES_PER_TASK".into(), a.episodes_per_task.to_string()),
-        ("IMAGE_SIZE".into(), a.image_size.to_string()),
-        ("SEED".into(), a.seed.to_string()),
-        ("MAX_STEPS".into(), a.max_steps.to_string()),
-        ("OUT".into(), out_abs.to_string_lossy().to_string()),
-        ("RESULTS".into(), out_abs.join("sim_episodes.jsonl").to_string_lossy().to_string()),
-    ];
-    let derived = graph::derive_graph(&text, &dir, &dora::bin_dirs(), &overrides).map_err(|e| anyhow::anyhow!(e))?;
+    // One worker records straight into --out; N workers each record the episodes
+    // e with e % N == i into a shard, merged afterwards in episode order.
+    let shard_root = out_abs.with_extension("shards");
+    let shard_out = |i: usize| if a.workers == 1 { out_abs.clone() } else { shard_root.join(format!("shard-{i}")) };
     let work = std::env::temp_dir().join(format!("unimpa-generate-{}", std::process::id()));
     std::fs::create_dir_all(&work)?;
-    let gpath = work.join("generate.yml");
-    std::fs::write(&gpath, derived)?;
-    let log = work.join("dora.log");
-    tracing::info!(graph = %gpath.display(), log = %log.display(), "starting demonstration graph");
+    let mut children = Vec::new();
+    for i in 0..a.workers {
+        let out = shard_out(i);
+        if a.workers > 1 {
+            let _ = std::fs::remove_dir_all(&out);
+            std::fs::create_dir_all(&out).with_context(|| out.display().to_string())?;
+        }
+        let overrides: Vec<(String, String)> = vec![
+            ("TASKS".into(), tasks.join(",")),
+            ("EPISODES_PER_TASK".into(), a.episodes_per_task.to_string()),
+            ("IMAGE_SIZE".into(), a.image_size.to_string()),
+            ("SEED".into(), a.seed.to_string()),
+            ("MAX_STEPS".into(), a.max_steps.to_string()),
+            ("SHARD".into(), format!("{i}/{}", a.workers)),
+            ("OUT".into(), out.to_string_lossy().to_string()),
+            ("RESULTS".into(), out.join("sim_episodes.jsonl").to_string_lossy().to_string()),
+        ];
+        let derived = graph::derive_graph(&text, &dir, &dora::bin_dirs(), &overrides).map_err(|e| anyhow::anyhow!(e))?;
+        let wdir = work.join(format!("worker-{i}"));
+        std::fs::create_dir_all(&wdir)?;
+        let gpath = wdir.join("generate.yml");
+        std::fs::write(&gpath, derived)?;
+        let log = wdir.join("dora.log");
+        tracing::info!(graph = %gpath.display(), log = %log.display(), worker = i, "starting demonstration graph");
+        children.push((dora::spawn_run(&gpath, &wdir, &log)?, log, None));
+    }
 
-    let total = (tasks.len() * a.episodes_per_task) as u64;
-    let bar = ProgressBar::new(total);
+    let bar = ProgressBar::new(total as u64);
     bar.set_style(
         ProgressStyle::with_template("{elapsed_precise} [{bar:30}] {pos}/{len} episodes {msg}")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let mut child = dora::spawn_run(&gpath, &work, &log)?;
-    let gen_log = out_abs.join("generation.jsonl");
-    let status = loop {
-        if let Some(s) = child.try_wait()? {
-            break s;
+    let t0 = std::time::Instant::now();
+    let progress = || (0..a.workers).map(|i| count_generation(&shard_out(i).join("generation.jsonl"))).fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1));
+    loop {
+        for (child, _, status) in children.iter_mut() {
+            if status.is_none() {
+                *status = child.try_wait()?;
+            }
         }
-        let (done, kept) = count_generation(&gen_log);
+        let (done, kept) = progress();
         bar.set_position(done as u64);
         bar.set_message(format!("kept {kept}"));
+        if children.iter().all(|c| c.2.is_some()) {
+            break;
+        }
         std::thread::sleep(Duration::from_millis(250));
-    };
-    let (done, kept) = count_generation(&gen_log);
-    bar.set_position(done as u64);
+    }
     bar.finish_and_clear();
-    if !status.success() {
-        bail!("dora run failed ({status}); last lines of {}:\n{}", log.display(), dora::tail(&log, 30));
+    for (_, log, status) in &children {
+        if let Some(s) = status.filter(|s| !s.success()) {
+            bail!("dora run failed ({s}); last lines of {}:\n{}", log.display(), dora::tail(log, 30));
+        }
     }
-    if !out_abs.join("meta/info.json").exists() {
-        bail!("the recorder wrote no dataset; see {}:\n{}", log.display(), dora::tail(&log, 30));
+    let (done, kept) = progress();
+    for i in 0..a.workers {
+        if kept > 0 && !shard_out(i).join("meta/info.json").exists() && count_generation(&shard_out(i).join("generation.jsonl")).1 > 0 {
+            bail!("worker {i}: the recorder wrote no dataset; see {}:\n{}", children[i].1.display(), dora::tail(&children[i].1, 30));
+        }
     }
-    println!("{} episodes run, {kept} kept, {} dropped (failed or incomplete demonstrations)", done, done - kept);
+    println!(
+        "{done} episodes run, {kept} kept, {} dropped (failed or incomplete demonstrations); {} worker(s), {:.0} s",
+        done - kept,
+        a.workers,
+        t0.elapsed().as_secs_f64()
+    );
     if kept == 0 {
         bail!(
-            "no demonstration succeeded, so {} holds no episodes: raise --max-steps (now {}) or check the expert's log {}",
+            "no demonstration succeeded, so {} holds no episodes: raise --max-steps (now {}) or check the expert's log in {}",
             out_abs.display(),
             a.max_steps,
-            log.display()
+            work.display()
         );
     }
+    if a.workers > 1 {
+        let t1 = std::time::Instant::now();
+        merge_shards(&(0..a.workers).map(shard_out).collect::<Vec<_>>(), &out_abs)?;
+        println!("merged {} shards in episode order in {:.0} s", a.workers, t1.elapsed().as_secs_f64());
+        let _ = std::fs::remove_dir_all(&shard_root);
+    }
     let ds = LeRobotDataset::open(&out_abs)?;
+    print_generation(&out_abs.join("generation.jsonl"));
     print_info(&ds);
-    // The derived graph and dora's logs are kept only when something failed.
+    // The derived graphs and dora's logs are kept only when something failed.
     let _ = std::fs::remove_dir_all(&work);
     Ok(())
+}
+
+/// Merges the shard datasets of a parallel generation into `out`: the kept
+/// episodes in global episode order (the order one worker records them), and
+/// the shards' `generation.jsonl` / `sim_episodes.jsonl` likewise, so the result
+/// is the dataset a single worker writes, byte for byte.
+pub fn merge_shards(shards: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+    let mut datasets = Vec::new();
+    let mut lines: Vec<(u64, usize, serde_json::Value)> = Vec::new();
+    let mut sim_lines: Vec<(u64, String)> = Vec::new();
+    for (si, dir) in shards.iter().enumerate() {
+        let log = dir.join("generation.jsonl");
+        let text = std::fs::read_to_string(&log).with_context(|| log.display().to_string())?;
+        for (n, l) in text.lines().filter(|l| !l.trim().is_empty()).enumerate() {
+            let v: serde_json::Value = serde_json::from_str(l).with_context(|| format!("{}:{}", log.display(), n + 1))?;
+            let e = v["episode"].as_u64().with_context(|| format!("{}:{}: no 'episode'", log.display(), n + 1))?;
+            lines.push((e, si, v));
+        }
+        let sim = dir.join("sim_episodes.jsonl");
+        for l in std::fs::read_to_string(&sim).unwrap_or_default().lines().filter(|l| !l.trim().is_empty()) {
+            let v: serde_json::Value = serde_json::from_str(l).with_context(|| sim.display().to_string())?;
+            sim_lines.push((v["episode"].as_u64().unwrap_or(u64::MAX), l.to_string()));
+        }
+        datasets.push(if dir.join("meta/info.json").exists() { Some(LeRobotDataset::open(dir)?) } else { None });
+    }
+    lines.sort_by_key(|x| x.0);
+    sim_lines.sort_by_key(|x| x.0);
+    let mut order = Vec::new();
+    let mut merged_log = String::new();
+    for (e, si, mut v) in lines {
+        if let Some(pos) = v["dataset_episode"].as_u64() {
+            let ds = datasets[si].as_ref().with_context(|| format!("shard {si} logged episode {e} as kept but has no dataset"))?;
+            order.push((ds, pos as usize));
+            v["dataset_episode"] = serde_json::json!(order.len() - 1);
+        }
+        merged_log.push_str(&serde_json::to_string(&v)?);
+        merged_log.push('\n');
+    }
+    unimpa_datasets::merge::write_episodes(out, &order, None)?;
+    std::fs::write(out.join("generation.jsonl"), merged_log)?;
+    let sim: String = sim_lines.into_iter().map(|(_, l)| l + "\n").collect();
+    std::fs::write(out.join("sim_episodes.jsonl"), sim)?;
+    Ok(())
+}
+
+/// The scripted experts' success per task at generation (which episodes were dropped).
+fn print_generation(log: &Path) {
+    let text = std::fs::read_to_string(log).unwrap_or_default();
+    let mut per: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+    for v in text.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()) {
+        let e = per.entry(v["task"].as_str().unwrap_or("?").to_string()).or_default();
+        e.0 += 1;
+        e.1 += usize::from(v["kept"].as_bool() == Some(true));
+    }
+    println!("expert success at generation (kept / run)");
+    for (t, (run, kept)) in &per {
+        println!("  {t:<24} {kept:>4} / {run:<4} ({:.0}%)", 100.0 * *kept as f64 / (*run).max(1) as f64);
+    }
 }
 
 /// (episodes logged, episodes kept) from the recorder's generation log.

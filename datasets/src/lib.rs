@@ -8,6 +8,7 @@
 //! images as `struct<bytes: binary, path: string>` PNG).
 
 pub mod info;
+pub mod merge;
 pub mod normalize;
 pub mod reader;
 pub mod sampler;

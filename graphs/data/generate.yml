@@ -21,6 +21,7 @@ nodes:
       MAX_STEPS: 200
       IMAGE_SIZE: 128
       RESULTS: ""
+      SHARD: 0/1         # i/n: run the episodes e with e % n == i (unimpa data generate --workers n)
 
   - id: expert
     path: ../../nodes/metaworld-expert/metaworld_expert.py

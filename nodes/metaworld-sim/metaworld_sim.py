@@ -33,6 +33,9 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import pyarrow as pa
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from perturb import PerturbConfig, PerturbError, Perturber  # noqa: E402
+
 LOG = logging.getLogger("metaworld-sim")
 
 NODE_NAME = "metaworld-sim"
@@ -158,11 +161,17 @@ class SimConfig:
     results: str = ""
     timings: str = ""
     mujoco_gl: str = "egl"
+    # (i, n): this process runs the global episodes e with e % n == i (parallel
+    # dataset generation; seeds and tasks stay those of the whole run).
+    shard: tuple[int, int] = (0, 1)
+    # PERTURB / PERTURB_STRENGTH / PERTURB_SEED (perturb.py); clean by default.
+    perturb: PerturbConfig = PerturbConfig()
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "SimConfig":
         """Parse and validate TASKS, EPISODES_PER_TASK, SEED, MAX_STEPS,
-        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS and MUJOCO_GL."""
+        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS, MUJOCO_GL, SHARD
+        and PERTURB / PERTURB_STRENGTH / PERTURB_SEED."""
         env = os.environ if env is None else env
         raw_tasks = env.get("TASKS", "").strip() or DEFAULT_TASKS
         tasks = tuple(t.strip() for t in raw_tasks.split(","))
@@ -192,7 +201,24 @@ class SimConfig:
                 f"MUJOCO_GL={env['MUJOCO_GL']!r}: expected one of {', '.join(GL_BACKENDS)}"
                 + ("" if render else " or disable")
             )
+        raw_shard = env.get("SHARD", "").strip() or "0/1"
+        try:
+            si, sn = (int(x) for x in raw_shard.split("/"))
+        except ValueError:
+            si, sn = -1, 0
+        if not (sn >= 1 and 0 <= si < sn):
+            raise ConfigError(f"SHARD={raw_shard!r}: expected i/n with 0 <= i < n, e.g. 0/2")
+        if si >= episodes * len(tasks):
+            raise ConfigError(
+                f"SHARD={raw_shard!r}: shard {si} has no episode of the {episodes * len(tasks)} in the run"
+            )
+        try:
+            perturb = PerturbConfig.from_env(env)
+        except PerturbError as exc:
+            raise ConfigError(str(exc)) from None
         return cls(
+            perturb=perturb,
+            shard=(si, sn),
             tasks=tasks,
             episodes_per_task=episodes,
             seed=_int_var(env, "SEED", 0, 0, 2**31 // SEED_STRIDE - 1),
@@ -209,6 +235,12 @@ class SimConfig:
     def num_episodes(self) -> int:
         """Episodes in the whole run."""
         return self.episodes_per_task * len(self.tasks)
+
+    @property
+    def shard_episodes(self) -> list[int]:
+        """The global episode indices this process runs, in order."""
+        i, n = self.shard
+        return list(range(i, self.num_episodes, n))
 
     def episode_seed(self, episode: int) -> int:
         """Environment seed of global episode index `episode`."""
@@ -331,6 +363,7 @@ class MetaWorldSim:
         self.t = 0
         self.succeeded = False
         self.obs = np.zeros(OBS_DIM)
+        self.perturber = Perturber(config.perturb)
 
     # -- environment ---------------------------------------------------
 
@@ -381,7 +414,17 @@ class MetaWorldSim:
         base.seed(self.seed)
         base._freeze_rand_vec = False  # sample a new initial configuration ...
         base.seeded_rand_vec = True  # ... from the generator just seeded
+        perturbed = self.perturber.config.active
+        if perturbed:
+            self.perturber.new_episode(self._env, self.seed)
+            self.perturber.before_reset(self._env)
         obs, _ = self._env.reset()
+        # Meta-World moves the goal site in the model after its last forward pass, so
+        # without this the first frame of an episode drew the previous episode's goal
+        # (and a fresh env drew another one: parallel generation was not reproducible).
+        self._mujoco.mj_forward(base.model, base.data)
+        if perturbed:
+            self.perturber.after_reset(self._env)
         self.episode, self.t, self.succeeded = episode, 0, False
         self.obs = np.asarray(obs, dtype=np.float64)
         return self.obs
@@ -416,7 +459,11 @@ class MetaWorldSim:
         image = r.render()
         if camera in FLIPPED_CAMERAS:
             image = image[::-1, ::-1]
-        return np.ascontiguousarray(image)
+        return self.perturber.image(np.ascontiguousarray(image))
+
+    def instruction(self) -> str:
+        """The current episode's instruction (a paraphrase under PERTURB=language)."""
+        return self.perturber.instruction(self.task, INSTRUCTIONS[self.task])
 
     def observation(self) -> dict[str, np.ndarray]:
         """Observation group at the current step (images only with RENDER=1)."""
@@ -561,12 +608,12 @@ class SimNode:
         self.sim.reset(episode)
         self._episode_start = time.perf_counter()
         self._event("reset", seed=int(self.sim.seed))
-        self.send("instruction", pa.array([INSTRUCTIONS[self.sim.task]]), self._meta())
+        self.send("instruction", pa.array([self.sim.instruction()]), self._meta())
         self._emit_observation()
 
     def start(self) -> None:
         """Reset to the first episode and emit its first observation."""
-        self._reset(0)
+        self._reset(self.config.shard_episodes[0])
 
     def _finish_episode(self) -> None:
         sim = self.sim
@@ -579,6 +626,8 @@ class SimNode:
             "success": bool(sim.succeeded),
             "steps": sim.t,
         }
+        if sim.perturber.config.active:
+            row["perturb"] = sim.perturber.summary()
         self.results.append(row)
         if self._results_file is not None:
             self._results_file.write(json.dumps(row) + "\n")
@@ -591,8 +640,9 @@ class SimNode:
             f"{sim.t} steps ({dt:.1f} s, {sim.t / max(dt, 1e-9):.0f} steps/s; "
             f"{n_ok}/{len(self.results)} so far)"
         )
-        if sim.episode + 1 < self.config.num_episodes:
-            self._reset(sim.episode + 1)
+        following = [e for e in self.config.shard_episodes if e > sim.episode]
+        if following:
+            self._reset(following[0])
         else:
             self._event("end_of_run")
             self.finished = True

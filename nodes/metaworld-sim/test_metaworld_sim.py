@@ -50,6 +50,20 @@ def test_config_defaults():
     assert cfg.num_episodes == 50
 
 
+def test_config_shards_split_the_episodes():
+    env = {"TASKS": "reach,push", "EPISODES_PER_TASK": "3"}
+    assert ms.SimConfig.from_env(env).shard_episodes == [0, 1, 2, 3, 4, 5]
+    shards = [ms.SimConfig.from_env({**env, "SHARD": f"{i}/4"}) for i in range(4)]
+    assert [c.shard_episodes for c in shards] == [[0, 4], [1, 5], [2], [3]]
+    # Seeds and tasks are those of the whole run, whichever shard runs the episode.
+    assert shards[1].episode_seed(5) == ms.SimConfig.from_env(env).episode_seed(5)
+    assert shards[1].episode_task(5) == (1, "push")
+    for bad, msg in [("2/2", "expected i/n"), ("x", "expected i/n"), ("0/0", "expected i/n"),
+                     ("6/7", "has no episode")]:
+        with pytest.raises(ms.ConfigError, match=msg):
+            ms.SimConfig.from_env({**env, "SHARD": bad})
+
+
 def test_config_seeds_and_tasks():
     cfg = ms.SimConfig.from_env(
         {"TASKS": " reach , push ", "EPISODES_PER_TASK": "3", "SEED": "2"}
