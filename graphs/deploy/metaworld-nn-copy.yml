@@ -18,6 +18,9 @@ nodes:
       STOP_ON_SUCCESS: 1
       RESULTS: ""
       TIMINGS: ""         # per-step latency file (unimpa bench step)
+      PERTURB: ""         # camera,lighting,background,noise,robot,language (unimpa eval --perturb)
+      PERTURB_STRENGTH: 1
+      PERTURB_SEED: 0
 
   - id: action-prior
     path: ../../target/debug/action-prior

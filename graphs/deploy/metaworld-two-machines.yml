@@ -22,6 +22,9 @@ nodes:
       STOP_ON_SUCCESS: 1
       RESULTS: ""
       TIMINGS: ""         # per-step latency file (unimpa bench step)
+      PERTURB: ""         # camera,lighting,background,noise,robot,language (unimpa eval --perturb)
+      PERTURB_STRENGTH: 1
+      PERTURB_SEED: 0
 
   - id: vlm-prefix
     deploy: {machine: policy}

@@ -26,6 +26,9 @@ nodes:
       STOP_ON_SUCCESS: 1
       RESULTS: ""
       TIMINGS: ""         # per-step latency file (unimpa bench step)
+      PERTURB: ""         # camera,lighting,background,noise,robot,language (unimpa eval --perturb)
+      PERTURB_STRENGTH: 1
+      PERTURB_SEED: 0
 
   - id: vlm-prefix
     path: ../../target/debug/vlm-prefix
@@ -104,6 +107,7 @@ nodes:
     env:
       CHUNK: 10
       REPLAN_STEPS: 5
+      ENSEMBLE: 0          # ACT temporal ensembling weight m (0 = off: execute the newest chunk)
       NORM: mean_std
       STATS: ../../checkpoints/unimpa-small-pix/stats.json
 
