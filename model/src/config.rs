@@ -41,11 +41,27 @@ pub struct VisionConfig {
     pub num_heads: usize,
     #[serde(default = "default_rms_eps")]
     pub layer_norm_eps: f64,
+    /// hMLP stem in front of the patch embedding: the output channels of each
+    /// stage, every stage a 2x2 stride-2 patch MLP (a conv with kernel = stride = 2,
+    /// then GELU) that halves the resolution. `patch_size` then counts pixels of
+    /// the stem's output map. Empty (the default): plain patches of the image.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub stem: Vec<usize>,
 }
 
 impl VisionConfig {
+    /// Side of the map the patch embedding cuts: the image after the stem's stages.
+    pub fn embed_size(&self) -> usize {
+        self.image_size >> self.stem.len()
+    }
+
+    /// Channels of that map (3, or the stem's last stage).
+    pub fn embed_channels(&self) -> usize {
+        self.stem.last().copied().unwrap_or(3)
+    }
+
     pub fn tokens_per_image(&self) -> usize {
-        (self.image_size / self.patch_size).pow(2)
+        (self.embed_size() / self.patch_size).pow(2)
     }
 }
 
@@ -155,7 +171,7 @@ fn gemma(width: usize, depth: usize, mlp_dim: usize, num_heads: usize, num_kv_he
 }
 
 fn vision(image_size: usize, patch_size: usize, width: usize, depth: usize, mlp_dim: usize, num_heads: usize) -> VisionConfig {
-    VisionConfig { image_size, patch_size, width, depth, mlp_dim, num_heads, layer_norm_eps: 1e-6 }
+    VisionConfig { image_size, patch_size, width, depth, mlp_dim, num_heads, layer_norm_eps: 1e-6, stem: Vec::new() }
 }
 
 impl PolicyConfig {
@@ -281,10 +297,18 @@ impl PolicyConfig {
             );
         }
         let v = &self.vision;
-        if v.patch_size == 0 || !v.image_size.is_multiple_of(v.patch_size) {
+        if v.stem.len() > 4 || v.stem.contains(&0) || !v.image_size.is_multiple_of(1 << v.stem.len()) {
             anyhow::bail!(
-                "key 'vision.image_size' ({}) must be a multiple of 'vision.patch_size' ({})",
+                "key 'vision.stem' ({:?}): expected at most 4 stages of >= 1 channels, and 'vision.image_size' ({}) divisible by 2^stages",
+                v.stem,
+                v.image_size
+            );
+        }
+        if v.patch_size == 0 || !v.embed_size().is_multiple_of(v.patch_size) {
+            anyhow::bail!(
+                "key 'vision.image_size' ({}, {} after the stem) must be a multiple of 'vision.patch_size' ({})",
                 v.image_size,
+                v.embed_size(),
                 v.patch_size
             );
         }

@@ -3,6 +3,16 @@
 //! `[width, 3, p, p]`, applied as one matmul over unfolded patches), learned
 //! position embedding, pre-norm encoder layers with biased attention and a
 //! tanh-GELU MLP, final `post_layernorm`.
+//!
+//! Optionally an **hMLP stem** (Touvron et al. 2022, "Three things everyone
+//! should know about Vision Transformers", Sec. 4) in front of the patch
+//! embedding (key `vision.stem`): stages of 2x2 stride-2 patch MLPs (a conv
+//! with kernel = stride = 2, stored as `embeddings.stem.{i}.weight`
+//! `[c_out, c_in, 2, 2]`, applied as one matmul over unfolded 2x2 patches,
+//! then tanh-GELU). Each stage halves the resolution, so a 128 px view reaches
+//! the patch embedding as a 32 x 32 map after two stages: the tokens see the
+//! full-resolution pixels through a non-linear filter at the token count of
+//! 32 px patches.
 
 use crate::config::VisionConfig;
 use crate::nn::{gelu_tanh, linear, LayerNorm};
@@ -24,6 +34,8 @@ struct EncoderLayer {
 #[derive(Debug, Clone)]
 pub struct VisionTower {
     cfg: VisionConfig,
+    /// hMLP stem stages: (weight [c_out, c_in, 2, 2], bias [c_out]).
+    stem: Vec<(Tensor, Tensor)>,
     patch_weight: Tensor,
     patch_bias: Tensor,
     position_embedding: Tensor,
@@ -36,10 +48,20 @@ impl VisionTower {
     pub fn new(cfg: &VisionConfig, vb: VarBuilder) -> Result<Self> {
         let (w, p) = (cfg.width, cfg.patch_size);
         let emb = vb.pp("embeddings");
-        let fan_in = 3 * p * p;
+        let mut stem = Vec::with_capacity(cfg.stem.len());
+        let mut c_in = 3;
+        for (i, &c_out) in cfg.stem.iter().enumerate() {
+            let sv = emb.pp(format!("stem.{i}"));
+            let bound = 1.0 / ((4 * c_in) as f64).sqrt();
+            let weight = sv.get_with_hints((c_out, c_in, 2, 2), "weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
+            stem.push((weight, sv.get_with_hints(c_out, "bias", candle_nn::Init::Const(0.0))?));
+            c_in = c_out;
+        }
+        let c = cfg.embed_channels();
+        let fan_in = c * p * p;
         let bound = 1.0 / (fan_in as f64).sqrt();
         let patch_weight =
-            emb.get_with_hints((w, 3, p, p), "patch_embedding.weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
+            emb.get_with_hints((w, c, p, p), "patch_embedding.weight", candle_nn::Init::Uniform { lo: -bound, up: bound })?;
         let patch_bias = emb.get_with_hints(w, "patch_embedding.bias", candle_nn::Init::Const(0.0))?;
         let position_embedding = emb.get_with_hints(
             (cfg.tokens_per_image(), w),
@@ -63,6 +85,7 @@ impl VisionTower {
         }
         Ok(Self {
             cfg: cfg.clone(),
+            stem,
             patch_weight,
             patch_bias,
             position_embedding,
@@ -78,10 +101,15 @@ impl VisionTower {
         if c != 3 || s != sz || s2 != sz {
             candle_core::bail!("vision tower: expected images [N, 3, {sz}, {sz}], got [{n}, {c}, {s}, {s2}]");
         }
-        let g = sz / p;
+        let mut map = pixels.clone();
+        for (weight, bias) in &self.stem {
+            map = stem_stage(&map, weight, bias)?;
+        }
+        let (c, e) = (self.cfg.embed_channels(), self.cfg.embed_size());
+        let g = e / p;
         // Unfold into patches ordered row-major over the grid, each (c, py, px) like the conv kernel.
-        let patches = pixels.reshape((n, 3, g, p, g, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n, g * g, 3 * p * p))?;
-        let wmat = self.patch_weight.reshape((w, 3 * p * p))?.t()?;
+        let patches = map.reshape((n, c, g, p, g, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n, g * g, c * p * p))?;
+        let wmat = self.patch_weight.reshape((w, c * p * p))?.t()?;
         let mut x = patches.broadcast_matmul(&wmat)?.broadcast_add(&self.patch_bias)?.broadcast_add(&self.position_embedding)?;
         let heads = self.cfg.num_heads;
         let dh = w / heads;
@@ -100,4 +128,19 @@ impl VisionTower {
         }
         self.post_layernorm.forward(&x)
     }
+}
+
+/// One hMLP stem stage: `gelu(conv2d(x, weight, stride 2) + bias)` for a kernel of 2 x 2,
+/// as a matmul over the unfolded, non-overlapping 2 x 2 patches. `x` [N, C, H, W] ->
+/// [N, C_out, H/2, W/2].
+pub fn stem_stage(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    let (n, c, h, w) = x.dims4()?;
+    let (c_out, c_in, kh, kw) = weight.dims4()?;
+    if (c_in, kh, kw) != (c, 2, 2) || h % 2 != 0 || w % 2 != 0 {
+        candle_core::bail!("vision stem: weight [{c_out}, {c_in}, {kh}, {kw}] on a map [{n}, {c}, {h}, {w}] (expected [C_out, {c}, 2, 2], even sides)");
+    }
+    let (h2, w2) = (h / 2, w / 2);
+    let patches = x.reshape((n, c, h2, 2, w2, 2))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n, h2 * w2, c * 4))?;
+    let y = patches.broadcast_matmul(&weight.reshape((c_out, c * 4))?.t()?)?.broadcast_add(bias)?;
+    gelu_tanh(&y)?.reshape((n, h2, w2, c_out))?.permute((0, 3, 1, 2))?.contiguous()
 }

@@ -61,8 +61,43 @@ fn variants() -> Vec<PolicyConfig> {
     pi05.state_encoding = StateEncoding::PrefixTokens;
     pi05.backbone.num_kv_heads = 2; // plain multi-head attention as well as multi-query
     pi05.action_expert.num_kv_heads = 2;
-    v.push(pi05);
+    v.push(pi05.clone());
+    // hMLP stem: 32 px -> two 2x2 stages -> an 8 x 8 map cut into 4 px patches (4 tokens, as tiny).
+    let mut stem = pi05;
+    stem.vision.stem = vec![4, 8];
+    stem.vision.patch_size = 4;
+    v.push(stem);
     v
+}
+
+/// A stem stage is `gelu(conv2d(x, w, stride 2) + b)` with a 2 x 2 kernel: checked against
+/// candle's own conv2d; the tower's token count follows the stem, and bad sizes are refused.
+#[test]
+fn hmlp_stem_stage_is_a_stride_two_conv_then_gelu() {
+    let dev = Device::Cpu;
+    let mut r = Rng::new(3);
+    let x = Tensor::from_vec(r.normals(2 * 3 * 8 * 6), (2, 3, 8, 6), &dev).unwrap();
+    let w = Tensor::from_vec(r.normals(5 * 3 * 2 * 2), (5, 3, 2, 2), &dev).unwrap();
+    let b = Tensor::from_vec(r.normals(5), 5, &dev).unwrap();
+    let got = unimpa_model::vision::stem_stage(&x, &w, &b).unwrap();
+    let conv = x.conv2d(&w, 0, 2, 1, 1).unwrap().broadcast_add(&b.reshape((1, 5, 1, 1)).unwrap()).unwrap();
+    let want = unimpa_model::fused::reference::gelu_tanh(&conv).unwrap();
+    assert_eq!(got.dims(), [2, 5, 4, 3]);
+    assert!(max_abs_diff(&got, &want) < 1e-5, "{}", max_abs_diff(&got, &want));
+    assert!(unimpa_model::vision::stem_stage(&x, &w.narrow(1, 0, 2).unwrap(), &b).is_err());
+
+    let mut cfg = PolicyConfig::preset("small").unwrap();
+    cfg.vision.image_size = 128;
+    cfg.vision.stem = vec![16, 32];
+    cfg.vision.patch_size = 8;
+    assert_eq!((cfg.vision.embed_size(), cfg.vision.embed_channels(), cfg.vision.tokens_per_image()), (32, 32, 16));
+    cfg.validate().unwrap();
+    let params = unimpa_model::policy_parameters(&cfg).unwrap();
+    let shape = |k: &str| params.iter().find(|(n, _)| n.ends_with(k)).map(|(_, s)| s.clone());
+    assert_eq!(shape("embeddings.stem.1.weight"), Some(vec![32, 16, 2, 2]));
+    assert_eq!(shape("embeddings.patch_embedding.weight"), Some(vec![96, 32, 8, 8]));
+    cfg.vision.patch_size = 12;
+    assert!(cfg.validate().unwrap_err().to_string().contains("after the stem"));
 }
 
 #[test]
@@ -514,15 +549,13 @@ fn prior_condition_enters_the_action_expert_only() {
     assert!(e.contains("no prior input"), "{e}");
 }
 
-/// The attention makes no avoidable contiguous copies (counted in debug builds): per layer and
+/// The attention makes no avoidable contiguous copies (counted in every build): per layer and
 /// stream only the head split of Q, K and V and the head merge of the output copy; the K
 /// transpose, the K/V concatenation, the scores and the mask never do.
 #[test]
 fn attention_copies_only_to_split_and_merge_heads() {
     use unimpa_model::fused::copies;
-    if !copies::COUNTING {
-        return; // release builds count nothing
-    }
+    assert!(copies::COUNTING);
     // Two K/V heads, so the K/V head split is a real transpose ([B, T, 1, Dh] is already [B, 1, T, Dh]).
     let mut cfg = PolicyConfig::preset("tiny").unwrap();
     cfg.backbone.num_kv_heads = 2;
