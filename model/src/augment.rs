@@ -7,7 +7,14 @@
 //!   `dx, dy` uniform in `[-shift, shift]`, drawn independently per sample
 //!   and per view.
 //!
-//! Offsets come from [`Rng`] streams derived from (training seed, batch
+//! - **Colour jitter** (as torchvision's `ColorJitter`, for the appearance
+//!   perturbations of issue M: lighting, background, sensor): per sample and
+//!   view, brightness x `[1-b, 1+b]`, contrast about the image's mean grey
+//!   x `[1-c, 1+c]`, saturation (blend with the grey image) x `[1-s, 1+s]`,
+//!   hue rotated by up to `h` turns in YIQ space, then Gaussian pixel noise of
+//!   up to `noise` (of 255), applied in that order after the shift.
+//!
+//! Draws come from [`Rng`] streams derived from (training seed, batch
 //! number), so a run, its resume and the training graph see the same
 //! augmented batches.
 
@@ -15,18 +22,109 @@ use crate::Rng;
 use serde::{Deserialize, Serialize};
 
 /// What augmentation a training run applies (key `data.augment`); all off by default.
-#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct AugmentConfig {
     /// Random shift: translate each view by up to `shift` pixels in x and y
     /// (border replicated), at the model's resolution; 0 = off. DrQ uses 4 at 84 px.
     #[serde(default)]
     pub shift: usize,
+    /// Colour jitter and pixel noise; off when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub color: Option<ColorJitter>,
+}
+
+/// Colour jitter amounts (key `data.augment.color`); each 0 = off.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ColorJitter {
+    #[serde(default)]
+    pub brightness: f32,
+    #[serde(default)]
+    pub contrast: f32,
+    #[serde(default)]
+    pub saturation: f32,
+    /// Largest hue rotation, in turns (0.5 = half the colour wheel).
+    #[serde(default)]
+    pub hue: f32,
+    /// Largest standard deviation of the Gaussian pixel noise, of 255 (drawn per view in [0, noise]).
+    #[serde(default)]
+    pub noise: f32,
+}
+
+/// The factors drawn for one view.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct JitterDraw {
+    pub brightness: f32,
+    pub contrast: f32,
+    pub saturation: f32,
+    /// Hue rotation in turns.
+    pub hue: f32,
+    pub noise_std: f32,
+}
+
+impl ColorJitter {
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, v, hi) in [
+            ("brightness", self.brightness, 1.0),
+            ("contrast", self.contrast, 1.0),
+            ("saturation", self.saturation, 1.0),
+            ("hue", self.hue, 0.5),
+            ("noise", self.noise, 64.0),
+        ] {
+            if !(v.is_finite() && (0.0..=hi).contains(&v)) {
+                return Err(format!("key 'data.augment.color.{k}' = {v}: expected a number in [0, {hi}]"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Draws one view's factors.
+    pub fn draw(&self, rng: &mut Rng) -> JitterDraw {
+        let mut around = |a: f32| 1.0 + a * (2.0 * rng.uniform() as f32 - 1.0);
+        let (brightness, contrast, saturation) = (around(self.brightness), around(self.contrast), around(self.saturation));
+        let hue = self.hue * (2.0 * rng.uniform() as f32 - 1.0);
+        let noise_std = self.noise * rng.uniform() as f32;
+        JitterDraw { brightness, contrast, saturation, hue, noise_std }
+    }
+}
+
+/// Applies one view's jitter to an RGB8 image in place (noise from `rng`).
+pub fn jitter_rgb8(img: &mut [u8], d: &JitterDraw, rng: &mut Rng) {
+    let grey = |p: &[f32]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+    let mut x: Vec<f32> = img.iter().map(|&v| f32::from(v) * d.brightness).collect();
+    x.iter_mut().for_each(|v| *v = v.clamp(0.0, 255.0));
+    let n = (x.len() / 3).max(1) as f32;
+    let mean = x.chunks_exact(3).map(grey).sum::<f32>() / n;
+    x.iter_mut().for_each(|v| *v = (mean + d.contrast * (*v - mean)).clamp(0.0, 255.0));
+    for p in x.chunks_exact_mut(3) {
+        let g = grey(p);
+        p.iter_mut().for_each(|v| *v = (g + d.saturation * (*v - g)).clamp(0.0, 255.0));
+    }
+    if d.hue != 0.0 {
+        // Rotate the chroma (I, Q) of YIQ by the hue angle; Y (luma) is kept.
+        let (sn, cs) = (2.0 * std::f32::consts::PI * d.hue).sin_cos();
+        for p in x.chunks_exact_mut(3) {
+            let y = 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
+            let i = 0.596 * p[0] - 0.274 * p[1] - 0.322 * p[2];
+            let q = 0.211 * p[0] - 0.523 * p[1] + 0.312 * p[2];
+            let (i, q) = (cs * i - sn * q, sn * i + cs * q);
+            p[0] = (y + 0.956 * i + 0.621 * q).clamp(0.0, 255.0);
+            p[1] = (y - 0.272 * i - 0.647 * q).clamp(0.0, 255.0);
+            p[2] = (y - 1.106 * i + 1.703 * q).clamp(0.0, 255.0);
+        }
+    }
+    if d.noise_std > 0.0 {
+        x.iter_mut().for_each(|v| *v += d.noise_std * rng.normal() as f32);
+    }
+    for (o, v) in img.iter_mut().zip(x) {
+        *o = v.round().clamp(0.0, 255.0) as u8;
+    }
 }
 
 impl AugmentConfig {
     pub fn is_off(&self) -> bool {
-        self.shift == 0
+        self.shift == 0 && self.color.is_none()
     }
 
     /// Augments a batch `[B, V, S, S, 3]` of RGB8 views in place (one offset
@@ -38,6 +136,8 @@ impl AugmentConfig {
             return Vec::new();
         }
         let mut rng = Rng::derive(seed, batch, AUGMENT_STREAM);
+        // Colour draws (and noise) come from their own stream: turning jitter on does not move the shifts.
+        let mut color_rng = Rng::derive(seed, batch, COLOR_STREAM);
         let s = self.shift as isize;
         let span = 2 * self.shift as u64 + 1;
         let mut scratch = vec![0u8; px];
@@ -45,9 +145,15 @@ impl AugmentConfig {
         for view in images.chunks_exact_mut(px) {
             let dx = (rng.next_u64() % span) as isize - s;
             let dy = (rng.next_u64() % span) as isize - s;
-            shift_rgb8(view, size, dx, dy, &mut scratch);
-            view.copy_from_slice(&scratch);
+            if self.shift > 0 {
+                shift_rgb8(view, size, dx, dy, &mut scratch);
+                view.copy_from_slice(&scratch);
+            }
             offsets.push((dx, dy));
+            if let Some(c) = &self.color {
+                let d = c.draw(&mut color_rng);
+                jitter_rgb8(view, &d, &mut color_rng);
+            }
         }
         offsets
     }
@@ -56,6 +162,8 @@ impl AugmentConfig {
 /// The purpose index of the augmentation stream in [`Rng::derive`] (the
 /// trainer uses 1 for flow noise and 2 for the gate's random draws).
 pub const AUGMENT_STREAM: u64 = 3;
+/// The purpose index of the colour-jitter stream.
+pub const COLOR_STREAM: u64 = 4;
 
 /// `out(y, x) = img(clamp(y + dy), clamp(x + dx))` for an `S x S` RGB8 image:
 /// the image padded by replicating its border and cropped at offset `(dx, dy)`
@@ -110,7 +218,7 @@ mod tests {
     #[test]
     fn batch_offsets_are_seeded_bounded_and_cover_the_range() {
         let (s, views, batch) = (8, 2, 64);
-        let cfg = AugmentConfig { shift: 3 };
+        let cfg = AugmentConfig { shift: 3, color: None };
         let base: Vec<u8> = (0..batch * views).flat_map(|_| ramp(s)).collect();
         let mut a = base.clone();
         let oa = cfg.apply(&mut a, s, 7, 5);
@@ -137,5 +245,70 @@ mod tests {
         let mut d = base.clone();
         assert!(AugmentConfig::default().apply(&mut d, s, 7, 5).is_empty());
         assert_eq!(d, base);
+    }
+
+    fn mean(v: &[u8]) -> f32 {
+        v.iter().map(|&x| f32::from(x)).sum::<f32>() / v.len() as f32
+    }
+
+    fn draw(brightness: f32, contrast: f32, saturation: f32, hue: f32, noise_std: f32) -> JitterDraw {
+        JitterDraw { brightness, contrast, saturation, hue, noise_std }
+    }
+
+    #[test]
+    fn colour_jitter_factors_do_what_they_say() {
+        let mut rng = Rng::new(1);
+        let img: Vec<u8> = (0..16 * 16).flat_map(|i| [(i % 200) as u8 + 20, 90, (255 - i % 200) as u8 - 20]).collect();
+        // Identity draw: unchanged.
+        let mut a = img.clone();
+        jitter_rgb8(&mut a, &draw(1.0, 1.0, 1.0, 0.0, 0.0), &mut rng);
+        assert_eq!(a, img);
+        // Brightness scales every channel (no clipping at x 0.5).
+        let mut b = img.clone();
+        jitter_rgb8(&mut b, &draw(0.5, 1.0, 1.0, 0.0, 0.0), &mut rng);
+        for (o, i) in b.iter().zip(&img) {
+            assert!((f32::from(*o) - f32::from(*i) * 0.5).abs() <= 0.5 + 1e-3);
+        }
+        // Contrast 0 and saturation 0 each give one grey level / grey pixels.
+        let mut c = img.clone();
+        jitter_rgb8(&mut c, &draw(1.0, 0.0, 1.0, 0.0, 0.0), &mut rng);
+        let spread = c.chunks_exact(3).map(|p| p[1]).max().unwrap() - c.chunks_exact(3).map(|p| p[1]).min().unwrap();
+        assert!(spread <= 1, "contrast 0 leaves a spread of {spread}");
+        let mut g = img.clone();
+        jitter_rgb8(&mut g, &draw(1.0, 1.0, 0.0, 0.0, 0.0), &mut rng);
+        assert!(g.chunks_exact(3).all(|p| p[0].abs_diff(p[1]) <= 1 && p[1].abs_diff(p[2]) <= 1));
+        // A full turn of hue is the identity (to rounding), half a turn is not; luma is kept.
+        let mut h1 = img.clone();
+        jitter_rgb8(&mut h1, &draw(1.0, 1.0, 1.0, 1.0, 0.0), &mut rng);
+        assert!(h1.iter().zip(&img).all(|(a, b)| a.abs_diff(*b) <= 1));
+        let mut h2 = img.clone();
+        jitter_rgb8(&mut h2, &draw(1.0, 1.0, 1.0, 0.25, 0.0), &mut rng);
+        assert!(h2.iter().zip(&img).filter(|(a, b)| a.abs_diff(**b) > 10).count() > 100);
+        // Noise: zero mean, the drawn spread.
+        let flat = vec![128u8; 3 * 64 * 64];
+        let mut n = flat.clone();
+        jitter_rgb8(&mut n, &draw(1.0, 1.0, 1.0, 0.0, 8.0), &mut rng);
+        let m = mean(&n);
+        let sd = (n.iter().map(|&x| (f32::from(x) - m).powi(2)).sum::<f32>() / n.len() as f32).sqrt();
+        assert!((m - 128.0).abs() < 0.5 && (sd - 8.0).abs() < 0.5, "mean {m} std {sd}");
+    }
+
+    #[test]
+    fn colour_jitter_in_a_batch_is_seeded_and_leaves_the_shifts_alone() {
+        let s = 8;
+        let base: Vec<u8> = (0..4).flat_map(|_| ramp(s)).collect();
+        let shift_only = AugmentConfig { shift: 2, color: None };
+        let jitter = AugmentConfig {
+            shift: 2,
+            color: Some(ColorJitter { brightness: 0.3, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 4.0 }),
+        };
+        let (mut a, mut b, mut c) = (base.clone(), base.clone(), base.clone());
+        let oa = shift_only.apply(&mut a, s, 9, 2);
+        let ob = jitter.apply(&mut b, s, 9, 2);
+        assert_eq!(oa, ob, "the same shifts with and without jitter");
+        assert_ne!(a, b);
+        jitter.apply(&mut c, s, 9, 2);
+        assert_eq!(b, c, "seeded");
+        assert!(ColorJitter { hue: 0.7, ..Default::default() }.validate().unwrap_err().contains("data.augment.color.hue"));
     }
 }

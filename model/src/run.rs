@@ -307,6 +307,9 @@ impl TrainConfig {
                 self.data.augment.shift
             );
         }
+        if let Some(c) = &self.data.augment.color {
+            c.validate().map_err(anyhow::Error::msg)?;
+        }
         if !matches!(self.data.norm.as_str(), "mean_std" | "quantile") {
             anyhow::bail!("key 'data.norm' = {:?}: expected mean_std or quantile", self.data.norm);
         }

@@ -99,7 +99,7 @@ fn random_shift_moves_each_view_by_its_drawn_offset() {
     let ds = dataset(&tmp, 3);
     let plain = config("", "");
     let shifted = config(", augment: {shift: 3}", "");
-    assert_eq!(shifted.data.augment, AugmentConfig { shift: 3 });
+    assert_eq!(shifted.data.augment, AugmentConfig { shift: 3, color: None });
     let mut a = BatchSource::new(&plain, &ds).unwrap();
     let mut b = BatchSource::new(&shifted, &ds).unwrap();
     let s = plain.model.vision.image_size;
