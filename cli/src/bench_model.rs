@@ -240,14 +240,15 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
     };
     let m = machine();
     println!(
-        "{what}: preset {} ({} params), batch {b}, {} reps, matmul threads {}, candle elementwise threads {}, {}, {}",
+        "{what}: preset {} ({} params), batch {b}, {} reps, matmul threads {}, candle elementwise threads {}, {}, {}, profile {}",
         cfg.preset,
         params,
         a.reps,
         m["matmul_threads"],
         m["elementwise_threads"].as_str().unwrap_or(""),
         m["simd"].as_str().unwrap_or(""),
-        m["cpu"].as_str().unwrap_or("")
+        m["cpu"].as_str().unwrap_or(""),
+        unimpa_msg::build_profile()
     );
     let train = kind == Kind::TrainStep;
     println!(

@@ -312,7 +312,12 @@ pub fn bench_step(a: &BenchStepArgs) -> anyhow::Result<()> {
         ("plan steps", summary(&pick(&dora_ms, true)), summary(&pick(&local, true))),
         ("chunk steps", summary(&pick(&dora_ms, false)), summary(&pick(&local, false))),
     ];
-    println!("\nper-control-step latency, {} ({} steps; sim side for dora)", a.graph.display(), schedule.len());
+    println!(
+        "\nper-control-step latency, {} ({} steps; sim side for dora), profile {}",
+        a.graph.display(),
+        schedule.len(),
+        unimpa_msg::build_profile()
+    );
     println!("| steps       |     n | dora mean ms | dora p50 | dora p90 | in-process mean ms | p50 | p90 | dora / in-process (mean) |");
     println!("|-------------|------:|-------------:|---------:|---------:|-------------------:|----:|----:|-------------------------:|");
     let mut json_rows = Vec::new();

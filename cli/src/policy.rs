@@ -174,13 +174,14 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
         (naive, "", d)
     };
     println!(
-        "bench denoise: preset {} ({:.2} M params), batch 1, prefix {} tokens, action block {} tokens, {n} Euler steps, {} threads, {} rep(s)",
+        "bench denoise: preset {} ({:.2} M params), batch 1, prefix {} tokens, action block {} tokens, {n} Euler steps, {} threads, {} rep(s), profile {}",
         cfg.preset,
         total as f64 / 1e6,
         cfg.prefix_len(),
         cfg.suffix_len(),
         candle_core::utils::get_num_threads(),
-        reps
+        reps,
+        unimpa_msg::build_profile()
     );
     println!("| measurement                                  | median ms | ratio |");
     println!("|----------------------------------------------|----------:|------:|");

@@ -49,6 +49,18 @@ pub use mimalloc as __mimalloc;
 ///   for large models (the paper presets) on a bigger machine. (Unset, candle 0.11 would also
 ///   recount the cores for every product by parsing `/proc/cpuinfo`.)
 ///
+/// The Cargo profile this binary was built with, for benchmark tables: `dev` (what `cargo
+/// build` makes and the graphs run: dependencies, the model and the dataset library at
+/// opt-level 3 without debug assertions, our other crates at opt-level 1 with them) or
+/// `release`.
+pub fn build_profile() -> &'static str {
+    if cfg!(debug_assertions) {
+        "dev (deps + model opt-level 3, no debug assertions)"
+    } else {
+        "release"
+    }
+}
+
 /// Call before any tensor work (first thing in `main`).
 pub fn init_cpu_threads() {
     if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
