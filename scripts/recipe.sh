@@ -2,7 +2,7 @@
 # Issue H item 3: each part of the training recipe (configs/train/small-recipe.yml)
 # measured on and off at one fixed budget, in closed loop on the validation seed.
 #
-#   scripts/recipe.sh            # DATA=data/mw100 STEPS=3000 EPISODES=20 SEED=2
+#   scripts/recipe.sh            # DATA=data/mw100 STEPS=5000 EPISODES=20 SEED=2
 #
 # Training runs (same data, same steps, same seed; only the part differs):
 #   full       the recipe: random shift 4 px + EMA 0.999
@@ -21,7 +21,7 @@ CFG="${CFG:-configs/train/small-recipe.yml}"
 GRAPH="${GRAPH:-graphs/deploy/metaworld-baseline.yml}"
 DATA="${DATA:-data/mw100}"
 OUT="${OUT:-runs/recipe}"
-STEPS="${STEPS:-3000}"
+STEPS="${STEPS:-5000}"
 EPISODES="${EPISODES:-20}"
 SEED="${SEED:-2}"
 PARTS="${PARTS:-full no-shift no-ema replan-2 ensemble}"

@@ -8,8 +8,9 @@
 #   scripts/success_curve.sh NAME CONFIG GRAPH STEP [STEP ...]
 #   e.g. scripts/success_curve.sh baseline configs/train/small.yml graphs/deploy/metaworld-baseline.yml 1500 3000
 #
-#   DATA (default data/demo), EPISODES (default 10). Rerun to resume: points
-#   already evaluated are kept.
+#   DATA (default data/demo), EPISODES (default 10), SEED (default 1), TRAIN_SET
+#   (extra `--set` arguments of the training command, e.g. "--set train.ema=0").
+#   Rerun to resume: points already evaluated are kept.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 [ $# -ge 4 ] || { echo "usage: $0 NAME CONFIG GRAPH STEP [STEP ...]" >&2; exit 2; }
@@ -24,10 +25,11 @@ for STEP in "$@"; do
   OUT="runs/curve/$NAME@$STEP.json"
   if [ -e "$OUT" ]; then echo "$OUT exists, kept"; continue; fi
   if [ ! -e "$SNAP/checkpoint/model.safetensors" ]; then
-    $U train --config "$CONFIG" --data "$DATA" --out "$RUN" --until "$STEP"
+    # shellcheck disable=SC2086
+    $U train --config "$CONFIG" --data "$DATA" --out "$RUN" --until "$STEP" ${TRAIN_SET:-}
     rm -rf "$SNAP" && cp -r "$RUN" "$SNAP"
   fi
-  $U eval --graph "$GRAPH" --checkpoint "$SNAP" --episodes "${EPISODES:-10}" --seed 1 --json "$OUT"
+  $U eval --graph "$GRAPH" --checkpoint "$SNAP" --episodes "${EPISODES:-10}" --seed "${SEED:-1}" --json "$OUT"
   python3 - "$OUT" "$STEP" >> "runs/curve/$NAME.jsonl" <<'PY'
 import json, sys
 d = json.load(open(sys.argv[1]))

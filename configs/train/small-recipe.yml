@@ -14,7 +14,7 @@ data:
   norm: mean_std
   augment: {shift: 4}      # pixels at the model's 64 px (DrQ: 4 at 84 px)
 train:
-  steps: 6000
+  steps: 5000
   batch_size: 32
   lr: 5.0e-4
   warmup: 200
