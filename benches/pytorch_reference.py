@@ -50,7 +50,7 @@ if __name__ == "__main__":
     # OpenMP reads OMP_WAIT_POLICY once, when torch's OpenMP runtime starts: it must be set
     # before the import. With the default (active) policy, idle workers spin; on a machine
     # where anything else runs, a 2-thread train step of `small` measured 10-20x slower than
-    # with passive waiting (the same trap as candle's spinning barrier pool, README "CPU speed").
+    # with passive waiting (the same trap as candle's spinning barrier pool, docs/benchmarks.md, "CPU speed").
     os.environ["OMP_WAIT_POLICY"] = _omp_wait_policy(sys.argv[1:]).upper()
 
 import torch  # noqa: E402

@@ -2,7 +2,7 @@
 # The committed small-preset ablation report (results/REPORT.md): the memory and action-prior
 # tables, 3 training seeds, 200 stage-2 steps per run, 10 episodes per task, on this 2-core
 # machine (~2 h). Seed-major (`--seeds 1`, then 2, then 3; every finished step is kept), so a
-# cut-off run still leaves complete tables with fewer seeds. Needs data/demo (README "Training").
+# cut-off run still leaves complete tables with fewer seeds. Needs data/demo (docs/training.md).
 #
 # Seed 0 trains with the composed ops (UNIMPA_FUSED=0): its first rows ran before the fused
 # kernels existed, and a seed's rows should share one build. Seeds 1 and 2 train fused.

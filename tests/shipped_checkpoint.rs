@@ -58,7 +58,7 @@ fn shipped_vjepa_encoder_loads_and_matches_the_documented_config() {
         assert!(r2("trained", p).is_finite() && r2("random", p).is_finite(), "{p}");
     }
     // The linear probes of the main camera beat the random encoder (the
-    // nearest-neighbour probe does not: README, "V-JEPA 2 encoder").
+    // nearest-neighbour probe does not: docs/vjepa.md).
     for p in ["ridge_1x1", "ridge_2x2"] {
         assert!(r2("trained", p) > r2("random", p), "{p}: pretrained {} vs random {}", r2("trained", p), r2("random", p));
     }

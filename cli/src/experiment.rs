@@ -434,7 +434,7 @@ fn prepare(row: &Row, preset_name: &str, preset: &Value, work: &Path) -> anyhow:
     };
     if !data.join("meta/info.json").is_file() {
         bail!(
-            "{}: preset '{preset_name}': {} is not a LeRobot dataset (README \"Data\": unimpa data generate)",
+            "{}: preset '{preset_name}': {} is not a LeRobot dataset (docs/data.md: unimpa data generate)",
             row.file.display(),
             data.display()
         );

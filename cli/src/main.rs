@@ -87,7 +87,7 @@ enum Cmd {
         /// one seeded draw per episode (nodes/metaworld-sim/perturb.py).
         #[arg(long)]
         perturb: Option<String>,
-        /// Scale of every perturbation (1 = the defaults in the README, 0 = clean).
+        /// Scale of every perturbation (1 = the defaults in docs/robustness.md, 0 = clean).
         #[arg(long)]
         perturb_strength: Option<f64>,
     },

@@ -3,7 +3,7 @@
 # h_pix(Up(Z_tr), Pi_v(u_bar_v)) predicts the corner4 frame at t + 5 as 8x8 patches of 64x64
 # (the memory's resolution), u_bar_v retrieved from the stage-1 bank with g_v(F_hat) (own
 # episode left out), and L_pix counts only on frames the trigger gate opens (thresholds: the
-# data's 90th percentiles, `unimpa gate stats --data data/demo`; README "Trigger gate").
+# data's 90th percentiles, `unimpa gate stats --data data/demo`; docs/world-expert.md, "Trigger gate").
 # Before it, the steps of unimpa-small.yml (feature cache, bank, priors), then:
 #   unimpa train --config configs/train/unimpa-small-pix.yml --data data/demo --out runs/unimpa-small-pix
 model:

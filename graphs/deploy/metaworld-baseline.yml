@@ -26,7 +26,7 @@ nodes:
     path: ../../target/debug/vlm-prefix
     # Every input on dora's daemon path (backpressure): with the camera frames on the
     # shared-memory path and the small messages on the daemon path, dora 1.1 was seen
-    # holding back a `state` message for minutes (see README, "dora facts").
+    # holding back a `state` message for minutes (see docs/graphs.md, "Writing a graph").
     inputs:
       image_main: {source: sim/image_corner4, queue_size: 16, queue_policy: backpressure}
       image_wrist: {source: sim/image_gripper, queue_size: 16, queue_policy: backpressure}

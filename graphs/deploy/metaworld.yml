@@ -6,7 +6,7 @@
 #       -> chunk-broker -> sim
 #   memory-writer: online memory growth, off unless GROW=1 (`--set GROW=1`): each successful
 #   rollout is appended to BANK, which must then be a full bank (visual side included: `unimpa memory
-#   bank ...`, README "Memory bank"): --set GROW=1 --set BANK=<a copy of it>. The default BANK is the
+#   bank ...`, docs/memory-bank.md): --set GROW=1 --set BANK=<a copy of it>. The default BANK is the
 #   shipped deployment bank (`unimpa memory deploy-bank`: the same entries without the visual side).
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
 # Differs from metaworld-baseline.yml only by the world-expert, action-prior and memory-writer

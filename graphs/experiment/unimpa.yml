@@ -16,7 +16,7 @@ experiment:
   retrieval: coarse-to-fine
   presets:
     small:
-      data: ../../data/demo                    # `bash scripts/demo.sh` / README "Training" make it
+      data: ../../data/demo                    # `bash scripts/demo.sh` / docs/training.md make it
       vjepa: ../../checkpoints/vjepa-small/model
     tiny:                                      # seconds per row: CI runs rows end to end with it
       generate: {tasks: reach, episodes_per_task: 2, image_size: 32, max_steps: 60}

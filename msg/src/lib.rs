@@ -35,7 +35,7 @@ pub use mimalloc as __mimalloc;
 /// - `CANDLE_NUM_THREADS=1`. candle 0.11 runs large elementwise ops on a barrier pool whose
 ///   threads spin while they wait; on 2 cores shared with other processes (a dora graph has six
 ///   operators, training shares the machine with the sim) that spin was ~40% of a training step
-///   (`perf`, README "CPU speed"), and one candle thread made the step ~1.45x faster.
+///   (`perf`, docs/benchmarks.md, "CPU speed"), and one candle thread made the step ~1.45x faster.
 /// - mimalloc's `purge_delay = -1` (`MIMALLOC_PURGE_DELAY`): by default mimalloc hands freed
 ///   pages back to the OS (v3: 1 s after they empty; arenas and segments on their own clocks), and candle frees and re-allocates every
 ///   activation each step, so the next step faults the pages in again and the kernel zeroes
@@ -44,8 +44,8 @@ pub use mimalloc as __mimalloc;
 /// - `RAYON_NUM_THREADS=1`: one thread for gemm's matrix products too. At this project's CPU
 ///   sizes (widths <= 256, <= 70 tokens) a product is too small to split: on the 2-core machine
 ///   the training step of UniMPA-small took 172 ms single-threaded vs 220 ms with gemm on both
-///   cores, one inference plan 5.3 vs 8.3 ms (`unimpa bench train-step` / `infer`, README "CPU
-///   speed"), and a dora graph's other processes get the second core. Set `RAYON_NUM_THREADS`
+///   cores, one inference plan 5.3 vs 8.3 ms (`unimpa bench train-step` / `infer`, docs/benchmarks.md,
+///   "CPU speed"), and a dora graph's other processes get the second core. Set `RAYON_NUM_THREADS`
 ///   for large models (the paper presets) on a bigger machine. (Unset, candle 0.11 would also
 ///   recount the cores for every product by parsing `/proc/cpuinfo`.)
 ///
