@@ -125,7 +125,9 @@ pub fn derive_eval_graph(a: &EvalArgs, work: &Path, results: &Path) -> anyhow::R
     for kv in &a.set {
         let (k, v) = kv.split_once('=').with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
         if !has_env_key(&text, k.trim()) {
-            bail!("--set {kv}: no node of {} has env key '{}', so it would change nothing", a.graph.display(), k.trim());
+            // A warning, not an error: callers such as the experiment runner pass one set of keys
+            // to graphs with and without the nodes that read them.
+            tracing::warn!("--set {kv}: no node of {} has env key '{}'; it changes nothing", a.graph.display(), k.trim());
         }
         overrides.push((k.trim().to_string(), v.to_string()));
     }

@@ -12,7 +12,10 @@ data:
   state: observation.state
   action: action
   norm: mean_std
-  augment: {shift: 4}      # pixels at the model's 64 px (DrQ: 4 at 84 px)
+  # Pixels at the model's 64 px (DrQ: 4 at 84 px). Measured at this budget it costs 10 points
+  # (32% vs 42% without, seed 2; docs/policy-quality.md): kept here so that table's runs are
+  # reproducible from this file; train the better recipe with --set data.augment.shift=0.
+  augment: {shift: 4}
 train:
   steps: 5000
   batch_size: 32
