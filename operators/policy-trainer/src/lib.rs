@@ -481,11 +481,17 @@ impl Learner {
             if path.exists() {
                 let (w, meta) = train::load_safetensors(&path, &self.dev)?;
                 let step: Option<usize> = meta.get("step").and_then(|s| s.parse().ok());
-                if step != Some(self.step) {
-                    bail!("{}: average of step {step:?}, the checkpoint is at step {}", path.display(), self.step);
+                if step == Some(self.step) {
+                    let updates = meta.get("updates").and_then(|s| s.parse().ok()).unwrap_or(self.step);
+                    ema.load(&w, updates, &path.display().to_string())?;
+                } else {
+                    // A crash between the checkpoint's writes: the average belongs to another step.
+                    tracing::warn!(
+                        step = self.step,
+                        "{}: average of step {step:?}; it starts again at the resumed weights",
+                        path.display()
+                    );
                 }
-                let updates = meta.get("updates").and_then(|s| s.parse().ok()).unwrap_or(self.step);
-                ema.load(&w, updates, &path.display().to_string())?;
             } else {
                 tracing::warn!(step = self.step, "{}: missing; the weight average starts at the resumed weights", path.display());
             }

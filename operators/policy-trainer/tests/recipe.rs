@@ -86,6 +86,13 @@ fn ema_is_the_warmed_up_moving_average_and_is_what_inference_loads() {
     let (ea, eb) = (load(&a), load(&b));
     assert_eq!(ea.1.as_deref(), Some("10"));
     assert!(ea == eb, "resumed average differs from the uninterrupted one");
+    // A crash between the checkpoint's writes (an average of another step): the resume goes on,
+    // the average starting again at the resumed weights.
+    let c2 = tmp.path().join("crash");
+    Trainer::new(cfg.clone(), &ds, &c2).unwrap().run(Some(5)).unwrap();
+    std::fs::copy(a.join(files::EMA), c2.join(files::EMA)).unwrap();
+    Trainer::new(cfg.clone(), &ds, &c2).unwrap().run(None).unwrap();
+    assert_eq!(load(&c2).2.as_deref(), Some("10"));
     // Without train.ema there is no average file, and inference loads the weights.
     let c = tmp.path().join("c");
     Trainer::new(config("", ""), &ds, &c).unwrap().run(None).unwrap();
