@@ -233,7 +233,10 @@ fn data_generate_with_two_workers_writes_the_one_worker_dataset() {
     let (one, two) = (work.path().join("one"), work.path().join("two"));
     gen(&one, "1");
     let stdout = gen(&two, "2");
-    assert!(stdout.contains("4 episodes run") && stdout.contains("2 worker(s)") && stdout.contains("merged 2 shards"), "{stdout}");
+    assert!(
+        stdout.contains("4 episodes run") && stdout.contains("2 worker(s)") && stdout.contains("merged 2 shards"),
+        "{stdout}"
+    );
     assert!(stdout.contains("expert success at generation"), "{stdout}");
     assert!(!work.path().join("two.shards").exists(), "the shards are removed after the merge");
     fn files(root: &Path) -> Vec<PathBuf> {

@@ -95,7 +95,11 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let t0 = std::time::Instant::now();
-    let progress = || (0..a.workers).map(|i| count_generation(&shard_out(i).join("generation.jsonl"))).fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1));
+    let progress = || {
+        (0..a.workers)
+            .map(|i| count_generation(&shard_out(i).join("generation.jsonl")))
+            .fold((0, 0), |x, y| (x.0 + y.0, x.1 + y.1))
+    };
     loop {
         for (child, _, status) in children.iter_mut() {
             if status.is_none() {
@@ -118,8 +122,15 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
     }
     let (done, kept) = progress();
     for i in 0..a.workers {
-        if kept > 0 && !shard_out(i).join("meta/info.json").exists() && count_generation(&shard_out(i).join("generation.jsonl")).1 > 0 {
-            bail!("worker {i}: the recorder wrote no dataset; see {}:\n{}", children[i].1.display(), dora::tail(&children[i].1, 30));
+        if kept > 0
+            && !shard_out(i).join("meta/info.json").exists()
+            && count_generation(&shard_out(i).join("generation.jsonl")).1 > 0
+        {
+            bail!(
+                "worker {i}: the recorder wrote no dataset; see {}:\n{}",
+                children[i].1.display(),
+                dora::tail(&children[i].1, 30)
+            );
         }
     }
     println!(
@@ -179,7 +190,8 @@ pub fn merge_shards(shards: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     let mut merged_log = String::new();
     for (e, si, mut v) in lines {
         if let Some(pos) = v["dataset_episode"].as_u64() {
-            let ds = datasets[si].as_ref().with_context(|| format!("shard {si} logged episode {e} as kept but has no dataset"))?;
+            let ds =
+                datasets[si].as_ref().with_context(|| format!("shard {si} logged episode {e} as kept but has no dataset"))?;
             order.push((ds, pos as usize));
             v["dataset_episode"] = serde_json::json!(order.len() - 1);
         }

@@ -148,17 +148,7 @@ impl<'a> BatchSampler<'a> {
                 order
             }
         };
-        let mut s = Self {
-            ds,
-            rng: SplitMix64(cfg.seed),
-            cfg,
-            views,
-            action_dim,
-            order,
-            pos: 0,
-            epoch: 0,
-            frame_ep,
-        };
+        let mut s = Self { ds, rng: SplitMix64(cfg.seed), cfg, views, action_dim, order, pos: 0, epoch: 0, frame_ep };
         s.reshuffle();
         Ok(s)
     }

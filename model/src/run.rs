@@ -253,14 +253,11 @@ impl TrainConfig {
                 anyhow::bail!("--set {kv}: expected a dotted key like train.ema");
             }
             for (i, part) in parts.iter().enumerate() {
-                let map = match node {
-                    serde_yaml::Value::Mapping(m) => m,
-                    serde_yaml::Value::Null => {
-                        *node = serde_yaml::Value::Mapping(Default::default());
-                        let serde_yaml::Value::Mapping(m) = node else { unreachable!() };
-                        m
-                    }
-                    _ => anyhow::bail!("--set {kv}: '{}' is not a map in {origin}", parts[..i].join(".")),
+                if node.is_null() {
+                    *node = serde_yaml::Value::Mapping(Default::default());
+                }
+                let serde_yaml::Value::Mapping(map) = node else {
+                    anyhow::bail!("--set {kv}: '{}' is not a map in {origin}", parts[..i].join("."))
                 };
                 let key = serde_yaml::Value::String(part.to_string());
                 if i + 1 == parts.len() {
