@@ -12,10 +12,10 @@ pub fn bin_dirs() -> Vec<PathBuf> {
 
 pub fn dora_exe() -> anyhow::Result<PathBuf> {
     let path_var = std::env::var_os("PATH").unwrap_or_default();
-    std::env::split_paths(&path_var)
-        .map(|d| d.join("dora"))
-        .find(|c| c.is_file())
-        .context("the dora CLI was not found on PATH: install it with `pip install dora-rs-cli==1.1.0` (see README)")
+    std::env::split_paths(&path_var).map(|d| d.join("dora")).find(|c| c.is_file()).context(
+        "the dora CLI was not found on PATH: activate the environment scripts/setup.sh made (`. .venv/bin/activate`), \
+             or install it with `pip install dora-rs-cli==1.1.0`",
+    )
 }
 
 /// Starts `dora run <graph>` in `workdir` (dora writes its logs to `workdir/out/`).

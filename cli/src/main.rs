@@ -90,6 +90,9 @@ enum Cmd {
         /// Scale of every perturbation (1 = the defaults in docs/robustness.md, 0 = clean).
         #[arg(long)]
         perturb_strength: Option<f64>,
+        /// Write one GIF per episode here (both cameras, task, step, outcome; the sim's VIDEO_DIR).
+        #[arg(long)]
+        video: Option<PathBuf>,
     },
     /// Model presets.
     Model {
@@ -537,7 +540,12 @@ fn main() -> anyhow::Result<()> {
             data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph, workers })
         }
         Cmd::Curve { run, out } => eval::curve(&run, out.as_deref()),
-        Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json, mut set, perturb, perturb_strength } => {
+        Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json, mut set, perturb, perturb_strength, video } => {
+            if let Some(dir) = video {
+                std::fs::create_dir_all(&dir).with_context(|| format!("--video {}: cannot create it", dir.display()))?;
+                let abs = std::path::absolute(&dir).with_context(|| format!("--video {}", dir.display()))?;
+                set.push(format!("VIDEO_DIR={}", abs.display()));
+            }
             if let Some(p) = perturb {
                 set.push(format!("PERTURB={p}"));
             }

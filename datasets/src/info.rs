@@ -86,6 +86,16 @@ fn default_video_mb() -> Option<f64> {
 impl Info {
     pub fn load(root: &Path) -> Result<Self, DatasetError> {
         let path = root.join("meta/info.json");
+        if !path.exists() {
+            let what = if root.is_dir() { "is not a LeRobot dataset (it has no meta/info.json)" } else { "does not exist" };
+            return Err(DatasetError::Format {
+                path: root.to_path_buf(),
+                detail: format!(
+                    "the dataset directory {what}: record one with `unimpa data generate --out {}`, or point at a LeRobot v3.0 dataset",
+                    root.display()
+                ),
+            });
+        }
         let text = std::fs::read_to_string(&path).map_err(|e| DatasetError::io(&path, e))?;
         let info: Info = serde_json::from_str(&text)
             .map_err(|e| DatasetError::Format { path: path.clone(), detail: format!("not a LeRobot info.json: {e}") })?;

@@ -162,7 +162,7 @@ fn bad_files_are_refused_with_clear_errors() {
     let d = copy("noinfo");
     std::fs::remove_file(d.join("meta/info.json")).unwrap();
     let e = err(&d);
-    assert!(e.contains("meta/info.json") && e.contains("No such file"), "{e}");
+    assert!(e.contains("meta/info.json") && e.contains("is not a LeRobot dataset"), "{e}");
     // missing episodes metadata
     let d = copy("noeps");
     std::fs::remove_dir_all(d.join("meta/episodes")).unwrap();
@@ -376,4 +376,14 @@ fn normalizer_from_written_stats() {
     assert!(mean.abs() < 1e-5 && (var - 1.0).abs() < 1e-4, "{mean} {var}");
     n.unnormalize(&mut x);
     assert!(x.iter().zip(all).all(|(a, b)| (a - b).abs() < 1e-3));
+}
+
+#[test]
+fn a_path_that_is_not_a_dataset_says_how_to_make_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = dir.path().join("nope");
+    let e = LeRobotDataset::open(&missing).err().unwrap().to_string();
+    assert!(e.contains("does not exist") && e.contains("unimpa data generate --out"), "{e}");
+    let e = LeRobotDataset::open(dir.path()).err().unwrap().to_string();
+    assert!(e.contains("is not a LeRobot dataset (it has no meta/info.json)") && e.contains("unimpa data generate"), "{e}");
 }

@@ -25,6 +25,8 @@ nodes:
       PERTURB: ""         # camera,lighting,background,noise,robot,language (unimpa eval --perturb)
       PERTURB_STRENGTH: 1
       PERTURB_SEED: 0
+      VIDEO_DIR: ""       # one GIF per episode (unimpa eval --video DIR)
+      VIDEO_STRIDE: 1      # keep every k-th step in the video
 
   - id: vlm-prefix
     deploy: {machine: policy}

@@ -21,6 +21,10 @@ nodes:
       ACTION_HIGH: 1
       EXIT_AFTER: 0          # stop after this many client connections (0 = serve forever)
       IMAGE_SIZE: 128        # views are resized to the policy's resolution
+      MAX_FRAME_BYTES: 8388608  # a bigger frame closes its connection (1009)
+      MAX_CLIENTS: 4         # open connections; one drives the robot at a time
+      IDLE_TIMEOUT_S: 60     # a silent connection is closed (1008)
+      # API_KEY: ...         # required by a non-loopback HOST (or ALLOW_UNAUTHENTICATED: 1)
 
   - id: vlm-prefix
     path: ../../target/debug/vlm-prefix

@@ -86,6 +86,16 @@ pub struct OptimConfig {
     /// deploy nodes load it (see [`load_run`]).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub ema: f64,
+    /// Every this many steps (0 = off) the checkpoint's weights are also kept as a
+    /// loadable run directory `snapshots/step-NNNNNN/` (config, stats, model and EMA
+    /// weights; no optimizer state): the points of a success-vs-steps curve, and the
+    /// checkpoints a validation seed chooses from.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub snapshot_every: usize,
+}
+
+fn is_zero_usize(x: &usize) -> bool {
+    *x == 0
 }
 
 fn is_zero(x: &f64) -> bool {
@@ -356,6 +366,8 @@ pub mod files {
     /// The exponential moving average of the weights (`train.ema` > 0); what
     /// inference loads when present.
     pub const EMA: &str = "checkpoint/ema.safetensors";
+    /// Kept copies of the checkpoint (`train.snapshot_every`), one run directory each.
+    pub const SNAPSHOTS: &str = "snapshots";
 }
 
 /// A trained policy loaded from a run directory, for inference.
@@ -443,6 +455,7 @@ pub fn tiny_train_config() -> TrainConfig {
             log_every: 1,
             checkpoint_every: 10,
             ema: 0.0,
+            snapshot_every: 0,
         },
         stage2: None,
     }

@@ -551,25 +551,32 @@ pub fn clip_grid(cfg: &VJepaConfig, frames: usize, h: usize, w: usize) -> (usize
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 pub const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
 
+/// Where the eval transform of `VJEPA2VideoProcessor` resizes and crops a
+/// `w x h` frame: `(resized width, resized height, crop top, crop left)`.
+/// As HF: the shortest edge becomes `int(crop * 256 / 224)` and the long edge
+/// `int(short * long / short_in)` (truncated, not rounded:
+/// `get_resize_output_image_size`), then the centre crop starts at
+/// `int((size - crop) / 2)` (the floor of the margin).
+pub fn preprocess_geometry(w: usize, h: usize, crop: usize) -> (usize, usize, usize, usize) {
+    let short = crop * 256 / 224;
+    // Python's `int(a * b / c)`: the exact product, one correctly rounded division, truncation.
+    let long = |l: usize, s: usize| ((short * l) as f64 / s as f64) as usize;
+    let (nw, nh) = if h <= w { (long(w, h), short) } else { (short, long(h, w)) };
+    let (nw, nh) = (nw.max(crop), nh.max(crop));
+    (nw, nh, (nh - crop) / 2, (nw - crop) / 2)
+}
+
 /// The eval transform of `VJEPA2VideoProcessor` for one RGB8 frame (HWC):
-/// resize the shortest edge to `int(crop * 256 / 224)` (bilinear, with
-/// antialiasing when shrinking, as PIL / torchvision `antialias=True`),
-/// round to uint8 (as HF, which resizes the uint8 frame), centre crop
-/// `crop x crop`, scale to [0, 1], ImageNet-normalise.
-/// Returns CHW f32.
+/// resize as [`preprocess_geometry`] (bilinear, with antialiasing when
+/// shrinking, as PIL / torchvision `antialias=True`), round to uint8 (as HF,
+/// which resizes the uint8 frame), centre crop `crop x crop`, scale to [0, 1],
+/// ImageNet-normalise. Returns CHW f32.
 pub fn preprocess_rgb8(rgb: &[u8], w: usize, h: usize, crop: usize) -> anyhow::Result<Vec<f32>> {
     if w == 0 || h == 0 || rgb.len() != w * h * 3 {
         anyhow::bail!("image of {} bytes is not {w}x{h} RGB8 ({} bytes)", rgb.len(), w * h * 3);
     }
-    let short = crop * 256 / 224;
-    let (nw, nh) = if h <= w {
-        (((w as f64) * short as f64 / h as f64).round() as usize, short)
-    } else {
-        (short, ((h as f64) * short as f64 / w as f64).round() as usize)
-    };
-    let resized = crate::preprocess::resize_bilinear_aa(rgb, w, h, nw.max(crop), nh.max(crop));
-    let (nw, nh) = (nw.max(crop), nh.max(crop));
-    let (top, left) = ((nh - crop) / 2, (nw - crop) / 2);
+    let (nw, nh, top, left) = preprocess_geometry(w, h, crop);
+    let resized = crate::preprocess::resize_bilinear_aa(rgb, w, h, nw, nh);
     let mut out = vec![0f32; 3 * crop * crop];
     for y in 0..crop {
         for x in 0..crop {

@@ -1,6 +1,8 @@
 //! Bank files: round trip, within-rollout insertion, refusal of corrupt and
 //! foreign files, recovery from torn and uncommitted appends, and a child
-//! process killed with SIGKILL while appending loses no acknowledged entry.
+//! process killed with SIGKILL while appending loses no acknowledged entry, and
+//! a reader reloading while another process appends sees a prefix of the
+//! committed entries every time.
 
 use std::io::{BufRead, BufReader};
 use std::path::Path;
@@ -163,7 +165,7 @@ fn torn_and_uncommitted_appends_are_dropped_and_overwritten() {
 fn bank_append_child() {
     let Ok(path) = std::env::var("UNIMPA_BANK_CHILD") else { return };
     let p = Path::new(&path);
-    let big = BankLayout { views: 2, d_m: 64, visual_tokens: 64, history: 10, chunk: 10, action_dim: 4 };
+    let big = BIG;
     let mut b = match Bank::open(p) {
         Ok(b) => b,
         Err(_) => Bank::create(p, big, "kill-test", &views()).unwrap(),
@@ -171,23 +173,10 @@ fn bank_append_child() {
     let mut total = b.len();
     let first = b.episode_ids().iter().max().map_or(0, |m| m + 1);
     for e in first.. {
-        let n = 1 + (e % 24) as u32;
-        let entries: Vec<Entry> = (0..n)
-            .map(|t| {
-                let v = (e * 1000 + t as u64) as f32;
-                Entry {
-                    episode: e,
-                    t,
-                    keys_v: vec![v; big.views * big.d_m],
-                    values_v: vec![v; big.views * big.value_v_len()],
-                    key_a: vec![v; big.d_m],
-                    value_a: vec![v; big.value_a_len()],
-                    chunk: vec![v; big.chunk_len()],
-                }
-            })
-            .collect();
+        let entries = big_episode(big, e);
+        let n = entries.len();
         b.append(entries).unwrap();
-        total += n as usize;
+        total += n;
         println!("ack {total}");
     }
 }
@@ -258,4 +247,101 @@ fn the_deploy_bank_keeps_the_action_side_and_retrieves_the_same() {
     let small = std::fs::metadata(&out).unwrap().len();
     let full = std::fs::metadata(d.path().join("full.umb")).unwrap().len();
     assert!(small * 2 < full, "{small} vs {full} bytes");
+}
+
+/// The entries of episode `e` in the concurrency test: 1..24 entries of 32 KB, each
+/// value `e * 1000 + t` so a reader can tell a torn or misplaced record.
+fn big_episode(big: BankLayout, e: u64) -> Vec<Entry> {
+    let n = 1 + (e % 24) as u32;
+    (0..n)
+        .map(|t| {
+            let v = (e * 1000 + t as u64) as f32;
+            Entry {
+                episode: e,
+                t,
+                keys_v: vec![v; big.views * big.d_m],
+                values_v: vec![v; big.views * big.value_v_len()],
+                key_a: vec![v; big.d_m],
+                value_a: vec![v; big.value_a_len()],
+                chunk: vec![v; big.chunk_len()],
+            }
+        })
+        .collect()
+}
+
+const BIG: BankLayout = BankLayout { views: 2, d_m: 64, visual_tokens: 64, history: 10, chunk: 10, action_dim: 4 };
+const WRITER_EPISODES: u64 = 60;
+
+/// Writer side of the concurrent-access test (the deployment's memory writer):
+/// appends episodes 0..60 to an existing bank, each append fsync'ed, 5 ms apart. Runs only when spawned.
+#[test]
+#[ignore = "child process of a_reader_sees_a_prefix_of_the_committed_entries_while_another_process_appends"]
+fn bank_writer_child() {
+    let Ok(path) = std::env::var("UNIMPA_BANK_WRITER") else { return };
+    let mut b = Bank::open(Path::new(&path)).unwrap();
+    for e in 0..WRITER_EPISODES {
+        b.append(big_episode(BIG, e)).unwrap();
+        // Episodes end a few ms apart, as a rollout's do (far sooner than a real one).
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+/// `memory-writer` appends while `action-prior` reloads the same file
+/// (`reload_if_grown`, and fresh opens): every load is a prefix of the committed
+/// sequence (whole episodes, each record's values intact), the count never
+/// goes back, no load fails, and the last one sees all 60 episodes.
+#[test]
+fn a_reader_sees_a_prefix_of_the_committed_entries_while_another_process_appends() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    Bank::create(&p, BIG, "concurrent", &views()).unwrap();
+    let expected: Vec<(u64, u32)> =
+        (0..WRITER_EPISODES).flat_map(|e| big_episode(BIG, e).into_iter().map(|x| (x.episode, x.t))).collect();
+    let check = |b: &Bank, what: &str| {
+        assert!(b.len() <= expected.len(), "{what}: {} entries, only {} were written", b.len(), expected.len());
+        for (i, e) in b.entries.iter().enumerate() {
+            assert_eq!((e.episode, e.t), expected[i], "{what}: entry {i} is not the committed entry {i}");
+            let v = (e.episode * 1000 + e.t as u64) as f32;
+            assert!(e.values_v.iter().chain(&e.chunk).chain(&e.key_a).all(|x| *x == v), "{what}: entry {i} torn");
+        }
+        // Whole appends only: an episode is either absent or complete.
+        if let Some(last) = b.entries.last() {
+            assert_eq!(last.t + 1, 1 + (last.episode % 24) as u32, "{what}: episode {} is cut short", last.episode);
+        }
+    };
+    let exe = std::env::current_exe().unwrap();
+    let mut child = Command::new(&exe)
+        .args(["bank_writer_child", "--exact", "--ignored", "--test-threads=1"])
+        .env("UNIMPA_BANK_WRITER", &p)
+        .stdout(Stdio::null())
+        .stderr(Stdio::inherit())
+        .spawn()
+        .unwrap();
+    let mut held = Bank::open(&p).unwrap();
+    let (mut loads, mut grew, mut partial, mut last_len) = (0usize, 0usize, 0usize, 0usize);
+    loop {
+        let done = child.try_wait().unwrap().is_some();
+        if held.reload_if_grown().unwrap_or_else(|e| panic!("reload {loads} failed while the writer appends: {e}")) {
+            grew += 1;
+        }
+        check(&held, &format!("reload {loads}"));
+        let fresh = Bank::open(&p).unwrap_or_else(|e| panic!("open {loads} failed while the writer appends: {e}"));
+        check(&fresh, &format!("open {loads}"));
+        if fresh.recovery.torn_bytes > 0 || fresh.recovery.uncommitted > 0 {
+            partial += 1;
+        }
+        assert!(held.len() >= last_len, "reload {loads}: {} entries after {last_len}", held.len());
+        last_len = held.len();
+        loads += 1;
+        if done {
+            break;
+        }
+    }
+    assert!(child.wait().unwrap().success(), "the writer failed");
+    held.reload_if_grown().unwrap();
+    check(&held, "final reload");
+    assert_eq!(held.len(), expected.len(), "the final reload sees every committed entry");
+    assert_eq!(held.episode_ids(), (0..WRITER_EPISODES).collect::<Vec<_>>());
+    eprintln!("{loads} loads during the appends: {grew} saw the bank grow, {partial} found an append in progress");
+    assert!(grew >= 2, "the reader should have seen the bank grow while the writer ran ({grew} times)");
 }

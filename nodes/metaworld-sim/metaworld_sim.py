@@ -35,6 +35,7 @@ import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from perturb import PerturbConfig, PerturbError, Perturber  # noqa: E402
+from video import EpisodeVideo  # noqa: E402
 
 LOG = logging.getLogger("metaworld-sim")
 
@@ -160,6 +161,9 @@ class SimConfig:
     render: bool = True
     results: str = ""
     timings: str = ""
+    # VIDEO_DIR: one GIF per episode (video.py); off when empty. VIDEO_STRIDE: keep every k-th step.
+    video_dir: str = ""
+    video_stride: int = 1
     mujoco_gl: str = "egl"
     # (i, n): this process runs the global episodes e with e % n == i (parallel
     # dataset generation; seeds and tasks stay those of the whole run).
@@ -170,8 +174,8 @@ class SimConfig:
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "SimConfig":
         """Parse and validate TASKS, EPISODES_PER_TASK, SEED, MAX_STEPS,
-        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS, MUJOCO_GL, SHARD
-        and PERTURB / PERTURB_STRENGTH / PERTURB_SEED."""
+        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS, VIDEO_DIR, VIDEO_STRIDE, MUJOCO_GL,
+        SHARD and PERTURB / PERTURB_STRENGTH / PERTURB_SEED."""
         env = os.environ if env is None else env
         raw_tasks = env.get("TASKS", "").strip() or DEFAULT_TASKS
         tasks = tuple(t.strip() for t in raw_tasks.split(","))
@@ -212,6 +216,9 @@ class SimConfig:
             raise ConfigError(
                 f"SHARD={raw_shard!r}: shard {si} has no episode of the {episodes * len(tasks)} in the run"
             )
+        video_dir = env.get("VIDEO_DIR", "").strip()
+        if video_dir and not render:
+            raise ConfigError(f"VIDEO_DIR={video_dir!r}: videos need RENDER=1 (the camera images)")
         try:
             perturb = PerturbConfig.from_env(env)
         except PerturbError as exc:
@@ -228,6 +235,8 @@ class SimConfig:
             render=render,
             results=env.get("RESULTS", "").strip(),
             timings=env.get("TIMINGS", "").strip(),
+            video_dir=video_dir,
+            video_stride=_int_var(env, "VIDEO_STRIDE", 1, 1, MAX_PATH_LENGTH),
             mujoco_gl=gl,
         )
 
@@ -563,6 +572,7 @@ class SimNode:
         self._results_file = None
         self._stale_logged: set[Any] = set()
         self._episode_start = 0.0
+        self._video: EpisodeVideo | None = None
         if self.config.results:
             path = Path(self.config.results)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -591,9 +601,11 @@ class SimNode:
         self.send("episode", pa.array([name]), self._meta(event=name, **extra))
 
     def _emit_observation(self) -> None:
-        for port, array in self.sim.observation().items():
+        obs = self.sim.observation()
+        for port, array in obs.items():
             meta = self._meta(**tensor_metadata(array))
             self.send(port, pa.array(array.ravel()), meta)
+        self._add_video_frame(obs)
         self._obs_sent = (int(self.sim.episode), int(self.sim.t), time.perf_counter())
 
     def _record_latency(self) -> None:
@@ -604,9 +616,17 @@ class SimNode:
         row = {"episode": episode, "step": step, "latency_ms": 1e3 * (time.perf_counter() - sent)}
         self._timings_file.write(json.dumps(row) + "\n")
 
+    def _add_video_frame(self, obs: Mapping[str, np.ndarray], last: bool = False) -> None:
+        if self._video is not None:
+            self._video.add(int(self.sim.t), [obs[port] for port in CAMERAS if port in obs], last=last)
+
     def _reset(self, episode: int) -> None:
         self.sim.reset(episode)
         self._episode_start = time.perf_counter()
+        if self.config.video_dir:
+            self._video = EpisodeVideo(
+                Path(self.config.video_dir), int(episode), self.sim.task, int(self.sim.seed), self.config.video_stride
+            )
         self._event("reset", seed=int(self.sim.seed))
         self.send("instruction", pa.array([self.sim.instruction()]), self._meta())
         self._emit_observation()
@@ -629,6 +649,14 @@ class SimNode:
         if sim.perturber.config.active:
             row["perturb"] = sim.perturber.summary()
         self.results.append(row)
+        if self._video is not None:
+            # The state the episode ended in (no observation of it is sent).
+            self._add_video_frame(sim.observation(), last=True)
+            try:
+                row["video"] = str(self._video.finish(bool(sim.succeeded)))
+            except OSError as exc:
+                _log(f"error: cannot write the video of episode {sim.episode}: {exc}")
+            self._video = None
         if self._results_file is not None:
             self._results_file.write(json.dumps(row) + "\n")
             self._results_file.flush()

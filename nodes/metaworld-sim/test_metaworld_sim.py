@@ -249,6 +249,53 @@ def test_timings_record_one_latency_per_control_step(tmp_path):
     assert all(0.0 <= r["latency_ms"] < 60_000 for r in rows)
 
 
+def test_video_has_one_frame_per_step_and_both_views(tmp_path):
+    """VIDEO_DIR: an episode of T steps is a GIF of T + 1 frames (reset .. end), each the
+    two views side by side under the caption bar; frame k shows the observation of step k."""
+    from PIL import Image
+
+    import video
+
+    env = dict(BASE_ENV, MAX_STEPS="4", EPISODES_PER_TASK="1", TASKS="reach,push", IMAGE_SIZE="32")
+    cfg = ms.SimConfig.from_env(dict(env, VIDEO_DIR=str(tmp_path / "videos")))
+    sent = []
+    node = ms.SimNode(ms.MetaWorldSim(cfg), lambda port, value, meta: sent.append((port, value, meta)))
+    node.start()
+    for ep in range(2):
+        for _ in range(4):
+            node.on_input("action", pa.array([0.5, -0.5, 0.2, 0.0], pa.float32()), {"episode": ep})
+    node.close()
+    files = sorted((tmp_path / "videos").iterdir())
+    assert [f.name for f in files] == ["ep0000-reach-failure.gif", "ep0001-push-failure.gif"]
+    assert [r["video"] for r in node.results] == [str(f) for f in files]
+    first_corner = next(np.asarray(v).reshape(32, 32, 3) for p, v, m in sent if p == "image_corner4" and m["episode"] == 0)
+    first_gripper = next(np.asarray(v).reshape(32, 32, 3) for p, v, m in sent if p == "image_gripper" and m["episode"] == 0)
+    with Image.open(files[0]) as gif:
+        assert gif.n_frames == 4 + 1
+        assert gif.size == (2 * 32, 32 + video.BAR)
+        gif.seek(0)
+        frame = np.asarray(gif.convert("RGB"))
+    # The reset frame holds the sent views (GIF quantises colours: compare loosely).
+    for view, x in ((first_corner, 0), (first_gripper, 32)):
+        diff = np.abs(frame[video.BAR :, x : x + 32].astype(int) - view.astype(int)).mean()
+        assert diff < 12, f"view at x={x} differs from the sent image by {diff:.1f} on average"
+    with Image.open(files[0]) as gif:
+        gif.seek(4)
+        last = np.asarray(gif.convert("RGB"))
+    assert np.abs(last[video.BAR :].astype(int) - frame[video.BAR :].astype(int)).mean() > 1.0, "the arm moved"
+    with pytest.raises(ms.ConfigError, match="VIDEO_DIR.*RENDER=1"):
+        ms.SimConfig.from_env(dict(env, RENDER="0", VIDEO_DIR=str(tmp_path)))
+    # VIDEO_STRIDE 3 over 4 steps: steps 0 and 3, and the last (4).
+    cfg = ms.SimConfig.from_env(dict(env, TASKS="reach", VIDEO_DIR=str(tmp_path / "strided"), VIDEO_STRIDE="3"))
+    node = ms.SimNode(ms.MetaWorldSim(cfg), lambda *a: None)
+    node.start()
+    for _ in range(4):
+        node.on_input("action", pa.array([0.5, -0.5, 0.2, 0.0], pa.float32()), {"episode": 0})
+    node.close()
+    with Image.open(tmp_path / "strided" / "ep0000-reach-failure.gif") as gif:
+        assert gif.n_frames == 3
+
+
 def test_max_steps_ends_episode():
     cfg = ms.SimConfig.from_env(dict(BASE_ENV, RENDER="0", MAX_STEPS="3"))
     s = ms.MetaWorldSim(cfg)

@@ -15,6 +15,18 @@ policy graph:
   client raises it) and the connection stays open;
 - ``GET /healthz`` answers 200.
 
+Facing a network (issue J): a frame over ``MAX_FRAME_BYTES`` is refused while
+it is read (the websocket closes with 1009, "message too big", and the server
+logs it); at most ``MAX_CLIENTS`` connections are open (one more is closed
+with 1013, "try again later"); a connection silent for ``IDLE_TIMEOUT_S`` is
+closed (1008); with ``API_KEY`` set, the handshake must carry openpi-client's
+``Authorization: Api-Key <key>`` header (401 otherwise), and a ``HOST`` that is
+not a loopback address needs a key unless ``ALLOW_UNAUTHENTICATED=1``. One
+client drives the robot at a time: the first connection to send an
+observation holds it until it disconnects; another's observations get a text
+error naming the driver, never actions. A request that cannot be decoded or
+validated gets a text error and the connection stays usable.
+
 Into the graph it sends what the sim would (``image_main``, ``image_wrist``
 as rgb8 with dora-hub metadata, ``state``, ``instruction``) plus
 ``plan_request`` for the step, and waits for ``action_chunk`` (the flow
@@ -29,7 +41,12 @@ with openpi's LIBERO keys as defaults.
 
 from __future__ import annotations
 
+import errno
+import hmac
+import ipaddress
+import itertools
 import json
+import math
 import os
 import queue
 import sys
@@ -73,14 +90,25 @@ def _unpack_hook(obj: dict) -> Any:
         ("__ndarray__", "__npgeneric__", "data", "dtype", "shape"),
     ):
         if nd in obj:
-            dt = np.dtype(obj[dtype])
-            shp = tuple(int(s) for s in obj[shape])
-            buf = obj[data]
-            if dt.itemsize * int(np.prod(shp, dtype=np.int64)) != len(buf):
-                raise RequestError(f"array of dtype {dt} and shape {shp} needs {dt.itemsize * int(np.prod(shp))} bytes, got {len(buf)}")
+            try:
+                dt = np.dtype(obj[dtype])
+                shp = tuple(int(s) for s in obj[shape])
+                buf = obj[data]
+            except (KeyError, TypeError, ValueError) as exc:
+                raise RequestError(f"malformed array (needs data, dtype and shape): {exc}") from None
+            if dt.kind in ("O", "V") or dt.hasobject:
+                raise RequestError(f"array dtype {dt} is not a numeric dtype")
+            if not isinstance(buf, (bytes, bytearray)) or any(n < 0 for n in shp):
+                raise RequestError(f"malformed array: data must be bytes and the shape {shp} non-negative")
+            need = dt.itemsize * math.prod(shp)  # Python ints: a hostile shape cannot overflow
+            if need != len(buf):
+                raise RequestError(f"array of dtype {dt} and shape {shp} needs {need} bytes, got {len(buf)}")
             return np.frombuffer(buf, dtype=dt).reshape(shp)
         if gen in obj:
-            return np.dtype(obj[dtype]).type(obj[data])
+            try:
+                return np.dtype(obj[dtype]).type(obj[data])
+            except (KeyError, TypeError, ValueError, OverflowError) as exc:
+                raise RequestError(f"malformed numpy scalar: {exc}") from None
     return obj
 
 
@@ -90,6 +118,16 @@ def packb(obj: Any) -> bytes:
 
 def unpackb(data: bytes) -> Any:
     return msgpack.unpackb(data, object_hook=_unpack_hook)
+
+
+def decode_request(data: bytes) -> Any:
+    """A client's frame -> its object; any malformed input is a RequestError."""
+    try:
+        return unpackb(data)
+    except RequestError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - msgpack raises many types on hostile bytes
+        raise RequestError(f"cannot decode the request as msgpack: {type(exc).__name__}: {exc}") from None
 
 
 # -- configuration ------------------------------------------------------------
@@ -123,6 +161,29 @@ def _floats(env: Mapping[str, str], key: str, n: int, default: float) -> np.ndar
     return np.asarray(v, np.float32)
 
 
+def _seconds(env: Mapping[str, str], key: str, default: float) -> float:
+    raw = env.get(key, "").strip()
+    if not raw:
+        return default
+    try:
+        v = float(raw)
+    except ValueError:
+        v = float("nan")
+    if not math.isfinite(v) or v <= 0:
+        raise ConfigError(f"{key}={raw!r}: expected a positive number of seconds")
+    return v
+
+
+def is_loopback(host: str) -> bool:
+    """Whether HOST only accepts connections from this machine."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
 @dataclass(frozen=True)
 class ServerConfig:
     host: str = "127.0.0.1"
@@ -140,13 +201,19 @@ class ServerConfig:
     timeout_s: float = 30.0
     exit_after: int = 0
     image_size: int = 128
+    max_frame_bytes: int = 8 << 20
+    max_clients: int = 4
+    idle_timeout_s: float = 60.0
+    api_key: str = field(default="", repr=False)
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "ServerConfig":
         """HOST, PORT, CHUNK, ACTION_DIM, STATE_DIM, IMAGE_KEYS, STATE_KEY,
         PROMPT_KEY, STATS (stats.json of the run), ACTION_LOW/HIGH,
         TIMEOUT_S (per request), EXIT_AFTER (stop after N connections; 0 = never),
-        IMAGE_SIZE (views are resized to it, the policy graph's resolution)."""
+        IMAGE_SIZE (views are resized to it, the policy graph's resolution),
+        MAX_FRAME_BYTES, MAX_CLIENTS, IDLE_TIMEOUT_S, API_KEY (or API_KEY_FILE),
+        ALLOW_UNAUTHENTICATED (1: serve a non-loopback HOST without a key)."""
         env = os.environ if env is None else env
         d = _int(env, "ACTION_DIM", 4, 1)
         stats = env.get("STATS", "").strip()
@@ -162,12 +229,27 @@ class ServerConfig:
         keys = tuple(k.strip() for k in env.get("IMAGE_KEYS", "observation/image,observation/wrist_image").split(",") if k.strip())
         if not 1 <= len(keys) <= 2:
             raise ConfigError(f"IMAGE_KEYS={env.get('IMAGE_KEYS')!r}: expected 1 or 2 comma-separated observation keys")
-        try:
-            timeout = float(env.get("TIMEOUT_S", "30") or 30)
-        except ValueError:
-            raise ConfigError("TIMEOUT_S: expected seconds") from None
+        timeout = _seconds(env, "TIMEOUT_S", 30.0)
+        host = env.get("HOST", "127.0.0.1").strip() or "127.0.0.1"
+        key = env.get("API_KEY", "").strip()
+        key_file = env.get("API_KEY_FILE", "").strip()
+        if key_file:
+            try:
+                key = Path(key_file).read_text().strip()
+            except OSError as exc:
+                raise ConfigError(f"API_KEY_FILE={key_file!r}: cannot read it ({exc})") from None
+            if not key:
+                raise ConfigError(f"API_KEY_FILE={key_file!r}: the file is empty, expected the key")
+        allow = env.get("ALLOW_UNAUTHENTICATED", "0").strip()
+        if allow not in ("0", "1"):
+            raise ConfigError(f"ALLOW_UNAUTHENTICATED={allow!r}: expected 0 or 1")
+        if not key and not is_loopback(host) and allow != "1":
+            raise ConfigError(
+                f"HOST={host!r} is reachable from the network: set API_KEY (clients pass it as openpi-client's "
+                "api_key=) or ALLOW_UNAUTHENTICATED=1 to serve without one"
+            )
         return cls(
-            host=env.get("HOST", "127.0.0.1").strip() or "127.0.0.1",
+            host=host,
             port=_int(env, "PORT", 8000, 0),
             chunk=_int(env, "CHUNK", 10, 1),
             action_dim=d,
@@ -182,6 +264,10 @@ class ServerConfig:
             timeout_s=timeout,
             exit_after=_int(env, "EXIT_AFTER", 0, 0),
             image_size=_int(env, "IMAGE_SIZE", 128, 8),
+            max_frame_bytes=_int(env, "MAX_FRAME_BYTES", 8 << 20, 1024),
+            max_clients=_int(env, "MAX_CLIENTS", 4, 1),
+            idle_timeout_s=_seconds(env, "IDLE_TIMEOUT_S", 60.0),
+            api_key=key,
         )
 
     def metadata(self) -> dict:
@@ -214,9 +300,13 @@ def observation_messages(cfg: ServerConfig, obs: Mapping[str, Any], episode: int
             img = np.transpose(img, (1, 2, 0))  # CHW -> HWC
         if img.ndim != 3 or img.shape[2] != 3:
             raise RequestError(f"observation '{key}': expected an HxWx3 image, got shape {img.shape}")
+        if min(img.shape[:2]) < 1 or img.shape[0] * img.shape[1] > 4096 * 4096:
+            raise RequestError(f"observation '{key}': {img.shape[0]}x{img.shape[1]} is not between 1x1 and 4096x4096")
         if img.dtype != np.uint8:
-            if not np.issubdtype(img.dtype, np.floating) or not np.isfinite(img).all():
+            if not np.issubdtype(img.dtype, np.floating):
                 raise RequestError(f"observation '{key}': expected uint8 (or finite floats in [0, 1]), got {img.dtype}")
+            if not np.isfinite(img).all():
+                raise RequestError(f"observation '{key}': the image holds NaN or infinite values")
             img = (np.clip(img, 0.0, 1.0) * 255.0).round().astype(np.uint8)
         if img.shape[:2] != (cfg.image_size, cfg.image_size):
             from PIL import Image
@@ -227,7 +317,11 @@ def observation_messages(cfg: ServerConfig, obs: Mapping[str, Any], episode: int
         meta = dict(ids, dtype="uint8", shape=[h, w, 3], encoding="rgb8", width=w, height=h)
         out.append((port, pa.array(img.ravel()), meta))
     state = obs.get(cfg.state_key)
-    state = np.asarray(state, np.float32).ravel() if state is not None else None
+    if state is not None:
+        try:
+            state = np.asarray(state, np.float32).ravel()
+        except (TypeError, ValueError):
+            raise RequestError(f"observation '{cfg.state_key}': expected {cfg.state_dim} numbers, got {type(state).__name__}") from None
     if state is None or state.shape != (cfg.state_dim,) or not np.isfinite(state).all():
         raise RequestError(f"observation '{cfg.state_key}': expected {cfg.state_dim} finite numbers, got {None if state is None else state.shape}")
     out.append(("state", pa.array(state), dict(ids, dtype="float32", shape=[cfg.state_dim])))
@@ -260,7 +354,10 @@ class Request:
 
 
 class Server:
-    """The websocket side: one thread per connection, requests handed to the dora loop."""
+    """The websocket side: one thread per connection, requests handed to the
+    policy loop (the dora loop of ``main``, or ``answer_locally``) through
+    ``requests``. Enforces the frame size, connection count, idle timeout, API
+    key and the single driver (see the module doc)."""
 
     def __init__(self, cfg: ServerConfig):
         self.cfg = cfg
@@ -268,54 +365,160 @@ class Server:
         self.connections = 0
         self.closed = threading.Event()
         self._server = None
+        self._lock = threading.Lock()
+        self._open = 0
+        self._ids = itertools.count(1)
+        self._driver: tuple[int, str] | None = None  # (connection id, peer) of the client driving the robot
+        self.refused: dict[str, int] = {}
+
+    @property
+    def port(self) -> int:
+        """The bound port (PORT=0 picks a free one)."""
+        return self._server.socket.getsockname()[1] if self._server is not None else self.cfg.port
+
+    def _refuse(self, why: str, detail: str) -> None:
+        with self._lock:
+            n = self.refused[why] = self.refused.get(why, 0) + 1
+        # The first ten of a kind, then every thousandth: a hostile client cannot flood the log.
+        if n <= 10 or n % 1000 == 0:
+            _log(f"refused ({why}, {n} so far): {detail}")
+
+    def _claim(self, cid: int, peer: str) -> str | None:
+        """Makes this connection the driver if none is; the reason it cannot otherwise."""
+        with self._lock:
+            if self._driver is None:
+                self._driver = (cid, peer)
+            if self._driver[0] == cid:
+                return None
+            return f"another client ({self._driver[1]}) is driving the robot; one client at a time, retry when it disconnects"
 
     def handler(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        self.connections += 1
+        cid = next(self._ids)
+        peer = "%s:%s" % tuple(ws.remote_address[:2]) if ws.remote_address else f"connection {cid}"
+        with self._lock:
+            full = self._open >= self.cfg.max_clients
+            if not full:
+                self._open += 1
+                self.connections += 1
+        if full:
+            self._refuse("clients", f"{peer}: {self.cfg.max_clients} clients already connected (MAX_CLIENTS)")
+            ws.close(1013, f"unimpa openpi-server: {self.cfg.max_clients} clients connected (MAX_CLIENTS), try again later")
+            return
         first = True
         try:
             ws.send(packb(self.cfg.metadata()))
             while True:
                 try:
-                    frame = ws.recv()
-                except ConnectionClosed:
+                    frame = ws.recv(timeout=self.cfg.idle_timeout_s)
+                except TimeoutError:
+                    self._refuse("idle", f"{peer}: nothing received for {self.cfg.idle_timeout_s} s (IDLE_TIMEOUT_S)")
+                    ws.close(1008, f"unimpa openpi-server: idle for {self.cfg.idle_timeout_s} s (IDLE_TIMEOUT_S)")
+                    break
+                except ConnectionClosed as exc:
+                    if exc.sent is not None and exc.sent.code == 1009:
+                        self._refuse("frame size", f"{peer}: a frame over {self.cfg.max_frame_bytes} bytes (MAX_FRAME_BYTES)")
                     break
                 if isinstance(frame, str):
+                    self._refuse("request", f"{peer}: a text frame")
                     ws.send("unimpa openpi-server: expected a binary msgpack frame, got text")
                     continue
                 try:
-                    obs = unpackb(frame)
-                except (RequestError, ValueError, msgpack.ExtraData, msgpack.FormatError) as exc:
-                    ws.send(f"unimpa openpi-server: cannot decode the request: {exc}")
+                    obs = decode_request(frame)
+                except RequestError as exc:
+                    self._refuse("request", f"{peer}: {exc}")
+                    ws.send(f"unimpa openpi-server: {exc}")
                     continue
                 if isinstance(obs, Mapping) and "__ctrl__" in obs:
                     if obs["__ctrl__"] == "episode_start":
                         first = True
                     ws.send(packb({"__ack__": str(obs["__ctrl__"])}))
                     continue
+                busy = self._claim(cid, peer)
+                if busy is not None:
+                    self._refuse("driver", f"{peer}: {busy}")
+                    ws.send(f"unimpa openpi-server: {busy}")
+                    continue
                 req = Request(obs, new_episode=first)
                 first = False
                 self.requests.put(req)
-                ws.send(req.reply.get())
+                try:
+                    reply = req.reply.get(timeout=self.cfg.timeout_s + 5.0)
+                except queue.Empty:
+                    reply = f"unimpa openpi-server: the policy loop gave no answer within {self.cfg.timeout_s + 5.0} s"
+                ws.send(reply)
+        except ConnectionClosed:
+            _log(f"{peer} disconnected before its answer was sent")
         finally:
-            if self.cfg.exit_after and self.connections >= self.cfg.exit_after:
+            with self._lock:
+                self._open -= 1
+                if self._driver is not None and self._driver[0] == cid:
+                    self._driver = None
+                done = self.cfg.exit_after and self.connections >= self.cfg.exit_after and self._open == 0
+            if done:
                 self.closed.set()
+
+    def _process_request(self, connection, request):
+        if request.path == "/healthz":
+            return connection.respond(200, "OK\n")
+        if self.cfg.api_key:
+            got = request.headers.get("Authorization", "")
+            if not hmac.compare_digest(got.encode(), f"Api-Key {self.cfg.api_key}".encode()):
+                peer = connection.remote_address
+                self._refuse("auth", f"{peer}: {'no' if not got else 'a wrong'} API key")
+                return connection.respond(
+                    401, "unimpa openpi-server: missing or wrong API key (send 'Authorization: Api-Key <key>': openpi-client's api_key=)\n"
+                )
+        return None
 
     def start(self) -> None:
         from websockets.sync.server import serve
 
-        def health(connection, request):
-            if request.path == "/healthz":
-                return connection.respond(200, "OK\n")
-            return None
-
-        self._server = serve(self.handler, self.cfg.host, self.cfg.port, compression=None, max_size=None, process_request=health)
+        try:
+            self._server = serve(
+                self.handler,
+                self.cfg.host,
+                self.cfg.port,
+                compression=None,
+                max_size=self.cfg.max_frame_bytes,
+                process_request=self._process_request,
+            )
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise ConfigError(
+                    f"PORT={self.cfg.port}: the port is in use on {self.cfg.host} (another policy server?); "
+                    "stop it or set PORT in the graph's env"
+                ) from None
+            raise ConfigError(f"HOST={self.cfg.host!r} PORT={self.cfg.port}: cannot listen there ({exc})") from None
         threading.Thread(target=self._server.serve_forever, daemon=True).start()
 
     def stop(self) -> None:
         if self._server is not None:
             self._server.shutdown()
+
+
+def answer_locally(srv: Server, policy, stop: threading.Event) -> None:
+    """A policy loop without dora: each request is validated as the graph's
+    inputs would be (``observation_messages``), ``policy(messages)`` returns the
+    normalised chunk and ``chunk_to_actions`` makes the answer. For tests of a
+    client, and the server's load test."""
+    episode, step = -1, 0
+    while not stop.is_set():
+        try:
+            req = srv.requests.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        if req.new_episode:
+            episode, step = episode + 1, 0
+        t0 = time.monotonic()
+        try:
+            msgs = observation_messages(srv.cfg, req.obs, episode, step)
+            step += 1
+            actions = chunk_to_actions(srv.cfg, np.asarray(policy(msgs), np.float32))
+            req.reply.put(packb({"actions": actions, "server_timing": {"infer_ms": 1e3 * (time.monotonic() - t0)}}))
+        except RequestError as exc:
+            req.reply.put(f"unimpa openpi-server: {exc}")
 
 
 def _log(msg: str) -> None:
@@ -332,7 +535,11 @@ def main() -> int:
 
     node = Node()
     srv = Server(cfg)
-    srv.start()
+    try:
+        srv.start()
+    except ConfigError as exc:
+        _log(f"configuration error: {exc}")
+        return 2
     _log(f"serving the openpi protocol on ws://{cfg.host}:{cfg.port} (chunk {cfg.chunk} x {cfg.action_dim})")
     episode, step = -1, 0
     pending: dict[tuple[int, int], tuple[Request, float]] = {}
@@ -374,7 +581,7 @@ def main() -> int:
                 pending.pop(key)
                 r.reply.put(f"unimpa openpi-server: the policy gave no chunk for episode {key[0]} step {key[1]} within {cfg.timeout_s} s")
     srv.stop()
-    _log(f"done after {srv.connections} connection(s)")
+    _log(f"done after {srv.connections} connection(s); refused: {srv.refused or 'none'}")
     return 0
 
 

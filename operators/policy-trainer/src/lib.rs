@@ -781,7 +781,33 @@ impl Learner {
         train::save_safetensors(&self.out.join(files::MODEL), &weights, meta)?;
         let state = serde_json::json!({"step": self.step, "epoch": epoch, "params": self.param_count()});
         std::fs::write(self.out.join(files::STATE), serde_json::to_string_pretty(&state)?)?;
+        let every = self.cfg.train.snapshot_every;
+        if every > 0 && self.step > 0 && self.step.is_multiple_of(every) {
+            self.save_snapshot()?;
+        }
         Ok(())
+    }
+
+    /// `snapshots/step-NNNNNN/`: the run directory as of now, without the optimizer
+    /// state, loadable by `load_run` (and so by `unimpa eval --checkpoint`).
+    /// Written under a temporary name and renamed, so a reader that polls for
+    /// snapshots (scripts/success_curve.sh) never sees a half-copied one.
+    fn save_snapshot(&self) -> anyhow::Result<PathBuf> {
+        let root = self.out.join(files::SNAPSHOTS);
+        let dir = root.join(format!("step-{:06}", self.step));
+        let tmp = root.join(format!(".step-{:06}.partial", self.step));
+        let _ = std::fs::remove_dir_all(&tmp);
+        std::fs::create_dir_all(tmp.join(files::CHECKPOINT_DIR)).with_context(|| format!("creating {}", tmp.display()))?;
+        for f in [files::CONFIG, files::STATS, files::MODEL, files::STATE, files::EMA] {
+            let src = self.out.join(f);
+            if src.exists() {
+                std::fs::copy(&src, tmp.join(f)).with_context(|| format!("copying {} to {}", src.display(), tmp.display()))?;
+            }
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::rename(&tmp, &dir).with_context(|| format!("renaming {} to {}", tmp.display(), dir.display()))?;
+        tracing::info!(step = self.step, dir = %dir.display(), "snapshot");
+        Ok(dir)
     }
 
     pub fn plot(&self) -> anyhow::Result<()> {
@@ -885,7 +911,8 @@ impl Logger {
             self.lines.push(m.clone());
             logged = Some(m);
         }
-        if l.step.is_multiple_of(t.checkpoint_every.max(1)) || l.step == stop {
+        let snapshot = t.snapshot_every > 0 && l.step.is_multiple_of(t.snapshot_every);
+        if l.step.is_multiple_of(t.checkpoint_every.max(1)) || l.step == stop || snapshot {
             l.save_checkpoint(epoch)?;
             l.plot()?;
         }

@@ -167,3 +167,42 @@ fn set_overrides_name_their_key() {
     assert!(bad.contains("data.augment.shift"), "{bad}");
     assert!(TrainConfig::from_yaml_with_overrides(text, "t.yml", &["train.ema".into()]).is_err());
 }
+
+#[test]
+fn snapshots_keep_the_weights_of_their_step_as_loadable_runs() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 3);
+    // Checkpoints every 5 steps, snapshots every 4: steps 4 and 8 (a checkpoint is written there too).
+    let cfg = config("", ", ema: 0.8, snapshot_every: 4");
+    let run = tmp.path().join("run");
+    let mut t = Trainer::new(cfg.clone(), &ds, &run).unwrap();
+    t.run(Some(4)).unwrap();
+    let at4 = to_map(t.learner.ema.as_ref().unwrap().weights());
+    t.run(None).unwrap();
+    let snaps = run.join(files::SNAPSHOTS);
+    let mut names: Vec<String> =
+        std::fs::read_dir(&snaps).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    names.sort();
+    assert_eq!(names, ["step-000004", "step-000008"]);
+    let s4 = snaps.join("step-000004");
+    assert!(!s4.join(files::OPTIMIZER).exists(), "a snapshot holds no optimizer state");
+    let loaded = unimpa_model::run::load_run(&s4, &candle_core::Device::Cpu).unwrap();
+    assert_eq!((loaded.step, loaded.weights.clone()), (4, s4.join(files::EMA)));
+    let (w4, _) = unimpa_model::train::load_safetensors(&s4.join(files::EMA), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(to_map(w4.into_iter().collect()), at4, "step 4's snapshot holds step 4's average");
+    let (s8, meta) =
+        unimpa_model::train::load_safetensors(&snaps.join("step-000008").join(files::EMA), &candle_core::Device::Cpu).unwrap();
+    assert_eq!(meta.get("step").map(String::as_str), Some("8"));
+    let s8 = to_map(s8.into_iter().collect());
+    assert_ne!(s8, at4, "the two snapshots differ");
+    let (w10, _) = unimpa_model::train::load_safetensors(&run.join(files::EMA), &candle_core::Device::Cpu).unwrap();
+    assert_ne!(to_map(w10.into_iter().collect()), s8, "the run went on past the snapshot");
+    // A bad value is refused with the key's name.
+    let e = TrainConfig::from_yaml_str(
+        "model: {preset: tiny}\ndata: {views: [a], state: s, action: a}\ntrain: {steps: 1, batch_size: 1, lr: 1.0, snapshot_every: -1}\n",
+        "bad",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("snapshot_every"), "{e}");
+}

@@ -1,0 +1,80 @@
+"""Rollout videos of the sim node (``VIDEO_DIR``; ``unimpa eval --video DIR``).
+
+One animated GIF per episode: the two cameras side by side (corner4 | gripper,
+as the policy sees them), under a caption bar with the task, the episode, the
+step and, on the last frame, the outcome. Frame k is the observation at step k
+(the first is the reset, the last the state the episode ended in), so an
+episode of T steps has T + 1 frames; with ``VIDEO_STRIDE`` k only the steps that
+are multiples of k, and the last, are kept (frame k plays k steps). Written with Pillow (already a dependency
+of the node); GIF is palette-based, so colours are quantised per frame.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+# Caption bar height in pixels above the views.
+BAR = 14
+# Playback: 40 ms per frame (25 fps); Meta-World's control step is 12.5 ms of sim time.
+FRAME_MS = 40
+
+
+def episode_file(directory: Path, episode: int, task: str, success: bool) -> Path:
+    return directory / f"ep{episode:04d}-{task}-{'success' if success else 'failure'}.gif"
+
+
+class EpisodeVideo:
+    """Frames of one episode, written by ``finish``."""
+
+    def __init__(self, directory: Path, episode: int, task: str, seed: int, stride: int = 1):
+        self.stride = max(1, stride)
+        self.directory = directory
+        self.episode = episode
+        self.task = task
+        self.seed = seed
+        self.frames: list[np.ndarray] = []
+        self.steps: list[int] = []
+
+    def add(self, step: int, views: list[np.ndarray], last: bool = False) -> None:
+        """One observation: the camera images (HxWx3 uint8), placed left to right.
+        Kept when ``step`` is a multiple of the stride, or it is the ``last``."""
+        if step % self.stride and not last:
+            return
+        if last and self.steps and self.steps[-1] == step:
+            return
+        h = max(v.shape[0] for v in views)
+        row = np.zeros((h, sum(v.shape[1] for v in views), 3), np.uint8)
+        x = 0
+        for v in views:
+            row[: v.shape[0], x : x + v.shape[1]] = v
+            x += v.shape[1]
+        self.frames.append(row)
+        self.steps.append(step)
+
+    def finish(self, success: bool) -> Path | None:
+        """Writes the GIF (captioned frames); None when no frame was added."""
+        if not self.frames:
+            return None
+        from PIL import Image, ImageDraw
+
+        self.directory.mkdir(parents=True, exist_ok=True)
+        images = []
+        last = len(self.frames) - 1
+        for i, (frame, step) in enumerate(zip(self.frames, self.steps)):
+            h, w = frame.shape[:2]
+            canvas = Image.new("RGB", (w, h + BAR), (24, 24, 24))
+            canvas.paste(Image.fromarray(frame), (0, BAR))
+            text = f"{self.task} ep {self.episode} step {step}"
+            colour = (230, 230, 230)
+            if i == last:
+                text += " SUCCESS" if success else " FAILURE"
+                colour = (90, 220, 90) if success else (240, 90, 90)
+            ImageDraw.Draw(canvas).text((3, 2), text, fill=colour)
+            images.append(canvas)
+        path = episode_file(self.directory, self.episode, self.task, success)
+        tmp = path.with_suffix(".partial")
+        images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=FRAME_MS * self.stride, loop=0)
+        tmp.replace(path)
+        return path
