@@ -624,9 +624,7 @@ class SimNode:
         self.sim.reset(episode)
         self._episode_start = time.perf_counter()
         if self.config.video_dir:
-            self._video = EpisodeVideo(
-                Path(self.config.video_dir), int(episode), self.sim.task, int(self.sim.seed), self.config.video_stride
-            )
+            self._video = EpisodeVideo(Path(self.config.video_dir), int(episode), self.sim.task, self.config.video_stride)
         self._event("reset", seed=int(self.sim.seed))
         self.send("instruction", pa.array([self.sim.instruction()]), self._meta())
         self._emit_observation()

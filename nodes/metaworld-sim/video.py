@@ -28,12 +28,11 @@ def episode_file(directory: Path, episode: int, task: str, success: bool) -> Pat
 class EpisodeVideo:
     """Frames of one episode, written by ``finish``."""
 
-    def __init__(self, directory: Path, episode: int, task: str, seed: int, stride: int = 1):
+    def __init__(self, directory: Path, episode: int, task: str, stride: int = 1):
         self.stride = max(1, stride)
         self.directory = directory
         self.episode = episode
         self.task = task
-        self.seed = seed
         self.frames: list[np.ndarray] = []
         self.steps: list[int] = []
 

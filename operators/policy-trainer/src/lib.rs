@@ -781,15 +781,12 @@ impl Learner {
         train::save_safetensors(&self.out.join(files::MODEL), &weights, meta)?;
         let state = serde_json::json!({"step": self.step, "epoch": epoch, "params": self.param_count()});
         std::fs::write(self.out.join(files::STATE), serde_json::to_string_pretty(&state)?)?;
-        let every = self.cfg.train.snapshot_every;
-        if every > 0 && self.step > 0 && self.step.is_multiple_of(every) {
-            self.save_snapshot()?;
-        }
         Ok(())
     }
 
-    /// `snapshots/step-NNNNNN/`: the run directory as of now, without the optimizer
-    /// state, loadable by `load_run` (and so by `unimpa eval --checkpoint`).
+    /// `snapshots/step-NNNNNN/`: the run directory as of the last checkpoint (written
+    /// just before), without the optimizer state, loadable by `load_run` (and so by
+    /// `unimpa eval --checkpoint`).
     /// Written under a temporary name and renamed, so a reader that polls for
     /// snapshots (scripts/success_curve.sh) never sees a half-copied one.
     fn save_snapshot(&self) -> anyhow::Result<PathBuf> {
@@ -911,9 +908,13 @@ impl Logger {
             self.lines.push(m.clone());
             logged = Some(m);
         }
+        // A snapshot step is a checkpoint step too: the snapshot copies the checkpoint's files.
         let snapshot = t.snapshot_every > 0 && l.step.is_multiple_of(t.snapshot_every);
         if l.step.is_multiple_of(t.checkpoint_every.max(1)) || l.step == stop || snapshot {
             l.save_checkpoint(epoch)?;
+            if snapshot {
+                l.save_snapshot()?;
+            }
             l.plot()?;
         }
         Ok(logged)
