@@ -8,6 +8,7 @@ pub mod dora;
 pub mod eval;
 pub mod experiment;
 pub mod future;
+pub mod fuzz;
 pub mod gate;
 pub mod graph;
 pub mod memory;

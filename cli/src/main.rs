@@ -99,6 +99,29 @@ enum Cmd {
         #[command(subcommand)]
         cmd: ModelCmd,
     },
+    /// Mutation fuzzing of every decoder of outside data (messages, schemas, graphs,
+    /// experiment rows, configs, LeRobot datasets, bank files, checkpoints): counts of
+    /// accepted / rejected inputs and panics (goal 0) per target.
+    Fuzz {
+        /// Targets to run (repeatable; default all): message, schema, graph, experiment,
+        /// train-config, lerobot, bank, policy-checkpoint, vjepa-checkpoint.
+        #[arg(long)]
+        target: Vec<String>,
+        /// Cases per target.
+        #[arg(long, default_value_t = 10_000)]
+        cases: u64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// First case number (`--start I --cases 1` replays case I).
+        #[arg(long, default_value_t = 0)]
+        start: u64,
+        /// Directory for the inputs that made a decoder panic.
+        #[arg(long)]
+        crashes: Option<PathBuf>,
+        /// Write the reports as JSON.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Benchmarks (tables printed to stdout).
     Bench {
         #[command(subcommand)]
@@ -540,6 +563,30 @@ fn main() -> anyhow::Result<()> {
             data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph, workers })
         }
         Cmd::Curve { run, out } => eval::curve(&run, out.as_deref()),
+        Cmd::Fuzz { target, cases, seed, start, crashes, json } => {
+            let targets: Vec<String> =
+                if target.is_empty() { unimpa::fuzz::TARGETS.iter().map(|s| s.to_string()).collect() } else { target };
+            let repo = std::env::current_dir()?;
+            let work = tempfile_dir("unimpa-fuzz")?;
+            let mut reports = Vec::new();
+            for t in &targets {
+                let r = unimpa::fuzz::run_target(t, cases, seed, start, &repo, &work, crashes.as_deref())?;
+                for (i, m) in &r.first_panics {
+                    eprintln!("{t}: case {i} panicked: {m}");
+                }
+                reports.push(r);
+            }
+            let _ = std::fs::remove_dir_all(&work);
+            print!("{}", unimpa::fuzz::table(&reports));
+            if let Some(p) = json {
+                std::fs::write(&p, serde_json::to_string_pretty(&reports)?).with_context(|| p.display().to_string())?;
+            }
+            let panics: u64 = reports.iter().map(|r| r.panics).sum();
+            if panics > 0 {
+                anyhow::bail!("{panics} panicking inputs (rerun one with --start CASE --cases 1 --target T)");
+            }
+            Ok(())
+        }
         Cmd::Eval { graph, checkpoint, tasks, episodes, seed, max_steps, json, mut set, perturb, perturb_strength, video } => {
             if let Some(dir) = video {
                 std::fs::create_dir_all(&dir).with_context(|| format!("--video {}: cannot create it", dir.display()))?;
@@ -644,4 +691,11 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// A fresh scratch directory under the system's temporary directory, named after this process.
+fn tempfile_dir(name: &str) -> anyhow::Result<PathBuf> {
+    let d = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&d).with_context(|| format!("creating {}", d.display()))?;
+    Ok(d)
 }

@@ -12,7 +12,7 @@ use arrow::array::{
 };
 use arrow::datatypes::DataType;
 use arrow::record_batch::RecordBatch;
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
+use parquet::arrow::arrow_reader::{ArrowReaderOptions, ParquetRecordBatchReaderBuilder};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -51,14 +51,31 @@ pub struct LeRobotDataset {
     pub timestamp: Vec<f32>,
 }
 
+/// Reads every record batch of one parquet file. The Arrow schema a writer may
+/// embed in the footer (`ARROW:schema`) is not decoded: the columns' types come
+/// from the parquet schema, and a corrupt embedded schema made arrow-ipc panic
+/// (`unimpa fuzz --target lerobot`, tests/fuzz.rs). A panic anywhere else in the
+/// decoder on a corrupt file is turned into this file's format error as well.
 fn read_parquet(path: &Path) -> Result<Vec<RecordBatch>> {
     let file = File::open(path).map_err(|e| DatasetError::io(path, e))?;
-    let builder = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: format!("not a readable parquet file: {e}") })?;
-    let reader = builder.build().map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: e.to_string() })?;
-    reader
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: format!("corrupt parquet data: {e}") })
+    let decode = move || -> Result<Vec<RecordBatch>> {
+        let options = ArrowReaderOptions::new().with_skip_arrow_metadata(true);
+        let builder = ParquetRecordBatchReaderBuilder::try_new_with_options(file, options).map_err(|e| DatasetError::Format {
+            path: path.to_path_buf(),
+            detail: format!("not a readable parquet file: {e}"),
+        })?;
+        let reader = builder.build().map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: e.to_string() })?;
+        reader
+            .collect::<std::result::Result<Vec<_>, _>>()
+            .map_err(|e| DatasetError::Format { path: path.to_path_buf(), detail: format!("corrupt parquet data: {e}") })
+    };
+    std::panic::catch_unwind(std::panic::AssertUnwindSafe(decode)).unwrap_or_else(|p| {
+        let msg = p.downcast_ref::<&str>().map(|s| s.to_string()).or_else(|| p.downcast_ref::<String>().cloned());
+        Err(DatasetError::Format {
+            path: path.to_path_buf(),
+            detail: format!("corrupt parquet file (the decoder failed: {})", msg.unwrap_or_else(|| "panic".into())),
+        })
+    })
 }
 
 fn col<'a>(b: &'a RecordBatch, name: &str, path: &Path) -> Result<&'a ArrayRef> {
