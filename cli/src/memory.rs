@@ -44,6 +44,25 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
             println!("  {m:>9} {name:>22} {ms:>12.3} {:>16.3e}", m as f64 / (ms / 1000.0));
             report.insert(name.to_string(), serde_json::json!({"ms_per_query": ms}));
         }
+        // The memory-read floor of a single query: one pass over the key matrix
+        // (sum of every value, split across the cores as the retrieval is).
+        let read = || idx.read_pass();
+        std::hint::black_box(read()); // warm-up
+        let reps = 5;
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            std::hint::black_box(read());
+        }
+        let read_ms = t0.elapsed().as_secs_f64() * 1000.0 / reps as f64;
+        let gbs = (idx.keys().len() * 4) as f64 / (read_ms / 1000.0) / 1e9;
+        let c2f = report["coarse-to-fine (32)"]["ms_per_query"].as_f64().unwrap_or(f64::NAN);
+        println!(
+            "  {m:>9} {:>22} {read_ms:>12.3} {:>16}   ({gbs:.1} GB/s; single c2f query at {:.0}% of the read bound)",
+            "read keys once",
+            "",
+            100.0 * read_ms / c2f
+        );
+        report.insert("read_keys".to_string(), serde_json::json!({"ms": read_ms, "gb_per_s": gbs}));
         // All queries in one pass over the bank.
         let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
         let flat = qs.concat();
@@ -53,6 +72,24 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
         let ms = t0.elapsed().as_secs_f64() * 1000.0 / queries as f64;
         let name = format!("c2f, batch of {queries}");
         println!("  {m:>9} {name:>22} {ms:>12.3} {:>16.3e}", m as f64 / (ms / 1000.0));
+        // The same batch through the portable one-dot-at-a-time loop (the kernel before the blocked one).
+        let t0 = Instant::now();
+        let portable = idx.similarities_batch_portable(&flat);
+        let ms_portable = t0.elapsed().as_secs_f64() * 1000.0 / queries as f64;
+        std::hint::black_box(portable);
+        let t0 = Instant::now();
+        std::hint::black_box(idx.similarities_batch(&flat));
+        let ms_sims = t0.elapsed().as_secs_f64() * 1000.0 / queries as f64;
+        println!(
+            "  {m:>9} {:>22} {ms_portable:>12.3} {:>16.3e}   (blocked kernel {ms_sims:.3} ms/q: {:.2}x)",
+            "similarities, portable",
+            m as f64 / (ms_portable / 1000.0),
+            ms_portable / ms_sims
+        );
+        report.insert(
+            "batched_portable".to_string(),
+            serde_json::json!({"ms_per_query": ms_portable, "blocked_ms_per_query": ms_sims}),
+        );
         report.insert("batched".to_string(), serde_json::json!({"ms_per_query": ms, "queries": batch.len()}));
         if let Some(dir) = dump {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;

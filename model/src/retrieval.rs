@@ -75,6 +75,123 @@ fn normalise(v: &mut [f32]) {
     }
 }
 
+/// `out[q * rows + r] = keys[r] . qs[q]` for `rows` key rows and `nq` queries of
+/// `d` values: the AVX2 + FMA kernel when the CPU has them (checked at run
+/// time), the portable [`dot`] otherwise.
+pub fn sims_block(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32]) {
+    assert!(keys.len() >= rows * d && qs.len() >= nq * d && out.len() >= rows * nq, "sims_block: buffers too short");
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked above), and the lengths were checked.
+        unsafe { avx2::sims_block(keys, rows, qs, nq, d, out) };
+        return;
+    }
+    sims_block_portable(keys, rows, qs, nq, d, out)
+}
+
+/// [`sims_block`] without SIMD intrinsics (CPUs without AVX2 + FMA; tests).
+pub fn sims_block_portable(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32]) {
+    for r in 0..rows {
+        for q in 0..nq {
+            out[q * rows + r] = dot(&keys[r * d..(r + 1) * d], &qs[q * d..(q + 1) * d]);
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    /// Key rows per block and queries per block: 12 accumulators, plus 4 key
+    /// and 3 query registers for the loads (AVX2 has 16).
+    const KR: usize = 4;
+    const QB: usize = 3;
+
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn hsum(v: __m256) -> f32 {
+        let lo = _mm256_castps256_ps128(v);
+        let hi = _mm256_extractf128_ps(v, 1);
+        let s = _mm_add_ps(lo, hi);
+        let s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+        let s = _mm_add_ss(s, _mm_shuffle_ps(s, s, 1));
+        _mm_cvtss_f32(s)
+    }
+
+    /// One dot product of `d` values.
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn dot(a: *const f32, b: *const f32, d: usize) -> f32 {
+        let d8 = d / 8 * 8;
+        let (mut s0, mut s1) = (_mm256_setzero_ps(), _mm256_setzero_ps());
+        let mut j = 0;
+        while j + 16 <= d8 {
+            s0 = _mm256_fmadd_ps(_mm256_loadu_ps(a.add(j)), _mm256_loadu_ps(b.add(j)), s0);
+            s1 = _mm256_fmadd_ps(_mm256_loadu_ps(a.add(j + 8)), _mm256_loadu_ps(b.add(j + 8)), s1);
+            j += 16;
+        }
+        if j < d8 {
+            s0 = _mm256_fmadd_ps(_mm256_loadu_ps(a.add(j)), _mm256_loadu_ps(b.add(j)), s0);
+        }
+        let mut s = hsum(_mm256_add_ps(s0, s1));
+        for t in d8..d {
+            s += *a.add(t) * *b.add(t);
+        }
+        s
+    }
+
+    /// See [`super::sims_block`]; the caller checked the CPU features and the lengths.
+    #[target_feature(enable = "avx2,fma")]
+    pub unsafe fn sims_block(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32]) {
+        let (kp, qp, op) = (keys.as_ptr(), qs.as_ptr(), out.as_mut_ptr());
+        let d8 = d / 8 * 8;
+        let mut r = 0;
+        while r < rows {
+            let rb = (rows - r).min(KR);
+            let mut q = 0;
+            while q < nq {
+                let qb = (nq - q).min(QB);
+                if rb == KR && qb == QB {
+                    let k = [kp.add(r * d), kp.add((r + 1) * d), kp.add((r + 2) * d), kp.add((r + 3) * d)];
+                    let x = [qp.add(q * d), qp.add((q + 1) * d), qp.add((q + 2) * d)];
+                    let mut acc = [_mm256_setzero_ps(); KR * QB];
+                    let mut j = 0;
+                    while j < d8 {
+                        let kv = [
+                            _mm256_loadu_ps(k[0].add(j)),
+                            _mm256_loadu_ps(k[1].add(j)),
+                            _mm256_loadu_ps(k[2].add(j)),
+                            _mm256_loadu_ps(k[3].add(j)),
+                        ];
+                        let xv = [_mm256_loadu_ps(x[0].add(j)), _mm256_loadu_ps(x[1].add(j)), _mm256_loadu_ps(x[2].add(j))];
+                        for a in 0..KR {
+                            for b in 0..QB {
+                                acc[a * QB + b] = _mm256_fmadd_ps(kv[a], xv[b], acc[a * QB + b]);
+                            }
+                        }
+                        j += 8;
+                    }
+                    for a in 0..KR {
+                        for b in 0..QB {
+                            let mut s = hsum(acc[a * QB + b]);
+                            for t in d8..d {
+                                s += *k[a].add(t) * *x[b].add(t);
+                            }
+                            *op.add((q + b) * rows + r + a) = s;
+                        }
+                    }
+                } else {
+                    for a in 0..rb {
+                        for b in 0..qb {
+                            *op.add((q + b) * rows + r + a) = dot(kp.add((r + a) * d), qp.add((q + b) * d), d);
+                        }
+                    }
+                }
+                q += qb;
+            }
+            r += rb;
+        }
+    }
+}
+
 impl KeyIndex {
     pub fn new(dim: usize) -> Self {
         Self { dim, ..Default::default() }
@@ -208,11 +325,53 @@ impl KeyIndex {
         self.weights_from(&sims, mode)
     }
 
-    /// Similarities of `n` queries (`qs`: `n x dim`) in one pass over the keys:
-    /// each key row is read once and dotted with every query (the queries stay
-    /// in cache), the bank split across the cores. Row `i` of the result is
-    /// query `i`'s similarities, equal to [`KeyIndex::similarities`].
+    /// Similarities of `n` queries (`qs`: `n x dim`) in one pass over the keys,
+    /// the bank split across the cores. Each core runs a register-blocked
+    /// kernel ([`sims_block`]): 4 key rows x 3 queries per step, 12 running
+    /// sums in AVX2 registers with fused multiply-adds, so every key row is
+    /// read from memory once and each load feeds several products (the
+    /// one-dot-at-a-time loop this replaced was bound by its loads). Row `i` of
+    /// the result is query `i`'s similarities, equal to
+    /// [`KeyIndex::similarities`] up to the summation order (~1e-7).
     pub fn similarities_batch(&self, qs: &[f32]) -> Vec<Vec<f32>> {
+        self.similarities_batch_with(qs, sims_block)
+    }
+
+    /// [`KeyIndex::similarities_batch`] with the portable kernel (one dot
+    /// product at a time, no SIMD intrinsics): the baseline of `unimpa bench retrieval`.
+    pub fn similarities_batch_portable(&self, qs: &[f32]) -> Vec<Vec<f32>> {
+        self.similarities_batch_with(qs, sims_block_portable)
+    }
+
+    /// One pass over the key matrix that only reads it (the sum of every value,
+    /// split across the cores as the retrieval is): the memory-read floor of a
+    /// single query, for `unimpa bench retrieval`.
+    pub fn read_pass(&self) -> f32 {
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+        let per = self.keys.len().div_ceil(threads).max(1);
+        std::thread::scope(|sc| {
+            let hs: Vec<_> = self
+                .keys
+                .chunks(per)
+                .map(|c| {
+                    sc.spawn(move || {
+                        let mut acc = [0f32; 16];
+                        let it = c.chunks_exact(16);
+                        let tail: f32 = it.remainder().iter().sum();
+                        for x in it {
+                            for l in 0..16 {
+                                acc[l] += x[l];
+                            }
+                        }
+                        acc.iter().sum::<f32>() + tail
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap_or(0.0)).sum()
+        })
+    }
+
+    fn similarities_batch_with(&self, qs: &[f32], kernel: fn(&[f32], usize, &[f32], usize, usize, &mut [f32])) -> Vec<Vec<f32>> {
         let d = self.dim.max(1);
         let nq = qs.len() / d;
         let qn: Vec<f32> = qs
@@ -234,11 +393,7 @@ impl KeyIndex {
                     sc.spawn(move || {
                         let rows = chunk_keys.len() / d;
                         let mut local = vec![0f32; nq * rows];
-                        for (r, k) in chunk_keys.chunks_exact(d).enumerate() {
-                            for (qi, q) in qn.chunks_exact(d).enumerate() {
-                                local[qi * rows + r] = dot(k, q);
-                            }
-                        }
+                        kernel(chunk_keys, rows, qn, nq, d, &mut local);
                         local
                     })
                 })

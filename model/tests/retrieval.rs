@@ -195,3 +195,31 @@ fn excluding_an_episode_retrieves_from_the_others() {
     single.push_episode(4, &keys[0]).unwrap();
     assert!(single.retrieve_excluding(q, mode, 4).is_err());
 }
+
+/// The blocked batch kernel against an f64 reference, on shapes that hit every
+/// edge: rows not a multiple of its 4-row block, queries not a multiple of 3,
+/// dimensions below, at and off a multiple of 8 (the SIMD width), and 512.
+#[test]
+fn blocked_similarity_kernel_matches_an_f64_reference() {
+    use unimpa_model::retrieval::{sims_block, sims_block_portable};
+    let mut rng = unimpa_model::Rng::new(21);
+    for (rows, nq, d) in [(1, 1, 1), (5, 2, 7), (8, 3, 8), (9, 4, 17), (13, 7, 33), (64, 20, 512), (7, 5, 513)] {
+        let keys = rng.normals(rows * d);
+        let qs = rng.normals(nq * d);
+        let (mut fast, mut portable) = (vec![f32::NAN; rows * nq], vec![f32::NAN; rows * nq]);
+        sims_block(&keys, rows, &qs, nq, d, &mut fast);
+        sims_block_portable(&keys, rows, &qs, nq, d, &mut portable);
+        for q in 0..nq {
+            for r in 0..rows {
+                let want: f64 = (0..d).map(|t| f64::from(keys[r * d + t]) * f64::from(qs[q * d + t])).sum();
+                let tol = 1e-5 * (d as f64).sqrt().max(1.0);
+                for (name, got) in [("fast", fast[q * rows + r]), ("portable", portable[q * rows + r])] {
+                    assert!(
+                        (f64::from(got) - want).abs() < tol,
+                        "{name} ({rows} x {nq} x {d}) key {r} query {q}: {got} vs {want}"
+                    );
+                }
+            }
+        }
+    }
+}
