@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
+#[derive(Debug, Clone)]
 pub struct EvalArgs {
     pub graph: PathBuf,
     /// Policy run directory; `None` for graphs without a policy (e.g. nn-copy), whose

@@ -14,4 +14,5 @@ pub mod graph;
 pub mod memory;
 pub mod operators;
 pub mod policy;
+pub mod soak;
 pub mod vjepa;

@@ -99,6 +99,37 @@ enum Cmd {
         #[command(subcommand)]
         cmd: ModelCmd,
     },
+    /// A long closed-loop run watched: RSS of every process of the graph over time, the
+    /// broker's plan accounting, failed nodes and the bank's growth (online memory growth
+    /// appends to a copy of the bank in --out).
+    Soak {
+        #[arg(long, default_value = "graphs/deploy/metaworld.yml")]
+        graph: PathBuf,
+        #[arg(long, default_value = "checkpoints/unimpa-small-pix")]
+        checkpoint: PathBuf,
+        #[arg(long, default_value = data::DEFAULT_TASKS)]
+        tasks: String,
+        /// Episodes per task (500 in all for 100 per task over the 5 tasks).
+        #[arg(long, default_value_t = 100)]
+        episodes: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// The full bank the graph reads and grows (its BANK), copied into --out first
+        /// (the shipped deploy bank is an action-side export that cannot grow).
+        #[arg(long, default_value = "data/mw100/features/bank-memory-small.umb")]
+        bank: PathBuf,
+        /// Seconds between RSS samples.
+        #[arg(long, default_value_t = 10.0)]
+        every: f64,
+        /// Seconds of warm-up before the RSS baseline.
+        #[arg(long, default_value_t = 60.0)]
+        warmup: f64,
+        /// Extra env overrides KEY=VALUE (repeatable); GROW=1 is set for you.
+        #[arg(long)]
+        set: Vec<String>,
+        #[arg(long, default_value = "runs/soak")]
+        out: PathBuf,
+    },
     /// Mutation fuzzing of every decoder of outside data (messages, schemas, graphs,
     /// experiment rows, configs, LeRobot datasets, bank files, checkpoints): counts of
     /// accepted / rejected inputs and panics (goal 0) per target.
@@ -563,6 +594,13 @@ fn main() -> anyhow::Result<()> {
             data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph, workers })
         }
         Cmd::Curve { run, out } => eval::curve(&run, out.as_deref()),
+        Cmd::Soak { graph, checkpoint, tasks, episodes, seed, bank, every, warmup, mut set, out } => {
+            set.insert(0, "GROW=1".into());
+            let eval =
+                eval::EvalArgs { graph, checkpoint: Some(checkpoint), tasks, episodes, seed, max_steps: None, json: None, set };
+            unimpa::soak::soak(&unimpa::soak::SoakArgs { eval, every_s: every, warmup_s: warmup, bank: Some(bank), out })
+                .map(|_| ())
+        }
         Cmd::Fuzz { target, cases, seed, start, crashes, json } => {
             let targets: Vec<String> =
                 if target.is_empty() { unimpa::fuzz::TARGETS.iter().map(|s| s.to_string()).collect() } else { target };

@@ -23,6 +23,16 @@ use unimpa_msg::meta::{carry_ids, get_int, get_str};
 use unimpa_msg::node::env_parse;
 use unimpa_msg::{Bindings, DType, Dim, Input, MetadataParameters, NodeSchema, Operator, Outputs, Payload, PortSpec, TensorMsg};
 
+/// Plan requests against the chunks that answered them.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct PlanCounts {
+    pub requests: usize,
+    pub chunks: usize,
+    pub answered: usize,
+    pub reasked: usize,
+    pub dropped: usize,
+}
+
 /// One received chunk: the step it starts at and its [K, D] actions (un-normalised).
 #[derive(Debug, Clone)]
 struct Chunk {
@@ -45,6 +55,11 @@ pub struct ChunkBroker {
     last_safe: Vec<f32>,
     pub sent: usize,
     pub held: usize,
+    /// Plan accounting, logged at stop (`unimpa soak` checks it): requests sent
+    /// (re-asks included), chunks received, ticks answered from a requested
+    /// chunk, re-asks (a chunk that did not cover the waiting step) and chunks
+    /// dropped because their episode was over.
+    pub plans: PlanCounts,
     /// The sim announced `end_of_run` (or its state stream closed).
     done: bool,
     /// The policy's chunk input closed: ticks get no action (the safety stage holds).
@@ -127,6 +142,7 @@ impl ChunkBroker {
         let mut meta = MetadataParameters::new();
         carry_ids(tick, &mut meta);
         out.text("plan_request", &["plan"], &meta)?;
+        self.plans.requests += 1;
         self.pending = Some((e, t, tick.clone()));
         Ok(())
     }
@@ -135,8 +151,10 @@ impl ChunkBroker {
         let (Some(e), Some(t0)) = (get_int(params, "action_chunk", "episode")?, get_int(params, "action_chunk", "step")?) else {
             bail!("port 'action_chunk': missing metadata 'episode'/'step' (the observation step it was planned for)");
         };
+        self.plans.chunks += 1;
         if self.episode != Some(e) {
             tracing::warn!(episode = e, "chunk for an episode that is not running; dropped");
+            self.plans.dropped += 1;
             return Ok(());
         }
         let mut actions = t.values::<f32>()?.into_owned();
@@ -150,6 +168,7 @@ impl ChunkBroker {
         if let Some((pe, pt, tick)) = self.pending.take() {
             if pe == e && pt >= t0 {
                 if let Some(a) = self.action_for(pt) {
+                    self.plans.answered += 1;
                     return self.send_action(a, &tick, out);
                 }
             }
@@ -157,6 +176,8 @@ impl ChunkBroker {
             let mut meta = MetadataParameters::new();
             carry_ids(&tick, &mut meta);
             out.text("plan_request", &["plan"], &meta)?;
+            self.plans.requests += 1;
+            self.plans.reasked += 1;
             self.pending = Some((pe, pt, tick));
         }
         Ok(())
@@ -232,6 +253,7 @@ impl Operator for ChunkBroker {
             last_safe: vec![0.0; d],
             sent: 0,
             held: 0,
+            plans: PlanCounts::default(),
             policy_lost: false,
             done: false,
         })
@@ -276,6 +298,24 @@ impl Operator for ChunkBroker {
             self.pending = None;
             out.text("fault", &["policy lost: action_chunk closed"], &MetadataParameters::new())?;
         }
+        Ok(())
+    }
+
+    fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
+        let p = self.plans;
+        // Every request is answered by a chunk or re-asked; one may be open when the run stops.
+        let open = p.requests - p.answered - p.reasked;
+        tracing::info!(
+            plan_requests = p.requests,
+            chunks = p.chunks,
+            answered = p.answered,
+            reasked = p.reasked,
+            dropped = p.dropped,
+            open,
+            actions_sent = self.sent,
+            held = self.held,
+            "broker summary"
+        );
         Ok(())
     }
 

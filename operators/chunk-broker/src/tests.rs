@@ -82,6 +82,12 @@ fn executes_chunks_and_replans_every_n_steps() {
     // a stale chunk of the previous episode is ignored
     assert!(feed(&mut d, "action_chunk", chunk(0, 4, 6, 70.0)).is_empty());
     assert_eq!(d.op.sent, 4);
+    // Three requests, two answered by their chunk, the third still open; one stale chunk dropped.
+    assert_eq!(d.op.plans, PlanCounts { requests: 3, chunks: 3, answered: 2, reasked: 0, dropped: 1 });
+    // A chunk that does not cover the waiting step (planned for step 5 while step 0 waits) is re-asked.
+    let out = feed(&mut d, "action_chunk", chunk(1, 5, 6, 1.0));
+    assert_eq!(out[0].0, "plan_request");
+    assert_eq!(d.op.plans, PlanCounts { requests: 4, chunks: 4, answered: 2, reasked: 1, dropped: 1 });
 }
 
 #[test]
