@@ -941,12 +941,11 @@ impl Drop for KillOnDrop {
 /// loopback; one episode runs with the sim and broker on one daemon and the
 /// policy operators on the other.
 ///
-/// Ignored in the default run: alone it passes (11 s here), but in CI, beside
-/// the other dora tests, the sim's first image send on the daemon path hung
-/// (dora's own `dora-rs/dora#2742` diagnostic in the log). Run it with
-/// `cargo test --test dora_graphs -- --ignored two_daemons`.
+/// The daemons form their zenoh link explicitly (`--zenoh-listen` / `--zenoh-connect`,
+/// no multicast), as docs/robots.md tells a two-machine deployment to: with
+/// discovery left to multicast scouting, the sim's first cross-daemon send
+/// sometimes hung beside the other dora tests of this suite.
 #[test]
-#[ignore = "hangs beside the other dora tests (dora#2742 daemon-path send); run alone with --ignored"]
 fn the_deploy_graph_runs_split_over_two_daemons() {
     require_dora();
     let work = tempfile::tempdir().unwrap();
@@ -979,9 +978,31 @@ fn the_deploy_graph_runs_split_over_two_daemons() {
     };
     let mut procs = KillOnDrop(vec![spawn(&["coordinator", "--port", &port], "coordinator.log")]);
     std::thread::sleep(Duration::from_millis(800));
-    for (id, log) in [("robot", "robot.log"), ("policy", "policy.log")] {
+    // The daemons dial each other at known zenoh endpoints, without multicast scouting: since
+    // zenoh 1.9 peers do not relay, and two daemons that never form a direct link exchange
+    // nothing. Left to scouting beside other dataflows on the same host (the rest of this
+    // suite), the sim's first cross-daemon image sometimes never arrived.
+    let zenoh = [free_port(), free_port()];
+    for (i, (id, log)) in [("robot", "robot.log"), ("policy", "policy.log")].into_iter().enumerate() {
         let listen = free_port().to_string();
-        procs.0.push(spawn(&["daemon", "--machine-id", id, "--coordinator-port", &port, "--local-listen-port", &listen], log));
+        let (own, other) = (format!("127.0.0.1:{}", zenoh[i]), format!("tcp/127.0.0.1:{}", zenoh[1 - i]));
+        procs.0.push(spawn(
+            &[
+                "daemon",
+                "--machine-id",
+                id,
+                "--coordinator-port",
+                &port,
+                "--local-listen-port",
+                &listen,
+                "--zenoh-listen",
+                &own,
+                "--zenoh-connect",
+                &other,
+                "--zenoh-no-multicast",
+            ],
+            log,
+        ));
     }
     std::thread::sleep(Duration::from_secs(3));
     let mut start = spawn(&["start", g.to_str().unwrap(), "--coordinator-port", &port, "--attach"], "start.log");

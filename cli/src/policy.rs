@@ -33,10 +33,11 @@ pub fn train(
     let bs = t.learner.cfg.train.batch_size;
     let (first, last) = (metrics.first().map(|m| m.loss), metrics.last().map(|m| m.loss));
     println!(
-        "trained {} ({} params) steps {start_step}..{} on {} frames: loss {} -> {}, {:.1} samples/s ({:.0} ms/step), run dir {}",
+        "trained {} ({} params) steps {start_step}..{} on {} frames (of {} in the dataset): loss {} -> {}, {:.1} samples/s ({:.0} ms/step), run dir {}",
         t.learner.cfg.model.preset,
         t.learner.param_count(),
         t.learner.step,
+        t.frames,
         ds.num_frames(),
         first.map(|l| format!("{l:.4}")).unwrap_or("-".into()),
         last.map(|l| format!("{l:.4}")).unwrap_or("-".into()),

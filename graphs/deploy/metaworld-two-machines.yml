@@ -1,8 +1,15 @@
 # graphs/deploy/metaworld.yml split over two machines: the robot side (sim, chunk broker, safety
 # envelope, memory writer) on daemon `robot`, the policy operators (vlm-prefix, world-expert,
-# action-prior, flow-denoiser) on daemon `policy` — differs from metaworld.yml only by the deploy keys.
+# action-prior, flow-denoiser) on daemon `policy` — differs from metaworld.yml only by the deploy keys
+# and by dropping `queue_policy: backpressure` from the inputs fed by the robot side: dora 1.1 pins an
+# output with a backpressure consumer to its daemon path (dora-node-api node/mod.rs,
+# `declare_output_publishers`), and the sim's image sends to a consumer under the other daemon then
+# hung in `control_channel.send_message` (2 runs in 10 here; 10 of 10 pass without). The loop is in
+# lockstep (one observation in flight), so the queues never fill.
 #   policy host:  dora coordinator   and   dora daemon --machine-id policy
 #   robot host:   dora daemon --machine-id robot --coordinator-addr <policy host IP>
+#   (without multicast between the hosts, give each daemon --zenoh-listen <own IP>:<port>
+#    --zenoh-connect tcp/<other IP>:<port> --zenoh-no-multicast, as tests/dora_graphs.rs does)
 #   either host:  dora start graphs/deploy/metaworld-two-machines.yml --attach
 # Paths must exist on the machine that runs the node (build the workspace on both, or set
 # `deploy: {working_dir: ...}`); a test runs both daemons on this machine over loopback.
@@ -32,11 +39,11 @@ nodes:
     deploy: {machine: policy}
     path: ../../target/debug/vlm-prefix
     inputs:
-      image_main: {source: sim/image_corner4, queue_size: 16, queue_policy: backpressure}
-      image_wrist: {source: sim/image_gripper, queue_size: 16, queue_policy: backpressure}
-      instruction: {source: sim/instruction, queue_size: 16, queue_policy: backpressure}
-      state: {source: sim/state, queue_size: 16, queue_policy: backpressure}
-      plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
+      image_main: {source: sim/image_corner4, queue_size: 16}
+      image_wrist: {source: sim/image_gripper, queue_size: 16}
+      instruction: {source: sim/instruction, queue_size: 16}
+      state: {source: sim/state, queue_size: 16}
+      plan_request: {source: broker/plan_request, queue_size: 16}
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
@@ -57,8 +64,8 @@ nodes:
     deploy: {machine: policy}
     path: ../../target/debug/action-prior
     inputs:
-      action: {source: safety/action, queue_size: 64, queue_policy: backpressure}
-      plan_request: {source: broker/plan_request, queue_size: 16, queue_policy: backpressure}
+      action: {source: safety/action, queue_size: 64}
+      plan_request: {source: broker/plan_request, queue_size: 16}
     outputs: [prior, action_chunk]
     env:
       MEMORY: ../../checkpoints/memory-small
@@ -72,10 +79,10 @@ nodes:
     deploy: {machine: robot}
     path: ../../target/debug/memory-writer
     inputs:
-      image_main: {source: sim/image_corner4, queue_size: 16, queue_policy: backpressure}
-      image_wrist: {source: sim/image_gripper, queue_size: 16, queue_policy: backpressure}
-      action: {source: safety/action, queue_size: 64, queue_policy: backpressure}
-      episode: {source: sim/episode, queue_size: 16, queue_policy: backpressure}
+      image_main: {source: sim/image_corner4, queue_size: 16}
+      image_wrist: {source: sim/image_gripper, queue_size: 16}
+      action: {source: safety/action, queue_size: 64}
+      episode: {source: sim/episode, queue_size: 16}
     env:
       GROW: 0
       MEMORY: ../../checkpoints/memory-small

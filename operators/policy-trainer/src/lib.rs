@@ -161,6 +161,11 @@ impl<'a> BatchSource<'a> {
         Ok(Self { ds, sampler, cache, augment: d.augment.clone(), seed: cfg.train.seed, position: 0 })
     }
 
+    /// The frames training visits (all of the dataset's unless `data.episodes_per_task` limits them).
+    pub fn frames(&self) -> usize {
+        self.sampler.frames()
+    }
+
     pub fn epoch(&self) -> usize {
         self.sampler.epoch
     }
@@ -925,7 +930,8 @@ impl Logger {
 pub struct Trainer<'a> {
     pub source: BatchSource<'a>,
     pub learner: Learner,
-    frames: usize,
+    /// The frames training visits (the sampler's; the dataset may hold more).
+    pub frames: usize,
 }
 
 impl<'a> Trainer<'a> {
@@ -935,7 +941,8 @@ impl<'a> Trainer<'a> {
         let mut source = BatchSource::new(&cfg, ds)?;
         // Same data order as an uninterrupted run.
         source.seek(learner.step)?;
-        Ok(Self { source, learner, frames: ds.num_frames() })
+        let frames = source.frames();
+        Ok(Self { source, learner, frames })
     }
 
     /// Trains to `train.steps` (or stops early at `until`, checkpointed, for a
@@ -952,6 +959,7 @@ impl<'a> Trainer<'a> {
         tracing::info!(
             params = self.learner.param_count(),
             frames = self.frames,
+            dataset_frames = self.source.ds.num_frames(),
             batch = self.learner.cfg.train.batch_size,
             steps = total,
             start = self.learner.step,
