@@ -418,7 +418,22 @@ impl KeyIndex {
         if self.is_empty() {
             return Err("retrieval from an empty bank".into());
         }
-        self.similarities_batch(qs).iter().map(|s| self.weights_from(s, mode)).collect()
+        let sims = self.similarities_batch(qs);
+        // The coarse and fine stages scan each query's similarities once (~2 ms per query at
+        // 1e6 entries): the queries are independent, so they are split across the cores too.
+        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8).min(sims.len()).max(1);
+        let per = sims.len().div_ceil(threads);
+        std::thread::scope(|sc| {
+            let hs: Vec<_> = sims
+                .chunks(per.max(1))
+                .map(|part| sc.spawn(move || part.iter().map(|s| self.weights_from(s, mode)).collect::<Vec<_>>()))
+                .collect();
+            let mut out = Vec::with_capacity(sims.len());
+            for h in hs {
+                out.extend(h.join().map_err(|_| "retrieval worker panicked".to_string())?);
+            }
+            out.into_iter().collect()
+        })
     }
 
     /// The weights of [`KeyIndex::retrieve`] from similarities already computed
