@@ -204,6 +204,218 @@ fn header_bytes(h: &BankHeader) -> anyhow::Result<Vec<u8>> {
     Ok(out)
 }
 
+/// What a pass over a bank file found: its header, the length covered by
+/// acknowledged entries, and what lay beyond them.
+struct Scan {
+    header: BankHeader,
+    committed_len: u64,
+    recovery: Recovery,
+}
+
+/// Reads and verifies a bank file record by record, handing each committed
+/// group of entries to `on_commit` (so a caller keeps what it needs of them).
+fn scan(path: &Path, mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyhow::Result<()>) -> anyhow::Result<Scan> {
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .with_context(|| format!("reading bank {}", path.display()))?;
+    let p = path.display();
+    if bytes.len() < 24 || &bytes[..8] != MAGIC {
+        bail!("{p}: not a unimpa memory bank (no '{}' header)", String::from_utf8_lossy(MAGIC));
+    }
+    let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
+    if version != VERSION {
+        bail!("{p}: bank format version {version}, this build reads version {VERSION}");
+    }
+    let jl = u32::from_le_bytes([bytes[12], bytes[13], bytes[14], bytes[15]]) as usize;
+    if bytes.len() < 16 + jl + 8 {
+        bail!("{p}: truncated header ({} bytes, the header needs {})", bytes.len(), 16 + jl + 8);
+    }
+    let json = &bytes[16..16 + jl];
+    let sum = u64::from_le_bytes(bytes[16 + jl..24 + jl].try_into().unwrap_or_default());
+    if fnv1a(crate::FNV_OFFSET, json) != sum {
+        bail!("{p}: header checksum mismatch (corrupt file)");
+    }
+    let header: BankHeader = serde_json::from_slice(json).map_err(|e| anyhow::anyhow!("{p}: bad header: {e}"))?;
+    let l = header.layout;
+    let mut scan = Scan { committed_len: (24 + jl) as u64, recovery: Recovery::default(), header };
+    let mut off = 24 + jl;
+    let mut pending = Vec::new();
+    let mut index = 0usize;
+    let mut entries = 0usize;
+    while off < bytes.len() {
+        let rest = &bytes[off..];
+        if rest.len() < 9 {
+            scan.recovery.torn_bytes = rest.len();
+            break;
+        }
+        if &rest[..4] != TAG {
+            bail!("{p}: record {index} at byte {off}: bad tag (corrupt file)");
+        }
+        let len = u32::from_le_bytes([rest[4], rest[5], rest[6], rest[7]]) as usize;
+        if len != l.payload_len() {
+            bail!("{p}: record {index} at byte {off}: payload of {len} bytes, the layout needs {}", l.payload_len());
+        }
+        if rest.len() < RECORD_OVERHEAD + len {
+            scan.recovery.torn_bytes = rest.len();
+            break;
+        }
+        let body = &rest[..9 + len];
+        let sum = u64::from_le_bytes(rest[9 + len..17 + len].try_into().unwrap_or_default());
+        if fnv1a(crate::FNV_OFFSET, body) != sum {
+            bail!("{p}: record {index} at byte {off}: checksum mismatch (corrupt file)");
+        }
+        pending.push(Entry::decode(&rest[9..9 + len], &l));
+        off += RECORD_OVERHEAD + len;
+        index += 1;
+        if rest[8] & COMMIT != 0 {
+            entries += pending.len();
+            on_commit(&scan.header, std::mem::take(&mut pending))?;
+            scan.committed_len = off as u64;
+        }
+    }
+    scan.recovery.uncommitted = pending.len();
+    if scan.recovery != Recovery::default() {
+        tracing::warn!(
+            bank = %p, torn_bytes = scan.recovery.torn_bytes, uncommitted = scan.recovery.uncommitted,
+            entries, "bank ends with an interrupted append; it is ignored and overwritten by the next append"
+        );
+    }
+    Ok(scan)
+}
+
+/// Checks `entries` against the layout and the episodes already in the file
+/// (`last`: the episode of the file's last entry, which they may continue;
+/// `seen`: every episode in it), writes them after `committed_len` in one go,
+/// fsync'ed, their last record carrying the commit flag, and returns the bytes
+/// written. Leftovers of an interrupted append are truncated away first.
+fn write_records(
+    path: &Path,
+    l: &BankLayout,
+    committed_len: u64,
+    last: Option<u64>,
+    seen: &[u64],
+    entries: &[Entry],
+) -> anyhow::Result<u64> {
+    let mut seen = seen.to_vec();
+    for (i, e) in entries.iter().enumerate() {
+        e.check(l)?;
+        let continues = if i == 0 { last == Some(e.episode) } else { entries[i - 1].episode == e.episode };
+        if !continues && seen.contains(&e.episode) {
+            bail!(
+                "{}: episode {} already has entries that are not the last ones; episodes must be contiguous",
+                path.display(),
+                e.episode
+            );
+        }
+        seen.push(e.episode);
+    }
+    let mut buf = Vec::with_capacity(entries.len() * (l.payload_len() + RECORD_OVERHEAD));
+    for (i, e) in entries.iter().enumerate() {
+        e.encode(if i + 1 == entries.len() { COMMIT } else { 0 }, &mut buf);
+    }
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(path)
+        .with_context(|| format!("opening bank {} for append", path.display()))?;
+    // Drop an interrupted append's leftovers before writing.
+    f.set_len(committed_len)?;
+    f.seek(SeekFrom::Start(committed_len))?;
+    f.write_all(&buf).with_context(|| format!("appending to bank {}", path.display()))?;
+    f.sync_data()?;
+    Ok(buf.len() as u64)
+}
+
+/// Where entries can be appended: a loaded [`Bank`], or a [`BankAppender`].
+pub trait AppendEntries {
+    fn append(&mut self, entries: Vec<Entry>) -> anyhow::Result<()>;
+}
+
+impl AppendEntries for Bank {
+    fn append(&mut self, entries: Vec<Entry>) -> anyhow::Result<()> {
+        Bank::append(self, entries)
+    }
+}
+
+/// A bank file opened only to append to it (online memory growth): the file is
+/// verified as [`Bank::open`] verifies it, but only the episode ids and the
+/// entry count are kept, not the entries and their key and value indices (a
+/// loaded bank holds about twice its file in memory). Appends write the same
+/// bytes as [`Bank::append`].
+pub struct BankAppender {
+    pub path: PathBuf,
+    pub header: BankHeader,
+    pub recovery: Recovery,
+    committed_len: u64,
+    episodes: Vec<u64>,
+    len: usize,
+}
+
+impl BankAppender {
+    pub fn open(path: &Path) -> anyhow::Result<Self> {
+        let (mut episodes, mut len) = (Vec::new(), 0usize);
+        let scan = scan(path, |_, entries| {
+            for e in &entries {
+                if episodes.last() != Some(&e.episode) {
+                    episodes.push(e.episode);
+                }
+            }
+            len += entries.len();
+            Ok(())
+        })?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            header: scan.header,
+            recovery: scan.recovery,
+            committed_len: scan.committed_len,
+            episodes,
+            len,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Episode ids in bank order.
+    pub fn episode_ids(&self) -> Vec<u64> {
+        self.episodes.clone()
+    }
+
+    pub fn append(&mut self, entries: Vec<Entry>) -> anyhow::Result<()> {
+        if entries.is_empty() {
+            return Ok(());
+        }
+        let n = write_records(
+            &self.path,
+            &self.header.layout,
+            self.committed_len,
+            self.episodes.last().copied(),
+            &self.episodes,
+            &entries,
+        )?;
+        self.committed_len += n;
+        self.recovery = Recovery::default();
+        for e in &entries {
+            if self.episodes.last() != Some(&e.episode) {
+                self.episodes.push(e.episode);
+            }
+        }
+        self.len += entries.len();
+        Ok(())
+    }
+}
+
+impl AppendEntries for BankAppender {
+    fn append(&mut self, entries: Vec<Entry>) -> anyhow::Result<()> {
+        BankAppender::append(self, entries)
+    }
+}
+
 impl Bank {
     /// Creates an empty bank file (refuses to overwrite one).
     pub fn create(path: &Path, layout: BankLayout, encoders: &str, views: &[String]) -> anyhow::Result<Self> {
@@ -245,72 +457,17 @@ impl Bank {
 
     /// Loads a bank: every acknowledged entry, verified record by record.
     pub fn open(path: &Path) -> anyhow::Result<Self> {
-        let mut bytes = Vec::new();
-        std::fs::File::open(path)
-            .and_then(|mut f| f.read_to_end(&mut bytes))
-            .with_context(|| format!("reading bank {}", path.display()))?;
-        let p = path.display();
-        if bytes.len() < 24 || &bytes[..8] != MAGIC {
-            bail!("{p}: not a unimpa memory bank (no '{}' header)", String::from_utf8_lossy(MAGIC));
-        }
-        let version = u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]);
-        if version != VERSION {
-            bail!("{p}: bank format version {version}, this build reads version {VERSION}");
-        }
-        let jl = u32::from_le_bytes([bytes[12], bytes[13], bytes[14], bytes[15]]) as usize;
-        if bytes.len() < 16 + jl + 8 {
-            bail!("{p}: truncated header ({} bytes, the header needs {})", bytes.len(), 16 + jl + 8);
-        }
-        let json = &bytes[16..16 + jl];
-        let sum = u64::from_le_bytes(bytes[16 + jl..24 + jl].try_into().unwrap_or_default());
-        if fnv1a(crate::FNV_OFFSET, json) != sum {
-            bail!("{p}: header checksum mismatch (corrupt file)");
-        }
-        let header: BankHeader = serde_json::from_slice(json).map_err(|e| anyhow::anyhow!("{p}: bad header: {e}"))?;
-        let l = header.layout;
-        let mut bank = Self::empty(path, header, (24 + jl) as u64);
-        let mut off = 24 + jl;
-        let mut pending = Vec::new();
-        let mut index = 0usize;
-        while off < bytes.len() {
-            let rest = &bytes[off..];
-            if rest.len() < 9 {
-                bank.recovery.torn_bytes = rest.len();
-                break;
+        let mut bank: Option<Bank> = None;
+        let scan = scan(path, |h, entries| {
+            let b = bank.get_or_insert_with(|| Self::empty(path, h.clone(), 0));
+            for e in entries {
+                b.index(e)?;
             }
-            if &rest[..4] != TAG {
-                bail!("{p}: record {index} at byte {off}: bad tag (corrupt file)");
-            }
-            let len = u32::from_le_bytes([rest[4], rest[5], rest[6], rest[7]]) as usize;
-            if len != l.payload_len() {
-                bail!("{p}: record {index} at byte {off}: payload of {len} bytes, the layout needs {}", l.payload_len());
-            }
-            if rest.len() < RECORD_OVERHEAD + len {
-                bank.recovery.torn_bytes = rest.len();
-                break;
-            }
-            let body = &rest[..9 + len];
-            let sum = u64::from_le_bytes(rest[9 + len..17 + len].try_into().unwrap_or_default());
-            if fnv1a(crate::FNV_OFFSET, body) != sum {
-                bail!("{p}: record {index} at byte {off}: checksum mismatch (corrupt file)");
-            }
-            pending.push(Entry::decode(&rest[9..9 + len], &l));
-            off += RECORD_OVERHEAD + len;
-            index += 1;
-            if rest[8] & COMMIT != 0 {
-                for e in pending.drain(..) {
-                    bank.index(e)?;
-                }
-                bank.committed_len = off as u64;
-            }
-        }
-        bank.recovery.uncommitted = pending.len();
-        if bank.recovery != Recovery::default() {
-            tracing::warn!(
-                bank = %p, torn_bytes = bank.recovery.torn_bytes, uncommitted = bank.recovery.uncommitted,
-                entries = bank.entries.len(), "bank ends with an interrupted append; it is ignored and overwritten by the next append"
-            );
-        }
+            Ok(())
+        })?;
+        let mut bank = bank.unwrap_or_else(|| Self::empty(path, scan.header.clone(), 0));
+        bank.committed_len = scan.committed_len;
+        bank.recovery = scan.recovery;
         Ok(bank)
     }
 
@@ -336,35 +493,9 @@ impl Bank {
         if entries.is_empty() {
             return Ok(());
         }
-        let l = self.header.layout;
-        let last_ep = self.entries.last().map(|e| e.episode);
-        let mut seen: Vec<u64> = self.episode_ids();
-        for (i, e) in entries.iter().enumerate() {
-            e.check(&l)?;
-            let continues = if i == 0 { last_ep == Some(e.episode) } else { entries[i - 1].episode == e.episode };
-            if !continues && seen.contains(&e.episode) {
-                bail!(
-                    "{}: episode {} already has entries that are not the last ones; episodes must be contiguous",
-                    self.path.display(),
-                    e.episode
-                );
-            }
-            seen.push(e.episode);
-        }
-        let mut buf = Vec::with_capacity(entries.len() * (l.payload_len() + RECORD_OVERHEAD));
-        for (i, e) in entries.iter().enumerate() {
-            e.encode(if i + 1 == entries.len() { COMMIT } else { 0 }, &mut buf);
-        }
-        let mut f = std::fs::OpenOptions::new()
-            .write(true)
-            .open(&self.path)
-            .with_context(|| format!("opening bank {} for append", self.path.display()))?;
-        // Drop an interrupted append's leftovers before writing.
-        f.set_len(self.committed_len)?;
-        f.seek(SeekFrom::Start(self.committed_len))?;
-        f.write_all(&buf).with_context(|| format!("appending to bank {}", self.path.display()))?;
-        f.sync_data()?;
-        self.committed_len += buf.len() as u64;
+        let last = self.entries.last().map(|e| e.episode);
+        let n = write_records(&self.path, &self.header.layout, self.committed_len, last, &self.episode_ids(), &entries)?;
+        self.committed_len += n;
         self.recovery = Recovery::default();
         for e in entries {
             self.index(e)?;

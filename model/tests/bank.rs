@@ -345,3 +345,51 @@ fn a_reader_sees_a_prefix_of_the_committed_entries_while_another_process_appends
     eprintln!("{loads} loads during the appends: {grew} saw the bank grow, {partial} found an append in progress");
     assert!(grew >= 2, "the reader should have seen the bank grow while the writer ran ({grew} times)");
 }
+
+/// The append-only open (the memory writer's) writes what a loaded bank writes, byte for
+/// byte, keeps the same episode ids and count, and handles a torn tail and a repeated
+/// episode as `Bank` does, without holding the entries.
+#[test]
+fn an_append_only_open_writes_the_same_bytes_as_a_loaded_bank() {
+    use unimpa_model::bank::BankAppender;
+    let d = tempfile::tempdir().unwrap();
+    let (a, b) = (d.path().join("a.umb"), d.path().join("b.umb"));
+    let mut bank = Bank::create(&a, layout(), "enc-1", &views()).unwrap();
+    bank.append(episode(1, 4)).unwrap();
+    bank.append(episode(2, 3)).unwrap();
+    drop(bank);
+    std::fs::copy(&a, &b).unwrap();
+    let mut loaded = Bank::open(&a).unwrap();
+    let mut app = BankAppender::open(&b).unwrap();
+    assert_eq!((app.len(), app.episode_ids()), (7, vec![1, 2]));
+    assert_eq!(app.header, loaded.header);
+    // Episode 2 continued (within-rollout insertion), then a new episode.
+    for batch in [(2..3u32).map(|t| entry(2, t + 3)).collect::<Vec<_>>(), episode(5, 2)] {
+        loaded.append(batch.clone()).unwrap();
+        app.append(batch).unwrap();
+    }
+    assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+    assert_eq!((app.len(), app.episode_ids()), (loaded.len(), loaded.episode_ids()));
+    // An episode that is not the last one is refused by both.
+    let e1 = loaded.append(episode(1, 1)).unwrap_err().to_string();
+    let e2 = app.append(episode(1, 1)).unwrap_err().to_string();
+    assert!(e1.contains("episodes must be contiguous") && e2.contains("episodes must be contiguous"), "{e1} / {e2}");
+    // A torn tail (a killed append) is reported, then truncated by the next append.
+    let mut f = std::fs::OpenOptions::new().append(true).open(&b).unwrap();
+    std::io::Write::write_all(&mut f, b"ENTR\x01\x02").unwrap();
+    drop(f);
+    let mut app = BankAppender::open(&b).unwrap();
+    assert_eq!(app.recovery.torn_bytes, 6);
+    app.append(episode(9, 2)).unwrap();
+    let r = Bank::open(&b).unwrap();
+    assert_eq!(r.episode_ids(), vec![1, 2, 5, 9]);
+    assert_eq!(r.recovery.torn_bytes, 0);
+    // A corrupt file is refused with the same message as Bank::open gives.
+    let mut bytes = std::fs::read(&b).unwrap();
+    let n = bytes.len();
+    bytes[n - 20] ^= 0xff;
+    std::fs::write(&b, &bytes).unwrap();
+    let (x, y) = (Bank::open(&b).err().unwrap().to_string(), BankAppender::open(&b).err().unwrap().to_string());
+    assert_eq!(x, y);
+    assert!(x.contains("checksum mismatch"), "{x}");
+}

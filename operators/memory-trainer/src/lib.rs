@@ -26,7 +26,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use unimpa_datasets::{LeRobotDataset, NormMode, Normalizer};
-use unimpa_model::bank::{Bank, BankLayout, Entry};
+use unimpa_model::bank::{AppendEntries, Bank, BankLayout, Entry};
 use unimpa_model::mamba::init_ssm;
 use unimpa_model::memory::{bank_loss, MemoryConfig, MemoryModel, MemoryState, Objective, Target, Targets, Window};
 use unimpa_model::train::{load_safetensors, lr_at, save_safetensors, seeded_init, sorted_vars, AdamW};
@@ -762,7 +762,7 @@ impl OnlineWriter {
     }
 
     /// The action executed at the latest frame (raw units); completed entries are appended.
-    pub fn push_action(&mut self, mem: &LoadedMemory, action: &[f32], bank: &mut Bank) -> anyhow::Result<usize> {
+    pub fn push_action(&mut self, mem: &LoadedMemory, action: &[f32], bank: &mut impl AppendEntries) -> anyhow::Result<usize> {
         let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);
         if action.len() != d || action.iter().any(|v| !v.is_finite()) {
             bail!("online memory: action must be {d} finite values, got {action:?}");
@@ -785,7 +785,7 @@ impl OnlineWriter {
     }
 
     /// Ends the episode: pending entries get their chunk padded with the last action.
-    pub fn finish(mut self, mem: &LoadedMemory, bank: &mut Bank) -> anyhow::Result<usize> {
+    pub fn finish(mut self, mem: &LoadedMemory, bank: &mut impl AppendEntries) -> anyhow::Result<usize> {
         let (k, d) = (mem.cfg.chunk, mem.cfg.action_dim);
         let mut done = Vec::new();
         let mut last: Option<Vec<f32>> = None;

@@ -22,7 +22,7 @@ use anyhow::{bail, Context};
 use candle_core::Device;
 use memory_trainer::{LoadedMemory, OnlineWriter};
 use std::collections::BTreeMap;
-use unimpa_model::bank::Bank;
+use unimpa_model::bank::BankAppender;
 use unimpa_model::pixel::patchify;
 use unimpa_model::preprocess::rgb8_to_pixels;
 use unimpa_msg::meta::{episode_step, get_int, get_str};
@@ -43,7 +43,8 @@ struct Step {
 pub struct MemoryWriter {
     pub mem: LoadedMemory,
     pub enc: vjepa_encoder::FrozenEncoder,
-    pub bank: Bank,
+    /// Opened to append only: the writer never retrieves, so it keeps no entries in memory.
+    pub bank: BankAppender,
     pub offset: u64,
     /// Rollouts appended / entries appended so far.
     pub rollouts: usize,
@@ -51,7 +52,7 @@ pub struct MemoryWriter {
 }
 
 impl MemoryWriter {
-    pub fn new(mem: LoadedMemory, enc: vjepa_encoder::FrozenEncoder, bank: Bank, offset: u64) -> anyhow::Result<Self> {
+    pub fn new(mem: LoadedMemory, enc: vjepa_encoder::FrozenEncoder, bank: BankAppender, offset: u64) -> anyhow::Result<Self> {
         if bank.header.encoders != mem.id {
             bail!("bank {} was built by encoders {}, the memory run has {}", bank.path.display(), bank.header.encoders, mem.id);
         }
@@ -232,7 +233,7 @@ impl Operator for MemoryWriterNode {
         let mem = LoadedMemory::load(&run, &Device::Cpu).with_context(|| format!("env MEMORY={}", run.display()))?;
         let enc = vjepa_encoder::FrozenEncoder::load(&vjepa, env("VJEPA_CONFIG").as_deref(), mem.cfg.feature_tokens)
             .with_context(|| format!("env VJEPA={}", vjepa.display()))?;
-        let bank = Bank::open(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
+        let bank = BankAppender::open(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
         let offset: u64 = env_parse(env, "EPISODE_OFFSET", 1_000_000, "a non-negative integer")?;
         if mem.cfg.action_dim != b["D"] {
             bail!("env ACTION_DIM = {}: the memory has action_dim {}", b["D"], mem.cfg.action_dim);
