@@ -85,3 +85,22 @@ fn cli_exit_codes() {
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("shape mismatch at dim 0"), "{err}");
 }
+
+/// A newcomer's mistake: a checkpoint path that is not a trained run gets one line naming the
+/// fix (before any graph starts).
+#[test]
+fn eval_with_a_missing_checkpoint_names_what_a_run_directory_is() {
+    let exe = env!("CARGO_BIN_EXE_unimpa");
+    let d = tempfile::tempdir().unwrap();
+    for ckpt in [d.path().join("no-such-run"), d.path().to_path_buf()] {
+        let out = std::process::Command::new(exe)
+            .args(["eval", "--episodes", "1", "--checkpoint"])
+            .arg(&ckpt)
+            .current_dir(root())
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains("not a trained run") && err.contains("checkpoints/small"), "{err}");
+    }
+}

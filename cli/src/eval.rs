@@ -85,7 +85,17 @@ fn read_rows(path: &Path) -> Vec<serde_json::Value> {
 /// `work/eval.yml`; returns its path and the canonical checkpoint.
 pub fn derive_eval_graph(a: &EvalArgs, work: &Path, results: &Path) -> anyhow::Result<(PathBuf, Option<PathBuf>)> {
     let ckpt = match &a.checkpoint {
-        Some(c) => Some(c.canonicalize().with_context(|| format!("--checkpoint {}", c.display()))?),
+        Some(c) => {
+            if !c.join("config.yml").is_file() {
+                bail!(
+                    "--checkpoint {}: not a trained run (expected a directory with config.yml, stats.json and \
+                     checkpoint/ from `unimpa train`; the shipped ones are checkpoints/small, checkpoints/small-mw100 \
+                     and checkpoints/unimpa-small-pix)",
+                    c.display()
+                );
+            }
+            Some(c.canonicalize().with_context(|| format!("--checkpoint {}", c.display()))?)
+        }
         None => None,
     };
     let tasks: Vec<&str> = a.tasks.split(',').map(str::trim).filter(|t| !t.is_empty()).collect();
