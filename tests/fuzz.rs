@@ -77,3 +77,27 @@ fn a_corrupt_embedded_arrow_schema_is_an_error_not_a_panic() {
         std::fs::write(&p, good).unwrap();
     }
 }
+
+/// Found by `unimpa fuzz --target policy-checkpoint` (seed 0, cases 17482 and 22199): a run's
+/// `config.yml` with a size of 2^63 - 1 (`state_dim`, `backbone.width`; also `action_dim` and
+/// `mlp_dim`) made the model's constructor panic with a capacity overflow. Sizes are now
+/// bounded by the config's validation, and the loader checks the parameter count before it
+/// allocates; the run is refused with the key.
+#[test]
+fn a_run_config_with_an_absurd_size_is_refused_by_key() {
+    let d = tempfile::tempdir().unwrap();
+    let cfg = unimpa_model::run::tiny_train_config();
+    let stats = unimpa_model::run::unit_stats_json(&[("observation.state", 4), ("action", 4)]);
+    unimpa_model::run::init_run(d.path(), &cfg, 3, &stats).unwrap();
+    for (fixture, key) in
+        [("policy-config-state-dim-i64-max.yml", "state_dim"), ("policy-config-width-i64-max.yml", "backbone.width")]
+    {
+        std::fs::copy(repo().join("tests/fixtures/fuzz").join(fixture), d.path().join("config.yml")).unwrap();
+        let r = std::panic::catch_unwind(|| unimpa_model::run::load_run(d.path(), &candle_core::Device::Cpu));
+        let err = match r.expect("the loader must not panic") {
+            Ok(_) => panic!("{fixture}: accepted"),
+            Err(e) => format!("{e:#}"),
+        };
+        assert!(err.contains(&format!("key '{key}' = 9223372036854775807")), "{fixture}: {err}");
+    }
+}

@@ -144,7 +144,7 @@ pub fn mutate_text(rng: &mut Rng, text: &str) -> Vec<u8> {
                 // Replace the value after a key (or a list item) with a token.
                 let t = TOKENS[(rng.next_u64() % TOKENS.len() as u64) as usize];
                 let l = &lines[li];
-                lines[li] = match l.find(": ").or_else(|| l.find("- ").map(|i| i + 0)) {
+                lines[li] = match l.find(": ").or_else(|| l.find("- ")) {
                     Some(i) => format!("{}{t}", &l[..i + 2]),
                     None => format!("{l}{t}"),
                 };
@@ -352,10 +352,17 @@ fn dir_case(
             (true, Ok(t)) if rng.next_u64() % 2 == 0 => mutate_text(rng, t),
             _ => mutate(rng, bytes, *focus),
         };
+        // Restored on the way out even when `f` panics, so one panic does not leave a
+        // corrupt file behind for the cases after it.
+        struct Restore<'a>(&'a Path, &'a [u8]);
+        impl Drop for Restore<'_> {
+            fn drop(&mut self) {
+                let _ = std::fs::write(self.0, self.1);
+            }
+        }
         std::fs::write(path, &*input)?;
-        let out = f(&dir);
-        std::fs::write(path, bytes)?;
-        Ok(out)
+        let _restore = Restore(path, bytes);
+        Ok(f(&dir))
     }))
 }
 

@@ -60,6 +60,15 @@ impl VisionConfig {
         self.stem.last().copied().unwrap_or(3)
     }
 
+    /// [`VisionConfig::tokens_per_image`], None when the patch size does not divide the map.
+    pub fn tokens_per_image_checked(&self) -> Option<usize> {
+        let e = self.image_size.checked_shr(self.stem.len() as u32)?;
+        if self.patch_size == 0 || e % self.patch_size != 0 {
+            return None;
+        }
+        (e / self.patch_size).checked_mul(e / self.patch_size)
+    }
+
     pub fn tokens_per_image(&self) -> usize {
         (self.embed_size() / self.patch_size).pow(2)
     }
@@ -276,7 +285,81 @@ impl PolicyConfig {
     }
 
     /// Checks that the sizes fit together; each error names the key.
+    /// Every size within bounds far above the paper's (so a corrupt or hostile config
+    /// is an error, not an allocation of 2^63 floats: `unimpa fuzz --target
+    /// policy-checkpoint` found `state_dim: 9223372036854775807` panicking in the model's
+    /// constructor), and every size that a weight is cut by at least 1.
+    fn check_sizes(&self) -> anyhow::Result<()> {
+        const W: usize = 1 << 16; // widths and MLP sizes (paper: 16384)
+        const N: usize = 1 << 12; // token counts, depths, heads, chunk, dims
+        let gemma = |name: &str, g: &GemmaConfig| -> Vec<(String, usize, usize)> {
+            vec![
+                (format!("{name}.width"), g.width, W),
+                (format!("{name}.depth"), g.depth, 1 << 9),
+                (format!("{name}.mlp_dim"), g.mlp_dim, W),
+                (format!("{name}.num_heads"), g.num_heads, 1 << 9),
+                (format!("{name}.num_kv_heads"), g.num_kv_heads, 1 << 9),
+                (format!("{name}.head_dim"), g.head_dim, 1 << 12),
+            ]
+        };
+        let v = &self.vision;
+        let mut sizes = vec![
+            ("vision.image_size".to_string(), v.image_size, 1 << 12),
+            ("vision.patch_size".to_string(), v.patch_size, 1 << 12),
+            ("vision.width".to_string(), v.width, W),
+            ("vision.depth".to_string(), v.depth, 1 << 9),
+            ("vision.mlp_dim".to_string(), v.mlp_dim, W),
+            ("vision.num_heads".to_string(), v.num_heads, 1 << 9),
+            ("views".to_string(), self.views, 64),
+            ("vocab_size".to_string(), self.vocab_size, 1 << 20),
+            ("max_text_tokens".to_string(), self.max_text_tokens, N),
+            ("state_dim".to_string(), self.state_dim, N),
+            ("action_dim".to_string(), self.action_dim, N),
+            ("chunk".to_string(), self.chunk, N),
+            ("state_bins".to_string(), self.state_bins, 1 << 20),
+            ("denoise_steps".to_string(), self.denoise_steps, 1 << 14),
+        ];
+        sizes.extend(v.stem.iter().enumerate().map(|(i, &c)| (format!("vision.stem[{i}]"), c, W)));
+        sizes.extend(gemma("backbone", &self.backbone));
+        sizes.extend(gemma("action_expert", &self.action_expert));
+        if let Some(w) = &self.world {
+            sizes.extend(gemma("world.expert", &w.expert));
+            sizes.extend([
+                ("world.tokens".to_string(), w.tokens, N),
+                ("world.latent_views".to_string(), w.latent_views, 64),
+                ("world.latent_tokens".to_string(), w.latent_tokens, N),
+                ("world.latent_dim".to_string(), w.latent_dim, W),
+            ]);
+            if let Some(p) = &w.pixel {
+                sizes.extend([
+                    ("world.pixel.world_width".to_string(), p.world_width, W),
+                    ("world.pixel.world_tokens".to_string(), p.world_tokens, N),
+                    ("world.pixel.memory_dim".to_string(), p.memory_dim, W),
+                    ("world.pixel.width".to_string(), p.width, W),
+                    ("world.pixel.layers".to_string(), p.layers, 1 << 9),
+                    ("world.pixel.heads".to_string(), p.heads, 1 << 9),
+                    ("world.pixel.image_size".to_string(), p.image_size, 1 << 12),
+                    ("world.pixel.patch_size".to_string(), p.patch_size, 1 << 12),
+                ]);
+            }
+        }
+        for (key, got, max) in sizes {
+            if got == 0 || got > max {
+                anyhow::bail!("key '{key}' = {got}: expected 1..={max}");
+            }
+        }
+        if v.tokens_per_image_checked().is_none_or(|t| t > N) {
+            anyhow::bail!(
+                "keys 'vision.image_size' / 'vision.patch_size' ({} / {}): more than {N} tokens per image",
+                v.image_size,
+                v.patch_size
+            );
+        }
+        Ok(())
+    }
+
     pub fn validate(&self) -> anyhow::Result<()> {
+        self.check_sizes()?;
         let (b, a) = (&self.backbone, &self.action_expert);
         for (name, g) in [("backbone", b), ("action_expert", a)] {
             if g.num_kv_heads == 0 || g.num_heads % g.num_kv_heads != 0 {

@@ -380,6 +380,9 @@ pub struct LoadedRun {
     pub weights: std::path::PathBuf,
 }
 
+/// The largest model [`load_run`] builds: 4e9 parameters, 16 GB of f32 (the paper's preset has 2.9e9).
+pub const MAX_PARAMS: u128 = 4_000_000_000;
+
 /// Loads `<dir>/config.yml` and `<dir>/checkpoint/ema.safetensors` (the
 /// moving average of the weights, when the run kept one) or else
 /// `<dir>/checkpoint/model.safetensors`; every
@@ -393,6 +396,16 @@ pub fn load_run(dir: &Path, dev: &candle_core::Device) -> anyhow::Result<LoadedR
     let text = std::fs::read_to_string(&cfg_path).map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
     let cfg: TrainConfig = serde_yaml::from_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
     cfg.validate().map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
+    // The model's size before any weight is allocated: each dimension is bounded by
+    // `validate`, their products here (a config within the bounds can still ask for more
+    // memory than any machine has, which would abort the process instead of failing).
+    let params: u128 = crate::shapes::record(|vb| crate::Policy::new(&cfg.model, vb))?
+        .iter()
+        .map(|(_, s)| s.iter().map(|&d| d as u128).product::<u128>())
+        .sum();
+    if params > MAX_PARAMS {
+        anyhow::bail!("{}: the model has {params} parameters, more than this loader accepts ({MAX_PARAMS})", cfg_path.display());
+    }
     // The moving average of the weights when the run kept one (train.ema), the weights otherwise.
     let ema = dir.join(files::EMA);
     let mpath = if ema.exists() { ema } else { dir.join(files::MODEL) };
