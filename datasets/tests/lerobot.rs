@@ -174,7 +174,9 @@ fn bad_files_are_refused_with_clear_errors() {
     v["features"]["observation.state"]["shape"] = serde_json::json!([5]);
     std::fs::write(&p, v.to_string()).unwrap();
     let e = err(&d);
-    assert!(e.contains("column 'observation.state': expected fixed_size_list<float32>[5]"), "{e}");
+    // The column's type comes from the parquet schema (the reader does not decode the
+    // embedded Arrow schema, see read_parquet), so the mismatch is found row by row.
+    assert!(e.contains("column 'observation.state' row 0: 4 values, the feature has 5"), "{e}");
     // a feature the data does not have
     let d = copy("column");
     v["features"]["observation.state"]["shape"] = serde_json::json!([4]);
