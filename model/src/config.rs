@@ -348,7 +348,8 @@ impl PolicyConfig {
                 anyhow::bail!("key '{key}' = {got}: expected 1..={max}");
             }
         }
-        if v.tokens_per_image_checked().is_none_or(|t| t > N) {
+        // (A patch size that does not divide the map is refused below, with its own message.)
+        if v.tokens_per_image_checked().is_some_and(|t| t > N) {
             anyhow::bail!(
                 "keys 'vision.image_size' / 'vision.patch_size' ({} / {}): more than {N} tokens per image",
                 v.image_size,
