@@ -945,7 +945,12 @@ impl Drop for KillOnDrop {
 /// no multicast), as docs/robots.md tells a two-machine deployment to: with
 /// discovery left to multicast scouting, the sim's first cross-daemon send
 /// sometimes hung beside the other dora tests of this suite.
+///
+/// Still `#[ignore]`d: 10 of 10 runs alone and two full-suite runs passed, but the third
+/// full-suite run (CI, a loaded machine) hung the same way: the sim's outputs fell back to
+/// dora's daemon path (its startup route handshake has 500 ms) and the send blocked.
 #[test]
+#[ignore = "dora 1.1 daemon-path send to a consumer under another daemon can hang under load; run with --ignored"]
 fn the_deploy_graph_runs_split_over_two_daemons() {
     require_dora();
     let work = tempfile::tempdir().unwrap();
