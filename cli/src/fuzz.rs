@@ -306,8 +306,8 @@ fn message_case() -> Case {
 
 fn text_case(seeds: Vec<String>, mut f: impl FnMut(&str) -> Outcome + 'static) -> Case {
     Box::new(move |rng, input, _| {
-        let seed = pick(rng, &seeds).clone();
-        *input = mutate_text(rng, &seed);
+        let seed: &String = pick(rng, &seeds);
+        *input = mutate_text(rng, seed);
         Ok(match std::str::from_utf8(input) {
             Ok(t) => f(t),
             Err(_) => Outcome::Rejected,

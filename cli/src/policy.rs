@@ -37,7 +37,7 @@ pub fn train(
         t.learner.cfg.model.preset,
         t.learner.param_count(),
         t.learner.step,
-        t.frames,
+        t.source.frames(),
         ds.num_frames(),
         first.map(|l| format!("{l:.4}")).unwrap_or("-".into()),
         last.map(|l| format!("{l:.4}")).unwrap_or("-".into()),

@@ -55,13 +55,9 @@ fn graph_processes(nodes: &[(String, String)], daemon: u32) -> Vec<(String, u32)
 
 /// `(id, path)` of every node of a derived (absolute-path) graph.
 fn graph_nodes(graph: &Path) -> anyhow::Result<Vec<(String, String)>> {
-    let v: serde_yaml::Value = serde_yaml::from_str(&std::fs::read_to_string(graph)?)?;
-    Ok(v.get("nodes")
-        .and_then(|n| n.as_sequence())
-        .map(|s| {
-            s.iter().filter_map(|n| Some((n.get("id")?.as_str()?.to_string(), n.get("path")?.as_str()?.to_string()))).collect()
-        })
-        .unwrap_or_default())
+    let text = std::fs::read_to_string(graph).with_context(|| graph.display().to_string())?;
+    let nodes = crate::graph::parse_graph(&text).map_err(|e| anyhow::anyhow!("{}: {e}", graph.display()))?;
+    Ok(nodes.into_iter().filter_map(|n| Some((n.id, n.path?))).collect())
 }
 
 /// The numbers of the broker's `broker summary` line in a dora log.

@@ -55,6 +55,11 @@ pub struct KeyIndex {
     episode_of: Vec<u32>,
 }
 
+/// Threads a pass over the bank is split across: the available cores, at most 8.
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get()).min(8)
+}
+
 /// Dot product with 8 independent partial sums (so the compiler can use SIMD lanes).
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
@@ -268,7 +273,7 @@ impl KeyIndex {
         let mut qn = q.to_vec();
         normalise(&mut qn);
         let mut out = vec![0f32; self.len()];
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+        let threads = cores();
         let per = self.len().div_ceil(threads.max(1)).max(4096);
         std::thread::scope(|sc| {
             for (chunk_out, chunk_keys) in out.chunks_mut(per).zip(self.keys.chunks(per * self.dim)) {
@@ -347,7 +352,7 @@ impl KeyIndex {
     /// split across the cores as the retrieval is): the memory-read floor of a
     /// single query, for `unimpa bench retrieval`.
     pub fn read_pass(&self) -> f32 {
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+        let threads = cores();
         let per = self.keys.len().div_ceil(threads).max(1);
         std::thread::scope(|sc| {
             let hs: Vec<_> = self
@@ -382,7 +387,7 @@ impl KeyIndex {
                 v
             })
             .collect();
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+        let threads = cores();
         let per = self.len().div_ceil(threads.max(1)).max(4096);
         let parts: Vec<Vec<f32>> = std::thread::scope(|sc| {
             let handles: Vec<_> = self
@@ -421,7 +426,7 @@ impl KeyIndex {
         let sims = self.similarities_batch(qs);
         // The coarse and fine stages scan each query's similarities once (~2 ms per query at
         // 1e6 entries): the queries are independent, so they are split across the cores too.
-        let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8).min(sims.len()).max(1);
+        let threads = cores().min(sims.len()).max(1);
         let per = sims.len().div_ceil(threads);
         std::thread::scope(|sc| {
             let hs: Vec<_> = sims

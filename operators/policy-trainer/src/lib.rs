@@ -930,8 +930,6 @@ impl Logger {
 pub struct Trainer<'a> {
     pub source: BatchSource<'a>,
     pub learner: Learner,
-    /// The frames training visits (the sampler's; the dataset may hold more).
-    pub frames: usize,
 }
 
 impl<'a> Trainer<'a> {
@@ -941,8 +939,7 @@ impl<'a> Trainer<'a> {
         let mut source = BatchSource::new(&cfg, ds)?;
         // Same data order as an uninterrupted run.
         source.seek(learner.step)?;
-        let frames = source.frames();
-        Ok(Self { source, learner, frames })
+        Ok(Self { source, learner })
     }
 
     /// Trains to `train.steps` (or stops early at `until`, checkpointed, for a
@@ -958,7 +955,7 @@ impl<'a> Trainer<'a> {
         bar.set_position(self.learner.step as u64);
         tracing::info!(
             params = self.learner.param_count(),
-            frames = self.frames,
+            frames = self.source.frames(),
             dataset_frames = self.source.ds.num_frames(),
             batch = self.learner.cfg.train.batch_size,
             steps = total,
