@@ -11,6 +11,9 @@
 #   no-ema     the same run's raw weights (checkpoint/model.safetensors)
 #   replan-2   REPLAN_STEPS=2 (the broker replans every 2 steps instead of 5)
 #   ensemble   REPLAN_STEPS=1 ENSEMBLE=0.1 (ACT temporal ensembling)
+# Vision resolution, on the better no-shift recipe (separate training runs):
+#   tok128     128 px views in 16 px patches: 64 tokens per view instead of 16
+#   stem128    128 px views through the hMLP stem, 16 tokens per view, no shift
 # SEED 2 is the validation seed: what is chosen here is never chosen on the
 # test seed 1, which the README's headline numbers use. Resumable: finished
 # runs and evaluations are kept. Writes $OUT/recipe.md and $OUT/eval/*.json.
@@ -56,7 +59,12 @@ for part in $PARTS; do
     no-ema) train full; raw_copy "$OUT/full"; evaluate no-ema "$OUT/full-raw" ;;
     replan-2) train full; evaluate replan-2 "$OUT/full" --set REPLAN_STEPS=2 ;;
     ensemble) train full; evaluate ensemble "$OUT/full" --set REPLAN_STEPS=1 --set ENSEMBLE=0.1 ;;
-    *) echo "unknown part '$part' (expected: full no-shift no-ema replan-2 ensemble)" >&2; exit 2 ;;
+    tok128) train tok128 --set data.augment.shift=0 --set model.vision.image_size=128
+      evaluate tok128 "$OUT/tok128" ;;
+    stem128) train stem128 --set data.augment.shift=0 --set model.vision.image_size=128 \
+        --set 'model.vision.stem=[16, 32]' --set model.vision.patch_size=8
+      evaluate stem128 "$OUT/stem128" ;;
+    *) echo "unknown part '$part' (expected: full no-shift no-ema replan-2 ensemble tok128 stem128)" >&2; exit 2 ;;
   esac
 done
 
@@ -82,7 +90,7 @@ for part, name, how in rows:
     d = 100 * (full["average_success"] - off["average_success"])
     print(f"| {part} | {pct(full)} | {pct(off)} | {d:+.1f} | {how} |")
 print("\nPer task (success %):\n")
-names = ["full"] + [r[1] for r in rows]
+names = ["full"] + [r[1] for r in rows] + ["tok128", "stem128"]
 tasks = sorted(full["tasks"]) if full else []
 print("| run | " + " | ".join(tasks) + " | average |")
 print("|---|" + "---:|" * (len(tasks) + 1))

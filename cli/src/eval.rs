@@ -188,6 +188,19 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     let (per, avg) = summarize(&rows);
     let (_, avg_ci) = average(&per);
     print!("{}", table(&per, a.seed));
+    // What the memory returned over the run (graphs with an action-prior node): issue M item 5.
+    let log_text = std::fs::read_to_string(&log).unwrap_or_default();
+    let prior = dora::summary_line(&log_text, "prior summary").filter(|m| m.contains_key("plans"));
+    if let Some(m) = &prior {
+        let g = |k: &str| m.get(k).copied().unwrap_or(f64::NAN);
+        println!(
+            "action prior: {} plans, best-match similarity mean {:.3}, 10th percentile {:.3}, min {:.3}",
+            g("plans"),
+            g("similarity_mean"),
+            g("similarity_p10"),
+            g("similarity_min")
+        );
+    }
     let json = serde_json::json!({
         "graph": a.graph.display().to_string(),
         "checkpoint": ckpt.as_ref().map(|c| c.display().to_string()),
@@ -198,6 +211,7 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
         "average_success": avg,
         "average_ci95": avg_ci,
         "wall_s": t0.elapsed().as_secs_f64(),
+        "prior": prior,
         "episodes": rows,
     });
     if let Some(p) = &a.json {

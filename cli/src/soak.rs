@@ -62,31 +62,10 @@ fn graph_nodes(graph: &Path) -> anyhow::Result<Vec<(String, String)>> {
 
 /// The numbers of the broker's `broker summary` line in a dora log.
 pub fn broker_summary(log: &str) -> Option<BTreeMap<String, u64>> {
-    let line = log.lines().rev().find(|l| l.contains("broker summary"))?;
-    let clean: String = strip_ansi(line);
-    let mut m = BTreeMap::new();
-    for tok in clean.split_whitespace() {
-        if let Some((k, v)) = tok.split_once('=') {
-            if let Ok(n) = v.parse::<u64>() {
-                m.insert(k.to_string(), n);
-            }
-        }
-    }
+    let m = crate::dora::summary_line(log, "broker summary")?;
+    let m: BTreeMap<String, u64> =
+        m.into_iter().filter(|(_, v)| *v >= 0.0 && v.fract() == 0.0).map(|(k, v)| (k, v as u64)).collect();
     m.contains_key("plan_requests").then_some(m)
-}
-
-fn strip_ansi(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    let mut esc = false;
-    for c in s.chars() {
-        match (esc, c) {
-            (false, '\x1b') => esc = true,
-            (true, 'm') => esc = false,
-            (true, _) => {}
-            (false, c) => out.push(c),
-        }
-    }
-    out
 }
 
 /// Per node: RSS at the first sample after warm-up, the last, the peak (bytes).
@@ -186,7 +165,7 @@ pub fn soak(a: &SoakArgs) -> anyhow::Result<serde_json::Value> {
     let failed: Vec<String> = log_text
         .lines()
         .filter(|l| l.contains("failed") && (l.contains("exited") || l.contains("node")) || l.contains("panicked"))
-        .map(|l| strip_ansi(l))
+        .map(|l| crate::dora::strip_ansi(l))
         .take(20)
         .collect();
     let plans = broker_summary(&log_text);

@@ -212,10 +212,47 @@ impl ActionPrior {
     }
 }
 
+/// The retrieval's best similarity over a run's plans: what `unimpa eval` reports
+/// per condition (issue M item 5: does a perturbed scene change what the memory
+/// returns?). Logged once at the end as the `prior summary` line.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SimilarityStats {
+    sims: Vec<f32>,
+}
+
+impl SimilarityStats {
+    pub fn push(&mut self, s: f32) {
+        if s.is_finite() {
+            self.sims.push(s);
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.sims.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.sims.is_empty()
+    }
+
+    /// `(mean, 10th percentile, minimum)`; `None` before the first plan.
+    pub fn summary(&self) -> Option<(f32, f32, f32)> {
+        if self.sims.is_empty() {
+            return None;
+        }
+        let mut v = self.sims.clone();
+        v.sort_by(f32::total_cmp);
+        let mean = v.iter().map(|&x| f64::from(x)).sum::<f64>() / v.len() as f64;
+        let p10 = v[(v.len() - 1) / 10];
+        Some((mean as f32, p10, v[0]))
+    }
+}
+
 /// The dora operator around [`ActionPrior`].
 pub struct ActionPriorNode {
     pub prior: ActionPrior,
     pub answered: usize,
+    pub similarity: SimilarityStats,
 }
 
 impl Operator for ActionPriorNode {
@@ -272,7 +309,21 @@ impl Operator for ActionPriorNode {
             Some("off") => false,
             Some(o) => bail!("env PROPOSER = {o:?}: expected on (the Action Proposer) or off (the decoded prototype alone)"),
         };
-        Ok(Self { prior, answered: 0 })
+        Ok(Self { prior, answered: 0, similarity: SimilarityStats::default() })
+    }
+
+    fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
+        match self.similarity.summary() {
+            Some((mean, p10, min)) => tracing::info!(
+                plans = self.similarity.len(),
+                similarity_mean = mean,
+                similarity_p10 = p10,
+                similarity_min = min,
+                "prior summary"
+            ),
+            None => tracing::info!(plans = 0, "prior summary"),
+        }
+        Ok(())
     }
 
     fn on_input(&mut self, input: Input<'_>, out: &mut Outputs) -> anyhow::Result<()> {
@@ -289,7 +340,12 @@ impl Operator for ActionPriorNode {
                 let mut meta = MetadataParameters::new();
                 carry_ids(p, &mut meta);
                 let pr = match self.prior.prior(e, s) {
-                    Ok(pr) => pr,
+                    Ok(pr) => {
+                        if self.prior.variant != Variant::None {
+                            self.similarity.push(pr.similarity);
+                        }
+                        pr
+                    }
                     // The denoiser waits for a prior per plan: answer with the
                     // plain Gaussian source rather than leave it waiting.
                     Err(err) if self.prior.variant != Variant::NnCopy => {

@@ -143,6 +143,10 @@ fn node_answers_plans_and_drops_malformed_messages() {
     assert_eq!(v.len(), 8);
     assert!(v.iter().all(|x| x.is_finite()));
     assert_eq!(d.op.answered, 1);
+    // The answered plan's similarity is what the end-of-run summary averages.
+    let Some(Parameter::Float(sim)) = meta.get("similarity") else { panic!("no similarity metadata") };
+    assert_eq!(d.op.similarity.len(), 1);
+    assert!((f64::from(d.op.similarity.summary().unwrap().0) - sim).abs() < 1e-6);
 
     let mut nn = Dispatcher::<ActionPriorNode>::new(&env_for(&s, "nn-copy")).unwrap();
     let out = nn.handle("plan_request", plan(), &ids(3, 0));
@@ -162,4 +166,21 @@ fn a_bank_of_other_encoders_is_refused() {
     b.append(vec![Bank::open(&s.bank).unwrap().entries[0].clone()]).unwrap();
     let e = ActionPrior::new(mem, Bank::open(&other).unwrap(), Variant::BiasedFlow, Mode::Nearest).err().unwrap().to_string();
     assert!(e.contains("not-these-encoders"), "{e}");
+}
+
+#[test]
+fn similarity_summary_is_mean_p10_and_min() {
+    use action_prior::SimilarityStats;
+    let mut s = SimilarityStats::default();
+    assert_eq!(s.summary(), None);
+    // 0.0, 0.1, .., 1.9 shuffled, plus a NaN that must not count.
+    for i in [7, 3, 19, 0, 11, 5, 14, 1, 9, 18, 2, 16, 6, 12, 4, 17, 8, 13, 10, 15] {
+        s.push(i as f32 / 10.0);
+    }
+    s.push(f32::NAN);
+    assert_eq!(s.len(), 20);
+    let (mean, p10, min) = s.summary().unwrap();
+    assert!((mean - 0.95).abs() < 1e-6, "mean {mean}");
+    assert!((p10 - 0.1).abs() < 1e-6, "p10 {p10}"); // the 2nd of 20 sorted values
+    assert_eq!(min, 0.0);
 }
