@@ -32,6 +32,14 @@
 //! A malformed observation (sizes beyond the payload, a state of the wrong
 //! size or non-finite, an instruction that is not UTF-8, a step that goes
 //! backwards) is logged with the reason, counted and dropped.
+//!
+//! **One robot drives the policy at a time.** The first publisher on
+//! `{SERVICE}/observation` owns the bridge; observations of any other
+//! publisher are dropped (counted in `foreign`, logged with the reason) so two
+//! robot processes can never interleave their steps in one episode. When the
+//! owner's publisher is gone (its process ended, or crashed and iceoryx2
+//! removed the dead node's ports), the next publisher takes over and starts
+//! with a fresh episode at step 0.
 
 use anyhow::{anyhow, bail, Context};
 use iceoryx2::port::publisher::Publisher;
@@ -236,6 +244,12 @@ const OUT_VIEWS: [&str; MAX_VIEWS] = ["image_main", "image_wrist"];
 /// The node: iceoryx2 ports plus the episode bookkeeping.
 pub struct Iceoryx2Bridge {
     observations: Subscriber<ipc::Service, Observation, ()>,
+    /// The observation service, to see which publishers are still connected.
+    observation_service: iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, Observation, ()>,
+    /// The publisher whose observations are forwarded (the first one seen).
+    owner: Option<iceoryx2::identifiers::UniquePublisherId>,
+    /// Observations dropped because another publisher owns the bridge.
+    pub foreign: u64,
     actions: Publisher<ipc::Service, ActionCommand, ()>,
     // Keeps the iceoryx2 node (and with it the services) alive for the ports' lifetime.
     _node: Node<ipc::Service>,
@@ -287,6 +301,9 @@ impl Iceoryx2Bridge {
         tracing::info!(service, "iceoryx2 services open: {service}/observation (in), {service}/action (out)");
         Ok(Self {
             observations,
+            observation_service: obs,
+            owner: None,
+            foreign: 0,
             actions,
             _node: node,
             service: service.to_string(),
@@ -306,6 +323,22 @@ impl Iceoryx2Bridge {
             if self.done {
                 continue;
             }
+            if !self.accept_from(sample.header().publisher_id()) {
+                self.foreign += 1;
+                // The first refusal and then every 100th: a second robot at its control rate
+                // must not flood the log.
+                if self.foreign % 100 == 1 {
+                    tracing::error!(
+                        episode = sample.episode,
+                        step = sample.step,
+                        foreign = self.foreign,
+                        service = %self.service,
+                        "observation from a second robot publisher dropped: another publisher drives the policy \
+                         (one robot at a time; it takes over when the first one's publisher is gone)"
+                    );
+                }
+                continue;
+            }
             if let Err(e) = self.forward(&sample, out) {
                 self.dropped += 1;
                 tracing::error!(
@@ -317,6 +350,37 @@ impl Iceoryx2Bridge {
             }
         }
         Ok(())
+    }
+
+    /// Whether an observation of publisher `from` is forwarded: yes for the owner, and
+    /// for a new publisher once the owner's is no longer connected (it then owns the bridge).
+    fn accept_from(&mut self, from: iceoryx2::identifiers::UniquePublisherId) -> bool {
+        match self.owner {
+            Some(o) if o == from => true,
+            Some(o) if self.publisher_connected(o) => false,
+            previous => {
+                if previous.is_some() {
+                    tracing::warn!(service = %self.service, "the robot publisher that drove the policy is gone; a new one takes over");
+                    // The new robot starts its own episode at step 0.
+                    self.last = None;
+                }
+                self.owner = Some(from);
+                true
+            }
+        }
+    }
+
+    fn publisher_connected(&self, id: iceoryx2::identifiers::UniquePublisherId) -> bool {
+        let mut found = false;
+        self.observation_service.dynamic_config().list_publishers(|p| {
+            found = p.publisher_id == id;
+            if found {
+                CallbackProgression::Stop
+            } else {
+                CallbackProgression::Continue
+            }
+        });
+        found
     }
 
     fn forward(&mut self, obs: &Observation, out: &mut Outputs) -> anyhow::Result<()> {
@@ -440,6 +504,7 @@ impl Operator for Iceoryx2Bridge {
             forwarded = self.forwarded,
             published = self.published,
             dropped = self.dropped,
+            foreign = self.foreign,
             service = %self.service,
             "iceoryx2 bridge stopped"
         );
@@ -647,6 +712,38 @@ mod tests {
         };
         let e = Dispatcher::<Iceoryx2Bridge>::new(&bad_env).err().unwrap().to_string();
         assert!(e.contains("STATE_DIM = 40"), "{e}");
+    }
+
+    #[test]
+    fn one_robot_drives_at_a_time_and_the_next_takes_over_when_it_leaves() {
+        let service = unique_service("owner");
+        let mut d = Dispatcher::<Iceoryx2Bridge>::new(&env_for(service.clone())).unwrap();
+        let first = Peer::new(&service);
+        let second = Peer::new(&service);
+        first.send(|o| step_obs(o, 0));
+        assert_eq!(tick(&mut d).len(), 5, "the first robot's step 0");
+        // A second robot's observations (even a valid next step) are never interleaved.
+        second.send(|o| step_obs(o, 1));
+        second.send(|o| step_obs(o, 0));
+        assert!(tick(&mut d).is_empty());
+        assert_eq!((d.op.foreign, d.op.dropped), (2, 0));
+        first.send(|o| step_obs(o, 1));
+        assert_eq!(tick(&mut d).len(), 3, "the owner goes on");
+        // The owner leaves: the second robot takes over with a fresh episode at step 0
+        // (the same episode number as the first's is fine: a new owner starts over).
+        drop(first);
+        second.send(|o| step_obs(o, 0));
+        let out = tick(&mut d);
+        assert_eq!(
+            out.iter().map(|(p, _)| p.as_str()).collect::<Vec<_>>(),
+            ["episode", "instruction", "image_main", "image_wrist", "state"]
+        );
+        assert_eq!(d.op.foreign, 2);
+        // And the first robot, were it to come back, is now the foreign one.
+        let third = Peer::new(&service);
+        third.send(|o| step_obs(o, 0));
+        assert!(tick(&mut d).is_empty());
+        assert_eq!(d.op.foreign, 3);
     }
 
     #[test]
