@@ -212,14 +212,8 @@ struct Scan {
     recovery: Recovery,
 }
 
-/// Reads and verifies a bank file record by record, handing each committed
-/// group of entries to `on_commit` (so a caller keeps what it needs of them).
-fn scan(path: &Path, mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyhow::Result<()>) -> anyhow::Result<Scan> {
-    let mut bytes = Vec::new();
-    std::fs::File::open(path)
-        .and_then(|mut f| f.read_to_end(&mut bytes))
-        .with_context(|| format!("reading bank {}", path.display()))?;
-    let p = path.display();
+/// Verifies a bank file's header at the start of `bytes`; returns it and its length in bytes.
+fn parse_header(p: &str, bytes: &[u8]) -> anyhow::Result<(BankHeader, usize)> {
     if bytes.len() < 24 || &bytes[..8] != MAGIC {
         bail!("{p}: not a unimpa memory bank (no '{}' header)", String::from_utf8_lossy(MAGIC));
     }
@@ -237,51 +231,85 @@ fn scan(path: &Path, mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyho
         bail!("{p}: header checksum mismatch (corrupt file)");
     }
     let header: BankHeader = serde_json::from_slice(json).map_err(|e| anyhow::anyhow!("{p}: bad header: {e}"))?;
-    let l = header.layout;
-    let mut scan = Scan { committed_len: (24 + jl) as u64, recovery: Recovery::default(), header };
-    let mut off = 24 + jl;
+    Ok((header, 24 + jl))
+}
+
+/// Verifies the records in `bytes`, which start at byte `base` of the file, handing each
+/// committed group of entries to `on_commit`. Returns the file length covered by the last
+/// commit (`base` if none) and what lay beyond it.
+fn scan_records(
+    p: &str,
+    bytes: &[u8],
+    base: usize,
+    l: &BankLayout,
+    mut on_commit: impl FnMut(Vec<Entry>) -> anyhow::Result<()>,
+) -> anyhow::Result<(u64, Recovery)> {
+    let mut committed = base as u64;
+    let mut recovery = Recovery::default();
+    let mut off = 0usize;
     let mut pending = Vec::new();
     let mut index = 0usize;
-    let mut entries = 0usize;
     while off < bytes.len() {
         let rest = &bytes[off..];
+        let at = base + off;
         if rest.len() < 9 {
-            scan.recovery.torn_bytes = rest.len();
+            recovery.torn_bytes = rest.len();
             break;
         }
         if &rest[..4] != TAG {
-            bail!("{p}: record {index} at byte {off}: bad tag (corrupt file)");
+            bail!("{p}: record {index} at byte {at}: bad tag (corrupt file)");
         }
         let len = u32::from_le_bytes([rest[4], rest[5], rest[6], rest[7]]) as usize;
         if len != l.payload_len() {
-            bail!("{p}: record {index} at byte {off}: payload of {len} bytes, the layout needs {}", l.payload_len());
+            bail!("{p}: record {index} at byte {at}: payload of {len} bytes, the layout needs {}", l.payload_len());
         }
         if rest.len() < RECORD_OVERHEAD + len {
-            scan.recovery.torn_bytes = rest.len();
+            recovery.torn_bytes = rest.len();
             break;
         }
         let body = &rest[..9 + len];
         let sum = u64::from_le_bytes(rest[9 + len..17 + len].try_into().unwrap_or_default());
         if fnv1a(crate::FNV_OFFSET, body) != sum {
-            bail!("{p}: record {index} at byte {off}: checksum mismatch (corrupt file)");
+            bail!("{p}: record {index} at byte {at}: checksum mismatch (corrupt file)");
         }
-        pending.push(Entry::decode(&rest[9..9 + len], &l));
+        pending.push(Entry::decode(&rest[9..9 + len], l));
         off += RECORD_OVERHEAD + len;
         index += 1;
         if rest[8] & COMMIT != 0 {
-            entries += pending.len();
-            on_commit(&scan.header, std::mem::take(&mut pending))?;
-            scan.committed_len = off as u64;
+            on_commit(std::mem::take(&mut pending))?;
+            committed = (base + off) as u64;
         }
     }
-    scan.recovery.uncommitted = pending.len();
-    if scan.recovery != Recovery::default() {
+    recovery.uncommitted = pending.len();
+    Ok((committed, recovery))
+}
+
+fn warn_recovery(p: &str, r: &Recovery, entries: usize) {
+    if *r != Recovery::default() {
         tracing::warn!(
-            bank = %p, torn_bytes = scan.recovery.torn_bytes, uncommitted = scan.recovery.uncommitted,
+            bank = %p, torn_bytes = r.torn_bytes, uncommitted = r.uncommitted,
             entries, "bank ends with an interrupted append; it is ignored and overwritten by the next append"
         );
     }
-    Ok(scan)
+}
+
+/// Reads and verifies a bank file record by record, handing each committed
+/// group of entries to `on_commit` (so a caller keeps what it needs of them).
+fn scan(path: &Path, mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyhow::Result<()>) -> anyhow::Result<Scan> {
+    let mut bytes = Vec::new();
+    std::fs::File::open(path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .with_context(|| format!("reading bank {}", path.display()))?;
+    let p = path.display().to_string();
+    let (header, hl) = parse_header(&p, &bytes)?;
+    let l = header.layout;
+    let mut entries = 0usize;
+    let (committed_len, recovery) = scan_records(&p, &bytes[hl..], hl, &l, |group| {
+        entries += group.len();
+        on_commit(&header, group)
+    })?;
+    warn_recovery(&p, &recovery, entries);
+    Ok(Scan { header, committed_len, recovery })
 }
 
 /// Checks `entries` against the layout and the episodes already in the file
@@ -525,21 +553,48 @@ impl Bank {
         Ok(out)
     }
 
-    /// Re-reads the file when another process (the deployment's memory
-    /// writer) appended to it since it was loaded; true when it did. A torn
-    /// tail of an append in progress is left out, as on any load.
+    /// Reads what another process (the deployment's memory writer) appended to the
+    /// file since it was loaded; true when it added entries. Only the bytes after the
+    /// last commit this bank has seen are read and verified (after checking that the
+    /// header is the same), so a 1 GB bank grown by one episode costs that episode's
+    /// records, not a reload of the file. A torn tail of an append in progress is left
+    /// out, as on any load; a corrupt record leaves the bank as it was and is the error.
     pub fn reload_if_grown(&mut self) -> anyhow::Result<bool> {
-        let len = std::fs::metadata(&self.path).with_context(|| format!("bank {}", self.path.display()))?.len();
+        let p = self.path.display().to_string();
+        let mut f = std::fs::File::open(&self.path).with_context(|| format!("bank {p}"))?;
+        let len = f.metadata().with_context(|| format!("bank {p}"))?.len();
         if len <= self.committed_len {
             return Ok(false);
         }
-        let fresh = Bank::open(&self.path)?;
-        if fresh.header != self.header {
-            bail!("bank {}: its header changed while it was open (another bank written over it?)", self.path.display());
+        let changed = || anyhow::anyhow!("bank {p}: its header changed while it was open (another bank written over it?)");
+        let mut head = vec![0u8; 16];
+        f.read_exact(&mut head).with_context(|| format!("reading bank {p}"))?;
+        let jl = u64::from(u32::from_le_bytes([head[12], head[13], head[14], head[15]]));
+        if 24 + jl > self.committed_len {
+            return Err(changed());
         }
-        let grown = fresh.entries.len() > self.entries.len();
-        *self = fresh;
-        Ok(grown)
+        head.resize(24 + jl as usize, 0);
+        f.read_exact(&mut head[16..]).with_context(|| format!("reading bank {p}"))?;
+        if parse_header(&p, &head).map_err(|_| changed())?.0 != self.header {
+            return Err(changed());
+        }
+        let mut tail = Vec::with_capacity((len - self.committed_len) as usize);
+        f.seek(SeekFrom::Start(self.committed_len))
+            .and_then(|_| f.read_to_end(&mut tail))
+            .with_context(|| format!("reading bank {p}"))?;
+        let mut groups = Vec::new();
+        let (committed, recovery) = scan_records(&p, &tail, self.committed_len as usize, &self.header.layout, |g| {
+            groups.push(g);
+            Ok(())
+        })?;
+        let before = self.entries.len();
+        for e in groups.into_iter().flatten() {
+            self.index(e)?;
+        }
+        warn_recovery(&p, &recovery, self.entries.len());
+        self.committed_len = committed;
+        self.recovery = recovery;
+        Ok(self.entries.len() > before)
     }
 
     pub fn episode_ids(&self) -> Vec<u64> {

@@ -393,3 +393,60 @@ fn an_append_only_open_writes_the_same_bytes_as_a_loaded_bank() {
     assert_eq!(x, y);
     assert!(x.contains("checksum mismatch"), "{x}");
 }
+
+/// `reload_if_grown` reads only what was appended after its last commit: the result equals
+/// a fresh open (entries, retrieval over the new entries), a torn tail is left out until it
+/// is completed, a corrupt appended record is refused and leaves the bank as it was, and a
+/// file written over with another header is refused.
+#[test]
+fn an_incremental_reload_equals_a_fresh_open_and_refuses_corruption() {
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("bank.umb");
+    let mut w = Bank::create(&p, layout(), "inc", &views()).unwrap();
+    w.append(episode(1, 3)).unwrap();
+    let mut r = Bank::open(&p).unwrap();
+    assert!(!r.reload_if_grown().unwrap(), "nothing appended yet");
+    w.append(episode(2, 4)).unwrap();
+    w.append(episode(5, 2)).unwrap();
+    assert!(r.reload_if_grown().unwrap());
+    let fresh = Bank::open(&p).unwrap();
+    assert_eq!(r.entries, fresh.entries);
+    assert_eq!(r.episode_ids(), vec![1, 2, 5]);
+    let q = entry(5, 1).key_a;
+    assert_eq!(r.retrieve(Direction::Action, &q, Mode::Nearest).unwrap(), vec![(8, 1.0)]);
+    let qv = &entry(2, 3).keys_v[8..16];
+    assert_eq!(r.retrieve(Direction::Visual(1), qv, Mode::Nearest).unwrap(), vec![(6, 1.0)]);
+
+    // An append in progress (its bytes cut short) is left out; completed, it is read.
+    let before = std::fs::read(&p).unwrap();
+    w.append(episode(8, 2)).unwrap();
+    let full = std::fs::read(&p).unwrap();
+    std::fs::write(&p, &full[..before.len() + 100]).unwrap();
+    assert!(!r.reload_if_grown().unwrap());
+    assert_eq!((r.len(), r.recovery.torn_bytes), (9, 100));
+    std::fs::write(&p, &full).unwrap();
+    assert!(r.reload_if_grown().unwrap());
+    assert_eq!(r.entries, Bank::open(&p).unwrap().entries);
+
+    // A flipped byte inside a new record: refused, nothing of it kept.
+    let mut w = Bank::open(&p).unwrap();
+    w.append(episode(9, 2)).unwrap();
+    let mut bad = std::fs::read(&p).unwrap();
+    let at = full.len() + 40;
+    bad[at] ^= 0x5a;
+    std::fs::write(&p, &bad).unwrap();
+    let e = r.reload_if_grown().unwrap_err().to_string();
+    assert!(e.contains("checksum mismatch"), "{e}");
+    assert_eq!((r.len(), r.episode_ids()), (11, vec![1, 2, 5, 8]));
+
+    // Another bank written over the file: its header differs.
+    let other = d.path().join("other.umb");
+    let mut o = Bank::create(&other, layout(), "another-encoder", &views()).unwrap();
+    for e in 0..6 {
+        o.append(episode(e, 3)).unwrap();
+    }
+    std::fs::copy(&other, &p).unwrap();
+    let e = r.reload_if_grown().unwrap_err().to_string();
+    assert!(e.contains("header changed"), "{e}");
+    assert_eq!(r.len(), 11);
+}
