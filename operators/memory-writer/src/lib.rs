@@ -257,9 +257,14 @@ impl Operator for MemoryWriterNode {
                         let success = matches!(p.get("success"), Some(Parameter::Bool(true)));
                         self.on_done(e, success)
                     }
+                    // The reset travels on its own input queue and may arrive after the
+                    // episode's first frames: those stay buffered (only another episode's
+                    // steps are dropped, as `slot` does).
                     Some("reset") => {
-                        self.episode = Some(e);
-                        self.steps.clear();
+                        if self.episode != Some(e) {
+                            self.episode = Some(e);
+                            self.steps.clear();
+                        }
                         Ok(())
                     }
                     _ => Ok(()),

@@ -22,14 +22,23 @@ fn feed(
     ep: usize,
     sim_ep: i64,
     success: bool,
+    reset_after: Option<i64>,
 ) {
     let e = &ds.episodes[ep];
     let (ad, actions) = ds.column("action").unwrap();
     let mut reset = ids(sim_ep, 0);
     reset.insert("event".into(), Parameter::String("reset".into()));
-    assert!(d.handle("episode", unimpa_msg::tensor::encode_text(&["reset"]), &reset).is_empty());
+    let send_reset = |d: &mut Dispatcher<memory_writer::MemoryWriterNode>| {
+        assert!(d.handle("episode", unimpa_msg::tensor::encode_text(&["reset"]), &reset).is_empty());
+    };
+    if reset_after.is_none() {
+        send_reset(d);
+    }
     for f in e.from..e.to {
         let t = (f - e.from) as i64;
+        if reset_after == Some(t) {
+            send_reset(d);
+        }
         for (port, view) in memory_writer::VIEW_PORTS.iter().zip(unimpa_datasets::synthetic::VIEWS) {
             let (w, h, rgb) = ds.image(view, f).unwrap();
             let (mut m, a) = ImageMsg::from_rgb8(w, h, rgb).unwrap().encode();
@@ -71,10 +80,10 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     let (_, held) = t.data.split();
     let ep = held[0];
     // A failed rollout adds nothing.
-    feed(&mut d, &ds, ep, 6, false);
+    feed(&mut d, &ds, ep, 6, false, None);
     assert_eq!(Bank::open(&grown).unwrap().len(), before);
     // A successful one adds one entry per frame, as bank episode 1000 + 7.
-    feed(&mut d, &ds, ep, 7, true);
+    feed(&mut d, &ds, ep, 7, true, None);
     assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 0);
     let after = Bank::open(&grown).unwrap();
     let n = ds.episodes[ep].to - ds.episodes[ep].from;
@@ -93,7 +102,7 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
         assert!(close(&o.chunk, &g.chunk), "chunk t={} differs", o.t);
     }
     // The same id again is refused (it would mix two rollouts in one episode).
-    feed(&mut d, &ds, ep, 7, true);
+    feed(&mut d, &ds, ep, 7, true, None);
     assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
     assert_eq!(Bank::open(&grown).unwrap().len(), before + n);
     // A reader that loaded the bank before sees the growth when it reloads.
@@ -102,6 +111,15 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     assert!(old.reload_if_grown().unwrap());
     assert_eq!(old.len(), before + n);
     assert!(!old.reload_if_grown().unwrap());
+    // The sim's `reset` may reach the writer after the episode's first frames (its own
+    // input queue): the frames already buffered for that episode are kept. (Found by the
+    // 500-episode soak: 81 of 196 successful rollouts were lost this way.)
+    feed(&mut d, &ds, ep, 8, true, Some(2));
+    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
+    let grown_again = Bank::open(&grown).unwrap();
+    assert_eq!(grown_again.len(), before + 2 * n);
+    let late: Vec<_> = grown_again.entries.iter().filter(|e| e.episode == 1008).collect();
+    assert_eq!(late.iter().map(|e| e.t).collect::<Vec<_>>(), (0..n as u32).collect::<Vec<_>>());
 }
 
 #[test]
