@@ -145,11 +145,16 @@ pub struct MemoryWriterNode {
 }
 
 impl MemoryWriterNode {
-    fn slot(&mut self, e: i64, t: i64) -> Option<&mut Step> {
+    /// Makes `e` the buffered episode; another episode's steps are dropped, `e`'s own kept.
+    fn enter_episode(&mut self, e: i64) {
         if self.episode != Some(e) {
             self.episode = Some(e);
             self.steps.clear();
         }
+    }
+
+    fn slot(&mut self, e: i64, t: i64) -> Option<&mut Step> {
+        self.enter_episode(e);
         let views = self.views;
         Some(self.steps.entry(t).or_insert_with(|| Step { images: vec![None; views], action: None }))
     }
@@ -258,13 +263,9 @@ impl Operator for MemoryWriterNode {
                         self.on_done(e, success)
                     }
                     // The reset travels on its own input queue and may arrive after the
-                    // episode's first frames: those stay buffered (only another episode's
-                    // steps are dropped, as `slot` does).
+                    // episode's first frames: those stay buffered.
                     Some("reset") => {
-                        if self.episode != Some(e) {
-                            self.episode = Some(e);
-                            self.steps.clear();
-                        }
+                        self.enter_episode(e);
                         Ok(())
                     }
                     _ => Ok(()),
