@@ -38,6 +38,7 @@ nodes:
       image_main: {source: sim/image_corner4, queue_size: 1000, queue_policy: backpressure}
       image_wrist: {source: sim/image_gripper, queue_size: 1000, queue_policy: backpressure}
       state: {source: sim/state, queue_size: 1000, queue_policy: backpressure}
+      environment_state: {source: sim/obs_full, queue_size: 1000, queue_policy: backpressure}
       action: {source: expert/action, queue_size: 1000, queue_policy: backpressure}
       instruction: {source: sim/instruction, queue_size: 100, queue_policy: backpressure}
       episode: {source: sim/episode, queue_size: 100, queue_policy: backpressure}
@@ -46,3 +47,4 @@ nodes:
       IMAGE_SIZE: 128
       MAIN_VIEW: corner4
       WRIST_VIEW: gripper
+      ENV_STATE_DIM: 39  # obs_full as observation.environment_state (object and goal positions: training time only)

@@ -10,7 +10,11 @@
 //!
 //! Config (env): `OUT` (dataset dir, required), `FPS` (80), `ROBOT_TYPE`
 //! (`sawyer`), `IMAGE_SIZE` (128), `STATE_DIM` (4), `ACTION_DIM` (4),
-//! `MAIN_VIEW` (`corner4`), `WRIST_VIEW` (`gripper`), `KEEP` (`success`|`all`).
+//! `MAIN_VIEW` (`corner4`), `WRIST_VIEW` (`gripper`), `KEEP` (`success`|`all`),
+//! `ENV_STATE_DIM` (unset: off; N: the `environment_state` input, what only the
+//! simulator knows -- object and goal positions -- is recorded as LeRobot's
+//! `observation.environment_state`, N values per frame, for training-time
+//! supervision and oracle experiments; a policy never reads it on a robot).
 
 use anyhow::{bail, Context};
 use std::collections::{BTreeMap, BTreeSet};
@@ -21,17 +25,32 @@ use unimpa_msg::meta::{get_int, get_str};
 use unimpa_msg::node::{env_or, env_parse};
 use unimpa_msg::{Bindings, DType, Dim, Input, NodeSchema, Operator, Outputs, Payload, PortSpec};
 
+/// The LeRobot feature simulator-only state is recorded under.
+pub const ENV_STATE_KEY: &str = "observation.environment_state";
+
 #[derive(Default)]
 struct Partial {
     main: Option<(usize, usize, Vec<u8>)>,
     wrist: Option<(usize, usize, Vec<u8>)>,
     state: Option<Vec<f32>>,
+    env_state: Option<Vec<f32>>,
     action: Option<Vec<f32>>,
 }
 
+/// Which streams make a frame complete.
+#[derive(Clone, Copy)]
+struct Needs {
+    wrist: bool,
+    env_state: bool,
+}
+
 impl Partial {
-    fn complete(&self, wrist: bool) -> bool {
-        self.main.is_some() && (!wrist || self.wrist.is_some()) && self.state.is_some() && self.action.is_some()
+    fn complete(&self, n: Needs) -> bool {
+        self.main.is_some()
+            && (!n.wrist || self.wrist.is_some())
+            && (!n.env_state || self.env_state.is_some())
+            && self.state.is_some()
+            && self.action.is_some()
     }
 }
 
@@ -52,8 +71,8 @@ struct EpisodeBuf {
 
 impl EpisodeBuf {
     /// Number of leading frames (0, 1, ...) that are complete.
-    fn complete_frames(&self, wrist: bool) -> usize {
-        (0..).take_while(|t| self.frames.get(t).is_some_and(|p| p.complete(wrist))).count()
+    fn complete_frames(&self, n: Needs) -> usize {
+        (0..).take_while(|t| self.frames.get(t).is_some_and(|p| p.complete(n))).count()
     }
 }
 
@@ -63,6 +82,8 @@ pub struct Recorder {
     main_key: String,
     wrist_key: String,
     use_wrist: bool,
+    /// Values per frame of `environment_state` (0: not recorded).
+    env_state_dim: usize,
     keep_all: bool,
     /// Episodes being assembled, by sim episode index. dora delivers inputs
     /// round-robin across ports, not in send order, so a `done` (or the next
@@ -79,6 +100,10 @@ pub struct Recorder {
 }
 
 impl Recorder {
+    fn needs(&self) -> Needs {
+        Needs { wrist: self.use_wrist, env_state: self.env_state_dim > 0 }
+    }
+
     fn episode(&mut self, e: i64) -> Option<&mut EpisodeBuf> {
         if self.closed.contains(&e) {
             return None;
@@ -96,10 +121,11 @@ impl Recorder {
     /// Saves or drops every episode whose `done` is known and whose frames
     /// have all arrived; with `force`, closes every open episode.
     fn flush(&mut self, force: bool) -> anyhow::Result<()> {
+        let needs = self.needs();
         let ready: Vec<i64> = self
             .episodes
             .values()
-            .filter(|ep| force || ep.done.as_ref().is_some_and(|d| ep.complete_frames(self.use_wrist) >= d.steps))
+            .filter(|ep| force || ep.done.as_ref().is_some_and(|d| ep.complete_frames(needs) >= d.steps))
             .map(|ep| ep.episode)
             .collect();
         for e in ready {
@@ -112,9 +138,10 @@ impl Recorder {
 
     fn close(&mut self, ep: EpisodeBuf) -> anyhow::Result<()> {
         self.closed.insert(ep.episode);
+        let needs = self.needs();
         let writer = self.writer.as_mut().context("recorder already finished")?;
         let steps = ep.done.as_ref().map(|d| d.steps);
-        let complete = steps.is_some_and(|n| n > 0 && ep.complete_frames(self.use_wrist) >= n);
+        let complete = steps.is_some_and(|n| n > 0 && ep.complete_frames(needs) >= n);
         let success = ep.done.as_ref().is_some_and(|d| d.success);
         let keep = complete && (success || self.keep_all);
         let mut dataset_episode = None;
@@ -132,6 +159,9 @@ impl Recorder {
                     f.insert(self.wrist_key.clone(), FrameValue::Rgb { width: w, height: h, data: d });
                 }
                 f.insert("observation.state".into(), FrameValue::Floats(p.state.unwrap_or_default()));
+                if needs.env_state {
+                    f.insert(ENV_STATE_KEY.into(), FrameValue::Floats(p.env_state.unwrap_or_default()));
+                }
                 f.insert("action".into(), FrameValue::Floats(p.action.unwrap_or_default()));
                 writer.add_frame(&f, &instruction)?;
             }
@@ -203,10 +233,17 @@ impl Operator for Recorder {
             .param("S", Some("IMAGE_SIZE"), Some(128))
             .param("SD", Some("STATE_DIM"), Some(4))
             .param("AD", Some("ACTION_DIM"), Some(4))
+            .param("ED", Some("ENV_STATE_DIM"), Some(39))
             .input("image_main", PortSpec::image(s(), s()).describe("main camera (MAIN_VIEW)"))
             .input("image_wrist", PortSpec::image(s(), s()).optional().describe("wrist camera (WRIST_VIEW)"))
             .input("state", PortSpec::tensor(DType::Float32, &[Dim::Sym("SD".into())]))
             .input("action", PortSpec::tensor(DType::Float32, &[Dim::Sym("AD".into())]))
+            .input(
+                "environment_state",
+                PortSpec::tensor(DType::Float32, &[Dim::Sym("ED".into())])
+                    .optional()
+                    .describe("simulator-only state (Meta-World's obs_full), recorded with ENV_STATE_DIM > 0"),
+            )
             .input("instruction", PortSpec::text())
             .input("episode", PortSpec::text().describe("sim episode events: reset / success / done / end_of_run"))
     }
@@ -225,11 +262,16 @@ impl Operator for Recorder {
         let use_wrist = wrist_view != "none";
         let wrist_key = format!("observation.images.{wrist_view}");
         let (s, sd, ad) = (b["S"], b["SD"], b["AD"]);
+        // Recorded only when the graph sets ENV_STATE_DIM (the port's size, bound like the others).
+        let env_state_dim = if env("ENV_STATE_DIM").is_some_and(|v| !v.trim().is_empty()) { b["ED"] } else { 0 };
         let mut features = vec![(main_key.clone(), Feature::image(s, s))];
         if use_wrist {
             features.push((wrist_key.clone(), Feature::image(s, s)));
         }
         features.push(("observation.state".into(), Feature::vector(sd, &[])));
+        if env_state_dim > 0 {
+            features.push((ENV_STATE_KEY.into(), Feature::vector(env_state_dim, &[])));
+        }
         features.push(("action".into(), Feature::vector(ad, &[])));
         let robot = env_or(env, "ROBOT_TYPE", "sawyer");
         let writer = DatasetWriter::create(&out, fps, Some(&robot), features)?;
@@ -241,6 +283,7 @@ impl Operator for Recorder {
             main_key,
             wrist_key,
             use_wrist,
+            env_state_dim,
             keep_all,
             episodes: BTreeMap::new(),
             closed: BTreeSet::new(),
@@ -304,6 +347,19 @@ impl Operator for Recorder {
                 let v = t.values::<f32>()?.into_owned();
                 if let Some(p) = self.slot(params, "state")? {
                     p.state = Some(v);
+                }
+            }
+            ("environment_state", Payload::Tensor(t)) => {
+                if self.env_state_dim == 0 {
+                    tracing::warn!("port 'environment_state': ENV_STATE_DIM is not set, so it is not recorded; message dropped");
+                    return Ok(());
+                }
+                let v = t.values::<f32>()?.into_owned();
+                if v.len() != self.env_state_dim {
+                    bail!("port 'environment_state': expected {} values (ENV_STATE_DIM), got {}", self.env_state_dim, v.len());
+                }
+                if let Some(p) = self.slot(params, "environment_state")? {
+                    p.env_state = Some(v);
                 }
             }
             ("action", Payload::Tensor(t)) => {

@@ -38,20 +38,26 @@ fn event(name: &str, e: i64, extra: &[(&str, Parameter)]) -> (ArrayRef, Metadata
     (Arc::new(StringArray::from(vec![name])), p)
 }
 
-#[test]
-fn records_successful_episodes_in_step_order_and_drops_bad_messages() {
-    let dir = tempfile::tempdir().unwrap();
-    let out = dir.path().join("ds");
+/// A recorder writing 8 px frames to `<dir>/ds`, with `extra` env on top.
+fn recorder(dir: &std::path::Path, extra: &'static [(&'static str, &'static str)]) -> (std::path::PathBuf, Dispatcher<Recorder>) {
+    let out = dir.join("ds");
     let out_s = out.to_string_lossy().to_string();
     let env = move |k: &str| match k {
         "OUT" => Some(out_s.clone()),
         "IMAGE_SIZE" => Some("8".into()),
-        _ => None,
+        _ => extra.iter().find(|(key, _)| *key == k).map(|(_, v)| v.to_string()),
     };
-    let mut d = Dispatcher::<Recorder>::new(&env).unwrap();
-    let feed = |d: &mut Dispatcher<Recorder>, port: &str, (a, p): (ArrayRef, MetadataParameters)| {
-        d.handle(port, a, &p);
-    };
+    (out, Dispatcher::<Recorder>::new(&env).unwrap())
+}
+
+fn feed(d: &mut Dispatcher<Recorder>, port: &str, (a, p): (ArrayRef, MetadataParameters)) {
+    d.handle(port, a, &p);
+}
+
+#[test]
+fn records_successful_episodes_in_step_order_and_drops_bad_messages() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, mut d) = recorder(dir.path(), &[]);
     // Episode 0 (succeeds after 3 steps). Actions arrive before the images of
     // the same step, and one state message is malformed (7 values) — the good
     // one follows.
@@ -122,4 +128,35 @@ fn missing_out_is_a_clear_config_error() {
     .err()
     .unwrap();
     assert_eq!(e.to_string(), "env 'IMAGE_SIZE' = \"big\" sets dimension S: expected a positive integer");
+}
+
+fn floats(e: i64, t: i64, v: Vec<f32>) -> (ArrayRef, MetadataParameters) {
+    let (_, mut p) = vec4(e, t, [0.0; 4]);
+    p.insert("shape".into(), Parameter::ListInt(vec![v.len() as i64]));
+    (Arc::new(Float32Array::from(v)), p)
+}
+
+#[test]
+fn environment_state_is_recorded_when_set_and_a_frame_waits_for_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let (out, mut d) = recorder(dir.path(), &[("WRIST_VIEW", "none"), ("ENV_STATE_DIM", "6")]);
+    feed(&mut d, "episode", event("reset", 0, &[]));
+    for t in 0..2 {
+        feed(&mut d, "image_main", image(0, t, 8, 3));
+        feed(&mut d, "state", vec4(0, t, [t as f32; 4]));
+        feed(&mut d, "action", vec4(0, t, [0.5; 4]));
+    }
+    feed(&mut d, "environment_state", floats(0, 0, (0..6).map(|i| i as f32).collect()));
+    // A wrong size is refused by the port's shape; the frame keeps waiting for a good one.
+    feed(&mut d, "environment_state", floats(0, 1, vec![1.0; 5]));
+    feed(&mut d, "episode", event("done", 0, &[("success", Parameter::Bool(true)), ("steps", Parameter::Integer(2))]));
+    assert_eq!(d.op.kept, 0, "frame 1 has no environment_state yet");
+    feed(&mut d, "environment_state", floats(0, 1, (10..16).map(|i| i as f32).collect()));
+    assert_eq!(d.op.kept, 1);
+    feed(&mut d, "episode", event("end_of_run", 0, &[]));
+    assert_eq!(d.counters.rejected.get("environment_state"), Some(&1));
+    let ds = LeRobotDataset::open(&out).unwrap();
+    assert_eq!(ds.row(ENV_STATE_KEY, 0).unwrap(), &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0]);
+    assert_eq!(ds.row(ENV_STATE_KEY, 1).unwrap(), &[10.0, 11.0, 12.0, 13.0, 14.0, 15.0]);
+    assert_eq!(ds.row("observation.state", 1).unwrap(), &[1.0; 4]);
 }
