@@ -14,6 +14,10 @@
 # Vision resolution, on the better no-shift recipe (separate training runs):
 #   tok128     128 px views in 16 px patches: 64 tokens per view instead of 16
 #   stem128    128 px views through the hMLP stem, 16 tokens per view, no shift
+# Privileged supervision, on the no-shift recipe (needs a dataset recorded with
+# observation.environment_state, as `unimpa data generate` does):
+#   privileged the privileged head regresses the object's and the goal's positions
+#              (obs_full 4..7 and 36..39) from the image tokens, weight 1
 # SEED 2 is the validation seed: what is chosen here is never chosen on the
 # test seed 1, which the README's headline numbers use. Resumable: finished
 # runs and evaluations are kept. Writes $OUT/recipe.md and $OUT/eval/*.json.
@@ -64,7 +68,9 @@ for part in $PARTS; do
     stem128) train stem128 --set data.augment.shift=0 --set model.vision.image_size=128 \
         --set 'model.vision.stem=[16, 32]' --set model.vision.patch_size=8
       evaluate stem128 "$OUT/stem128" ;;
-    *) echo "unknown part '$part' (expected: full no-shift no-ema replan-2 ensemble tok128 stem128)" >&2; exit 2 ;;
+    privileged) train privileged --set data.augment.shift=0 --set 'data.privileged.dims=[4, 5, 6, 36, 37, 38]'
+      evaluate privileged "$OUT/privileged" ;;
+    *) echo "unknown part '$part' (expected: full no-shift no-ema replan-2 ensemble tok128 stem128 privileged)" >&2; exit 2 ;;
   esac
 done
 

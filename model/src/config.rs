@@ -157,6 +157,17 @@ pub struct PolicyConfig {
     /// prototype_source_distribution).
     #[serde(default, skip_serializing_if = "is_false")]
     pub prior_condition: bool,
+    /// Outputs of the privileged head (`privileged_head`: a linear read-out of every image
+    /// token of every view, before the projector), trained to predict simulator-only state
+    /// such as the goal's position (the training key `data.privileged`): an auxiliary target
+    /// that makes the vision tower locate small targets. Training time only: the action
+    /// expert never reads it and a robot never sends it. 0 in every preset (no head).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub privileged_dim: usize,
+}
+
+fn is_zero(x: &usize) -> bool {
+    *x == 0
 }
 
 fn is_false(b: &bool) -> bool {
@@ -204,6 +215,7 @@ impl PolicyConfig {
             rope_theta: 10_000.0,
             world: None,
             prior_condition: false,
+            privileged_dim: 0,
         };
         if let Some(base_name) = name.strip_prefix("unimpa-") {
             // The baseline preset plus a World Expert shaped like its action
@@ -302,6 +314,9 @@ impl PolicyConfig {
                 (format!("{name}.head_dim"), g.head_dim, 1 << 12),
             ]
         };
+        if self.privileged_dim > N {
+            anyhow::bail!("key 'privileged_dim' = {}: expected 0 (no privileged head) to {N}", self.privileged_dim);
+        }
         let v = &self.vision;
         let mut sizes = vec![
             ("vision.image_size".to_string(), v.image_size, 1 << 12),

@@ -72,6 +72,8 @@ pub struct Policy {
     state_proj: Option<Linear>,
     /// `prior_condition`: P_a [B, K, D] -> the action tokens' width, added to them.
     prior_in_proj: Option<Linear>,
+    /// `privileged_dim > 0`: every image token of every view -> simulator-only state (training only).
+    privileged_head: Option<Linear>,
     world: Option<WorldParts>,
 }
 
@@ -93,6 +95,18 @@ pub struct Stage2Terms {
     /// Z_tr [B, N_w, w] and h_lat(Z_tr) = F_hat [B, V, N_v, d_f] (UniMPA only).
     pub z_tr: Option<Tensor>,
     pub f_hat: Option<Tensor>,
+    /// The vision tower's tokens [B, V * N, w_vision] (what the privileged head reads).
+    pub vision: Tensor,
+}
+
+/// One joint forward's outputs (see [`Policy::forward_parts`]).
+pub struct ForwardParts {
+    /// Velocity [B, K, D].
+    pub velocity: Tensor,
+    /// Z_tr [B, N_w, w] when there is a World Expert.
+    pub z_tr: Option<Tensor>,
+    /// The vision tower's tokens [B, V * N, w_vision], before the projector.
+    pub vision: Tensor,
 }
 
 impl Policy {
@@ -153,6 +167,12 @@ impl Policy {
             time,
             state_proj,
             prior_in_proj: cfg.prior_condition.then(|| linear(cfg.action_dim, wa, true, vb.pp("prior_in_proj"))).transpose()?,
+            privileged_head: (cfg.privileged_dim > 0)
+                .then(|| {
+                    let n = cfg.views * cfg.vision.tokens_per_image() * cfg.vision.width;
+                    linear(n, cfg.privileged_dim, true, vb.pp("privileged_head"))
+                })
+                .transpose()?,
             world,
         })
     }
@@ -223,6 +243,19 @@ impl Policy {
 
     /// Prefix tokens: image tokens of every view, instruction, (pi0.5) state tokens.
     pub fn embed_prefix(&self, obs: &Observation) -> Result<StreamTokens> {
+        Ok(self.embed_prefix_parts(obs)?.0)
+    }
+
+    /// The privileged head on the vision tower's tokens [B, V * N, w_vision] -> [B, privileged_dim].
+    pub fn privileged(&self, vision: &Tensor) -> Result<Tensor> {
+        let Some(head) = &self.privileged_head else {
+            candle_core::bail!("this policy has no privileged head (model.privileged_dim is 0)")
+        };
+        head.forward(&vision.flatten_from(1)?)
+    }
+
+    /// [`embed_prefix`](Self::embed_prefix) plus the vision tower's tokens [B, V * N, w_vision].
+    fn embed_prefix_parts(&self, obs: &Observation) -> Result<(StreamTokens, Tensor)> {
         let c = &self.cfg;
         let (b, v, ch, s, s2) = obs.images.dims5()?;
         if v != c.views {
@@ -233,9 +266,10 @@ impl Policy {
             candle_core::bail!("instruction ids: expected {} ({b} x {l}), got {}", b * l, obs.text.len());
         }
         let wb = c.backbone.width;
-        let img = self.vision.forward(&obs.images.reshape((b * v, ch, s, s2))?)?;
-        let n = img.dim(1)?;
-        let img = self.projector.forward(&img)?.reshape((b, v * n, wb))?;
+        let vis = self.vision.forward(&obs.images.reshape((b * v, ch, s, s2))?)?;
+        let n = vis.dim(1)?;
+        let img = self.projector.forward(&vis)?.reshape((b, v * n, wb))?;
+        let vis = vis.reshape((b, v * n, c.vision.width))?;
         let dev = obs.images.device();
         let emb_scale = (wb as f64).sqrt();
         let mut ids = obs.text.clone();
@@ -261,7 +295,7 @@ impl Policy {
         }
         let x = Tensor::cat(&[&img, &txt], 1)?;
         let t = x.dim(1)?;
-        Ok(StreamTokens { stream: BACKBONE, x, blocks: vec![PREFIX_BLOCK; t], valid: Some(valid), cond: None })
+        Ok((StreamTokens { stream: BACKBONE, x, blocks: vec![PREFIX_BLOCK; t], valid: Some(valid), cond: None }, vis))
     }
 
     /// Runs the backbone once: per-layer prefix K/V (the `vlm-prefix` operator's output).
@@ -355,15 +389,22 @@ impl Policy {
     /// One joint forward of prefix, world tokens (UniMPA) and action block:
     /// (velocity [B, K, D], Z_tr [B, N_w, w] when there is a World Expert).
     pub fn forward_full(&self, obs: &Observation, x: &Tensor, rho: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
-        let mut inputs = vec![self.embed_prefix(obs)?];
+        let p = self.forward_parts(obs, x, rho)?;
+        Ok((p.velocity, p.z_tr))
+    }
+
+    /// [`forward_full`](Self::forward_full) plus the vision tower's tokens.
+    pub fn forward_parts(&self, obs: &Observation, x: &Tensor, rho: &Tensor) -> Result<ForwardParts> {
+        let (prefix, vision) = self.embed_prefix_parts(obs)?;
+        let mut inputs = vec![prefix];
         if let Some(w) = self.embed_world(obs.batch()?)? {
             inputs.push(w);
         }
         inputs.push(self.embed_suffix(&obs.state, obs.prior.as_ref(), x, rho)?);
         let out = self.transformer.forward(&inputs, None)?;
         let n = out.hidden.len();
-        let z = if n == 3 { out.hidden[1].clone() } else { None };
-        Ok((self.head(out.hidden[n - 1].as_ref())?, z))
+        let z_tr = if n == 3 { out.hidden[1].clone() } else { None };
+        Ok(ForwardParts { velocity: self.head(out.hidden[n - 1].as_ref())?, z_tr, vision })
     }
 
     fn euler(&self, noise: &Tensor, mut velocity: impl FnMut(&Tensor, &Tensor) -> Result<Tensor>) -> Result<Tensor> {
@@ -430,7 +471,7 @@ impl Policy {
         let r = rho.reshape((rho.dim(0)?, 1, 1))?;
         let x = (noise.broadcast_mul(&r)? + actions.broadcast_mul(&(r.neg()? + 1.0)?)?)?;
         let u = (noise - actions)?;
-        let (v, z) = self.forward_full(obs, &x, rho)?;
+        let ForwardParts { velocity: v, z_tr: z, vision } = self.forward_parts(obs, &x, rho)?;
         let l_act = (v - u)?.sqr()?.mean_all()?;
         let f_hat = match &z {
             Some(z) if future.is_some() => Some(self.latent(z)?),
@@ -441,6 +482,6 @@ impl Policy {
             (Some(_), None) => candle_core::bail!("L_lat needs a World Expert (a unimpa-* preset)"),
             (None, _) => None,
         };
-        Ok(Stage2Terms { l_act, l_lat, z_tr: z, f_hat })
+        Ok(Stage2Terms { l_act, l_lat, z_tr: z, f_hat, vision })
     }
 }

@@ -26,6 +26,32 @@ pub struct DataConfig {
     /// Training-time image augmentation (random shift); off when absent.
     #[serde(default, skip_serializing_if = "crate::augment::AugmentConfig::is_off")]
     pub augment: crate::augment::AugmentConfig,
+    /// Privileged supervision: the model's privileged head learns to predict these
+    /// simulator-only values from the images (off when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub privileged: Option<PrivilegedConfig>,
+}
+
+/// Key `data.privileged`: an auxiliary regression of simulator-only state (say the
+/// object's and the goal's positions) from the image tokens, `weight * MSE` of the
+/// privileged head against the `feature`'s `dims`, normalised like the state. What the
+/// recorder stores as `observation.environment_state` is Meta-World's 39-value
+/// observation: 4..7 the object's position, 36..39 the goal's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PrivilegedConfig {
+    #[serde(default = "default_privileged_feature")]
+    pub feature: String,
+    pub dims: Vec<usize>,
+    #[serde(default = "default_privileged_weight")]
+    pub weight: f64,
+}
+
+fn default_privileged_feature() -> String {
+    "observation.environment_state".into()
+}
+fn default_privileged_weight() -> f64 {
+    1.0
 }
 
 fn default_views() -> Vec<String> {
@@ -50,6 +76,7 @@ impl Default for DataConfig {
             norm: default_norm(),
             episodes_per_task: None,
             augment: Default::default(),
+            privileged: None,
         }
     }
 }
@@ -239,7 +266,11 @@ pub struct TrainConfig {
 impl TrainConfig {
     pub fn from_yaml_str(text: &str, origin: &str) -> anyhow::Result<Self> {
         let f: TrainFile = serde_yaml::from_str(text).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
-        let model = PolicyConfig::from_yaml_value(f.model, &format!("{origin}: key 'model'"))?;
+        let mut model = PolicyConfig::from_yaml_value(f.model, &format!("{origin}: key 'model'"))?;
+        // `data.privileged` sizes the model's privileged head unless the model says so itself.
+        if let (Some(p), 0) = (&f.data.privileged, model.privileged_dim) {
+            model.privileged_dim = p.dims.len();
+        }
         let c = TrainConfig { model, data: f.data, train: f.train, stage2: f.stage2 };
         c.validate().map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         Ok(c)
@@ -316,6 +347,22 @@ impl TrainConfig {
         }
         if let Some(c) = &self.data.augment.color {
             c.validate().map_err(anyhow::Error::msg)?;
+        }
+        let want = self.data.privileged.as_ref().map_or(0, |p| p.dims.len());
+        if let Some(p) = &self.data.privileged {
+            if p.dims.is_empty() || !(p.weight.is_finite() && p.weight > 0.0) {
+                anyhow::bail!(
+                    "key 'data.privileged': expected a non-empty 'dims' list and a 'weight' > 0, got dims {:?} and weight {}",
+                    p.dims,
+                    p.weight
+                );
+            }
+        }
+        if self.model.privileged_dim != want {
+            anyhow::bail!(
+                "key 'model.privileged_dim' = {}: expected {want}, the length of 'data.privileged.dims' (the head predicts those values)",
+                self.model.privileged_dim
+            );
         }
         if !matches!(self.data.norm.as_str(), "mean_std" | "quantile") {
             anyhow::bail!("key 'data.norm' = {:?}: expected mean_std or quantile", self.data.norm);

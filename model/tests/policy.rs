@@ -582,3 +582,90 @@ fn attention_copies_only_to_split_and_merge_heads() {
         assert_eq!(m.len(), 2, "copies outside the head split/merge: {m:?}");
     }
 }
+
+/// The privileged head (`privileged_dim`) is one linear map of every vision token of every
+/// view: its output equals `flatten(tokens) W^T + b` from the checkpoint's own weights, its
+/// gradient reaches the patch embedding, a policy without it refuses, and trained alone it
+/// learns where a bright dot is (the task it exists for: locating a small target).
+#[test]
+fn privileged_head_reads_the_vision_tokens_and_learns_to_locate_a_dot() {
+    let mut cfg = PolicyConfig::preset("tiny").unwrap();
+    cfg.privileged_dim = 2;
+    let (vm, p) = build(&cfg, 31);
+    let dev = Device::Cpu;
+    let s = cfg.vision.image_size;
+    // Batches of images with one 3 x 3 dot at a random place in view 0; the target is its
+    // centre in [-1, 1] (x, y).
+    let dots = |b: usize, seed: u64| -> (Observation, Tensor) {
+        let mut o = obs(&cfg, b, seed);
+        let mut r = Rng::new(seed + 1000);
+        let mut px = vec![-1f32; b * cfg.views * 3 * s * s];
+        let mut target = Vec::with_capacity(2 * b);
+        for i in 0..b {
+            let (x, y) = (1 + (r.uniform() * (s - 3) as f64) as usize, 1 + (r.uniform() * (s - 3) as f64) as usize);
+            for c in 0..3 {
+                for dy in 0..3 {
+                    for dx in 0..3 {
+                        px[((i * cfg.views) * 3 + c) * s * s + (y + dy - 1) * s + (x + dx - 1)] = 1.0;
+                    }
+                }
+            }
+            target.extend([x as f32 / (s - 1) as f32 * 2.0 - 1.0, y as f32 / (s - 1) as f32 * 2.0 - 1.0]);
+        }
+        o.images = Tensor::from_vec(px, (b, cfg.views, 3, s, s), &dev).unwrap();
+        (o, Tensor::from_vec(target, (b, 2), &dev).unwrap())
+    };
+    let (o, target) = dots(8, 40);
+    let x = randn((8, cfg.chunk, cfg.action_dim), 41);
+    let rho = Tensor::new(&[0.5f32; 8], &dev).unwrap();
+    let parts = p.forward_parts(&o, &x, &rho).unwrap();
+    let n = cfg.views * cfg.vision.tokens_per_image();
+    assert_eq!(parts.vision.dims(), &[8, n, cfg.vision.width]);
+    let pred = p.privileged(&parts.vision).unwrap();
+    assert_eq!(pred.dims(), &[8, 2]);
+    let data = vm.data().lock().unwrap();
+    let (w, b) = (data["privileged_head.weight"].as_tensor(), data["privileged_head.bias"].as_tensor());
+    assert_eq!(w.dims(), &[2, n * cfg.vision.width]);
+    let manual = parts.vision.flatten_from(1).unwrap().matmul(&w.t().unwrap()).unwrap().broadcast_add(b).unwrap();
+    assert!(max_abs_diff(&pred, &manual) < 1e-5);
+    let patch = data["paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight"]
+        .as_tensor()
+        .clone();
+    drop(data);
+    let loss = (&pred - &target).unwrap().sqr().unwrap().mean_all().unwrap();
+    let g = loss.backward().unwrap();
+    let gp: Vec<f32> = g.get(&patch).expect("no gradient at the patch embedding").flatten_all().unwrap().to_vec1().unwrap();
+    assert!(gp.iter().all(|v| v.is_finite()) && gp.iter().any(|v| *v != 0.0));
+
+    let plain = build(&PolicyConfig::preset("tiny").unwrap(), 31).1;
+    let e = plain.privileged(&parts.vision).unwrap_err().to_string();
+    assert!(e.contains("no privileged head (model.privileged_dim is 0)"), "{e}");
+
+    // Trained on the head's loss alone, the error on unseen dots falls well below guessing
+    // the centre (a target uniform in [-1, 1] has a mean square of 1/3 per coordinate).
+    let (held, held_t) = dots(32, 77);
+    let mse = |o: &Observation, t: &Tensor| -> f32 {
+        let v = p
+            .forward_parts(
+                o,
+                &randn((o.batch().unwrap(), cfg.chunk, cfg.action_dim), 5),
+                &Tensor::new(vec![0.5f32; o.batch().unwrap()], &dev).unwrap(),
+            )
+            .unwrap()
+            .vision;
+        (p.privileged(&v).unwrap() - t).unwrap().sqr().unwrap().mean_all().unwrap().to_scalar::<f32>().unwrap()
+    };
+    let before = mse(&held, &held_t);
+    let mut opt = train::AdamW::new(&vm, 0.9, 0.95, 1e-8, 0.0).unwrap();
+    for step in 0..300 {
+        let (o, t) = dots(16, 100 + step as u64);
+        let v = p
+            .forward_parts(&o, &randn((16, cfg.chunk, cfg.action_dim), 6), &Tensor::new(&[0.5f32; 16], &dev).unwrap())
+            .unwrap()
+            .vision;
+        let loss = (p.privileged(&v).unwrap() - &t).unwrap().sqr().unwrap().mean_all().unwrap();
+        opt.step(&loss.backward().unwrap(), train::lr_at(step, 3e-3, 20, 300, 0.1), Some(1.0)).unwrap();
+    }
+    let after = mse(&held, &held_t);
+    assert!(after < 0.1 && after < before / 3.0, "held-out dot MSE {before} -> {after}: the head did not learn to locate it");
+}

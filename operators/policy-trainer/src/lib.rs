@@ -56,6 +56,12 @@ pub struct Metrics {
     pub gate_rate: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub retrieval_sim: Option<f64>,
+    /// `data.privileged`: the head's MSE (normalised units) and its RMSE in the
+    /// feature's own units (metres for positions), means over the window.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub l_priv: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub priv_rmse: Option<f64>,
     pub lr: f64,
     pub grad_norm: f64,
     pub samples_per_s: f64,
@@ -80,6 +86,76 @@ pub fn normalizer(
 ) -> anyhow::Result<Normalizer> {
     let s = stats.get(feature).with_context(|| format!("{origin}: no statistics for feature '{feature}'"))?;
     Ok(Normalizer::from_stats(feature, s, norm_mode(mode)?)?)
+}
+
+/// `data.privileged`: the selected values of every frame and how they are normalised.
+pub struct PrivilegedData {
+    /// `[frames, P]` raw values.
+    pub values: Vec<f32>,
+    pub dim: usize,
+    pub norm: Normalizer,
+}
+
+impl PrivilegedData {
+    /// Reads `p.dims` of `p.feature` for every frame of `ds`; each error names the key.
+    pub fn load(ds: &LeRobotDataset, p: &unimpa_model::run::PrivilegedConfig, mode: &str) -> anyhow::Result<Self> {
+        let origin = ds.root.join("meta/stats.json").display().to_string();
+        let s = ds.stats.get(&p.feature).with_context(|| {
+            format!(
+                "key 'data.privileged.feature' = {:?}: the dataset {} has no such feature (record it with a graph that \
+                 sends the recorder's environment_state, as graphs/data/generate.yml does)",
+                p.feature,
+                ds.root.display()
+            )
+        })?;
+        let n = s.mean.len();
+        if let Some(&bad) = p.dims.iter().find(|&&d| d >= n) {
+            bail!("key 'data.privileged.dims': index {bad} is outside the {n} values of '{}'", p.feature);
+        }
+        let pick = |v: &[f64]| -> Vec<f64> {
+            if v.len() == n {
+                p.dims.iter().map(|&d| v[d]).collect()
+            } else {
+                Vec::new()
+            }
+        };
+        let sub = unimpa_datasets::FeatureStats {
+            min: pick(&s.min),
+            max: pick(&s.max),
+            mean: pick(&s.mean),
+            std: pick(&s.std),
+            count: pick(&s.count),
+            q01: pick(&s.q01),
+            q10: pick(&s.q10),
+            q50: pick(&s.q50),
+            q90: pick(&s.q90),
+            q99: pick(&s.q99),
+        };
+        let norm = Normalizer::from_stats(&p.feature, &sub, norm_mode(mode)?).with_context(|| origin.clone())?;
+        let mut values = Vec::with_capacity(ds.num_frames() * p.dims.len());
+        for i in 0..ds.num_frames() {
+            let row = ds.row(&p.feature, i).with_context(|| format!("{}: frame {i} of '{}'", ds.root.display(), p.feature))?;
+            if row.len() != n {
+                bail!("{}: frame {i} of '{}' has {} values, the stats {n}", ds.root.display(), p.feature, row.len());
+            }
+            values.extend(p.dims.iter().map(|&d| row[d]));
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            bail!("{}: '{}' frame {} holds a non-finite value", ds.root.display(), p.feature, i / p.dims.len());
+        }
+        Ok(Self { values, dim: p.dims.len(), norm })
+    }
+
+    /// The normalised targets of `frames`, `[B * P]`.
+    pub fn targets(&self, frames: &[usize]) -> anyhow::Result<Vec<f32>> {
+        let p = self.dim;
+        let mut out = Vec::with_capacity(frames.len() * p);
+        for &f in frames {
+            out.extend_from_slice(self.values.get(f * p..(f + 1) * p).context("privileged values: frame index out of range")?);
+        }
+        self.norm.normalize(&mut out);
+        Ok(out)
+    }
 }
 
 /// Every frame of every view, resized once to the model's `S x S` RGB8.
@@ -295,6 +371,10 @@ pub struct Learner {
     pub last_terms: Option<(f64, f64)>,
     /// (L_pix, gate firing rate, mean best retrieval similarity) of the last step.
     pub last_pixel: Option<(f64, f64, f64)>,
+    /// Last step's (L_priv, RMSE in raw units) when `data.privileged` is set.
+    pub last_privileged: Option<(f64, f64)>,
+    /// `data.privileged`, attached by [`attach_dataset`](Self::attach_dataset).
+    pub privileged: Option<PrivilegedData>,
     /// The moving average of the weights (`train.ema` > 0).
     pub ema: Option<train::Ema>,
 }
@@ -311,7 +391,11 @@ struct Stage2Data {
 
 impl Learner {
     /// Stage 2: loads the dataset's V-JEPA features (and priors) named by `stage2`.
+    /// `data.privileged`: the per-frame targets of the privileged head.
     pub fn attach_dataset(&mut self, ds: &LeRobotDataset) -> anyhow::Result<()> {
+        if let Some(p) = &self.cfg.data.privileged {
+            self.privileged = Some(PrivilegedData::load(ds, p, &self.cfg.data.norm)?);
+        }
         let Some(s2) = self.cfg.stage2.clone() else { return Ok(()) };
         let Some(w) = self.cfg.model.world.clone() else { bail!("stage2 needs a World Expert") };
         let cache = vjepa_encoder::cache::FeatureCache::open_for(&ds.root, s2.features.as_deref())?;
@@ -466,6 +550,8 @@ impl Learner {
             pixel: None,
             last_terms: None,
             last_pixel: None,
+            last_privileged: None,
+            privileged: None,
             ema: None,
         };
         me.prepare_dir(stats_json)?;
@@ -629,7 +715,8 @@ impl Learner {
         let lr = train::lr_at(self.step, t.lr, t.warmup, t.steps, t.final_lr_ratio);
         let clip = (t.grad_clip > 0.0).then_some(t.grad_clip);
         let (mut obs, actions, mut noise, rho) = self.tensors(raw)?;
-        let loss = match (&self.stage2, &self.cfg.stage2) {
+        let vision;
+        let mut loss = match (&self.stage2, &self.cfg.stage2) {
             (Some(sd), Some(s2)) => {
                 let (future, prior) = self.stage2_tensors(sd, s2, raw)?;
                 match (prior, s2.prior_use) {
@@ -639,6 +726,7 @@ impl Learner {
                     (None, PriorUse::Bias) => {}
                 }
                 let t2 = self.policy.unimpa_terms(&obs, &actions, &noise, &rho, Some(&future))?;
+                vision = Some(t2.vision.clone());
                 let l_lat = t2.l_lat.context("stage 2: the model gave no latent prediction")?;
                 self.last_terms = Some((t2.l_act.to_scalar::<f32>()? as f64, l_lat.to_scalar::<f32>()? as f64));
                 let mut loss = (t2.l_act + (l_lat * s2.lambda_lat)?)?;
@@ -658,8 +746,27 @@ impl Learner {
                 loss
             }
             (None, Some(_)) => bail!("stage 2: call Learner::attach_dataset before training"),
-            _ => self.policy.flow_loss(&obs, &actions, &noise, &rho)?,
+            _ => {
+                let t = self.policy.unimpa_terms(&obs, &actions, &noise, &rho, None)?;
+                vision = Some(t.vision);
+                t.l_act
+            }
         };
+        if let (Some(pd), Some(p)) = (&self.privileged, &self.cfg.data.privileged) {
+            let vision = vision.context("privileged head: the forward gave no vision tokens")?;
+            let pred = self.policy.privileged(&vision)?;
+            let target = Tensor::from_vec(pd.targets(&raw.frames)?, (raw.batch, pd.dim), &self.dev)?;
+            let l_priv = (&pred - &target)?.sqr()?.mean_all()?;
+            // The same error in the feature's own units (metres for positions).
+            let (mut pv, mut tv) = (pred.detach().flatten_all()?.to_vec1::<f32>()?, target.flatten_all()?.to_vec1::<f32>()?);
+            pd.norm.unnormalize(&mut pv);
+            pd.norm.unnormalize(&mut tv);
+            let mse = pv.iter().zip(&tv).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / pv.len().max(1) as f64;
+            self.last_privileged = Some((l_priv.to_scalar::<f32>()? as f64, mse.sqrt()));
+            loss = (loss + (l_priv * p.weight)?)?;
+        } else if self.cfg.data.privileged.is_some() {
+            bail!("key 'data.privileged': call Learner::attach_dataset before training (it loads the targets)");
+        }
         let lv = loss.to_scalar::<f32>()? as f64;
         if !lv.is_finite() {
             bail!("step {}: loss is {lv}", self.step);
@@ -844,6 +951,7 @@ pub struct Logger {
     acc: (f64, f64, usize),
     terms: (f64, f64, usize),
     pixel: ([f64; 3], usize),
+    privileged: (f64, f64, usize),
     pub lines: Vec<Metrics>,
 }
 
@@ -862,6 +970,7 @@ impl Logger {
             acc: (0.0, 0.0, 0),
             terms: (0.0, 0.0, 0),
             pixel: ([0.0; 3], 0),
+            privileged: (0.0, 0.0, 0),
             lines: Vec::new(),
         })
     }
@@ -879,6 +988,9 @@ impl Logger {
         self.acc = (self.acc.0 + loss, self.acc.1 + gn, self.acc.2 + 1);
         if let Some((a, l)) = l.last_terms {
             self.terms = (self.terms.0 + a, self.terms.1 + l, self.terms.2 + 1);
+        }
+        if let Some((p, r)) = l.last_privileged {
+            self.privileged = (self.privileged.0 + p, self.privileged.1 + r, self.privileged.2 + 1);
         }
         if let Some((p, g, r)) = l.last_pixel {
             let s = &mut self.pixel;
@@ -900,6 +1012,8 @@ impl Logger {
                 l_pix: (self.pixel.1 > 0).then(|| self.pixel.0[0] / self.pixel.1 as f64),
                 gate_rate: (self.pixel.1 > 0).then(|| self.pixel.0[1] / self.pixel.1 as f64),
                 retrieval_sim: (self.pixel.1 > 0).then(|| self.pixel.0[2] / self.pixel.1 as f64),
+                l_priv: (self.privileged.2 > 0).then(|| self.privileged.0 / self.privileged.2 as f64),
+                priv_rmse: (self.privileged.2 > 0).then(|| self.privileged.1 / self.privileged.2 as f64),
                 lr,
                 grad_norm: self.acc.1 / n as f64,
                 samples_per_s: (n * t.batch_size) as f64 / secs,
@@ -909,6 +1023,7 @@ impl Logger {
             self.acc = (0.0, 0.0, 0);
             self.terms = (0.0, 0.0, 0);
             self.pixel = ([0.0; 3], 0);
+            self.privileged = (0.0, 0.0, 0);
             self.window = Instant::now();
             self.lines.push(m.clone());
             logged = Some(m);

@@ -95,7 +95,7 @@ impl Operator for TrainerNode {
         }
         let prefetch: usize = env_parse(env, "PREFETCH", 2, "a positive integer")?;
         let mut learner = Learner::new(cfg, &data.join("meta/stats.json"), &out)?;
-        if learner.cfg.stage2.is_some() {
+        if learner.cfg.stage2.is_some() || learner.cfg.data.privileged.is_some() {
             learner.attach_dataset(&unimpa_datasets::LeRobotDataset::open(&data)?)?;
         }
         let log = Logger::open(&learner)?;

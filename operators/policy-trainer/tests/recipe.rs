@@ -10,17 +10,17 @@ use unimpa_datasets::{synthetic, LeRobotDataset};
 use unimpa_model::augment::{shift_rgb8, AugmentConfig};
 use unimpa_model::run::{files, TrainConfig};
 
-fn config(extra_data: &str, extra_train: &str) -> TrainConfig {
+fn config_text(extra_data: &str, extra_train: &str) -> String {
     let views = synthetic::VIEWS.iter().map(|v| format!("\"{v}\"")).collect::<Vec<_>>().join(", ");
-    TrainConfig::from_yaml_str(
-        &format!(
-            "model: {{preset: tiny, state_dim: 2, action_dim: 2}}\n\
-             data: {{views: [{views}], state: observation.state, action: action{extra_data}}}\n\
-             train: {{steps: 10, batch_size: 4, lr: 3.0e-3, warmup: 0, log_every: 5, checkpoint_every: 5{extra_train}}}\n"
-        ),
-        "recipe test",
+    format!(
+        "model: {{preset: tiny, state_dim: 2, action_dim: 2}}\n\
+         data: {{views: [{views}], state: observation.state, action: action{extra_data}}}\n\
+         train: {{steps: 10, batch_size: 4, lr: 3.0e-3, warmup: 0, log_every: 5, checkpoint_every: 5{extra_train}}}\n"
     )
-    .unwrap()
+}
+
+fn config(extra_data: &str, extra_train: &str) -> TrainConfig {
+    TrainConfig::from_yaml_str(&config_text(extra_data, extra_train), "recipe test").unwrap()
 }
 
 /// A synthetic dataset of `episodes` episodes of 10 frames at 32 px (in `tmp`, kept alive by it).
@@ -205,4 +205,55 @@ fn snapshots_keep_the_weights_of_their_step_as_loadable_runs() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("snapshot_every"), "{e}");
+}
+
+/// `data.privileged`: the head is sized from the key, its targets are the named feature's
+/// dims normalised like the state, its loss is in the total and in the metrics (with the
+/// error in the feature's own units), it falls, and the run loads for inference with the
+/// head; a missing feature, an index past the feature and a mismatched head are refused.
+#[test]
+fn privileged_targets_train_the_head_and_bad_keys_are_refused() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 4);
+    // The synthetic square's position is its state: the head learns it from the images.
+    let priv_key = ", privileged: {feature: observation.state, dims: [1, 0], weight: 2.0}";
+    let cfg = TrainConfig::from_yaml_with_overrides(
+        &config_text(priv_key, ""),
+        "privileged test",
+        &["train.steps=60".into(), "train.log_every=10".into(), "train.checkpoint_every=60".into()],
+    )
+    .unwrap();
+    assert_eq!(cfg.model.privileged_dim, 2, "data.privileged sizes the head");
+    let run = tmp.path().join("run");
+    let mut t = Trainer::new(cfg.clone(), &ds, &run).unwrap();
+    // Targets: dims [1, 0] of frame 3, normalised by the state's mean / std.
+    let pd = t.learner.privileged.as_ref().unwrap();
+    let s = &ds.stats["observation.state"];
+    let row = ds.row("observation.state", 3).unwrap();
+    let want = [(row[1] as f64 - s.mean[1]) / (s.std[1] + 1e-6), (row[0] as f64 - s.mean[0]) / (s.std[0] + 1e-6)];
+    let got = pd.targets(&[3]).unwrap();
+    for (g, w) in got.iter().zip(want) {
+        assert!((f64::from(*g) - w).abs() < 1e-4, "target {g}, expected {w}");
+    }
+    let lines = t.run(None).unwrap();
+    let (first, last) = (&lines[0], lines.last().unwrap());
+    let (l0, l1) = (first.l_priv.unwrap(), last.l_priv.unwrap());
+    assert!(l1 < 0.5 * l0, "L_priv {l0} -> {l1}: did not fall");
+    assert!(last.priv_rmse.unwrap() > 0.0 && last.priv_rmse.unwrap() < 0.5, "rmse {:?}", last.priv_rmse);
+    assert!(last.loss > 2.0 * l1 * 0.99, "the total holds weight x L_priv");
+    let loaded = unimpa_model::run::load_run(&run, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(loaded.cfg.model.privileged_dim, 2);
+
+    for (data, want) in [
+        (", privileged: {feature: observation.environment_state, dims: [0]}", "has no such feature"),
+        (", privileged: {feature: observation.state, dims: [0, 2]}", "index 2 is outside the 2 values"),
+    ] {
+        let e = Trainer::new(config(data, ""), &ds, &tmp.path().join("bad")).err().unwrap().to_string();
+        assert!(e.contains(want), "{e}");
+    }
+    let e =
+        TrainConfig::from_yaml_with_overrides(&config_text(priv_key, ""), "privileged test", &["model.privileged_dim=3".into()])
+            .unwrap_err()
+            .to_string();
+    assert!(e.contains("'model.privileged_dim' = 3: expected 2"), "{e}");
 }
