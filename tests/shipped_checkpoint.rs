@@ -141,3 +141,34 @@ fn shipped_unimpa_pix_checkpoint_loads_and_matches_the_documented_config() {
     let eval: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("eval.json")).unwrap()).unwrap();
     assert_eq!(eval["episodes"].as_array().unwrap().len(), 50);
 }
+
+/// The committed `checkpoints/small-mw100-priv`: the recipe's config with the overrides the
+/// docs state (no shift, 15000 steps, the privileged head on the object's and the goal's
+/// positions, snapshots every 5000), at its last step; its privileged head learned to
+/// locate them (RMSE under 1 cm at the end, from ~9 cm) while the loss fell.
+#[test]
+fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
+    let dir = root().join("checkpoints/small-mw100-priv");
+    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/train/small-recipe.yml")).unwrap();
+    let sets: Vec<String> =
+        ["train.snapshot_every=5000", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+    let documented = TrainConfig::from_yaml_with_overrides(&text, "small-recipe.yml", &sets).unwrap();
+    assert_eq!(run.cfg, documented, "checkpoints/small-mw100-priv was not trained with the documented command");
+    assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
+    assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
+    let lines: Vec<policy_trainer::Metrics> =
+        std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let (first, last) = (&lines[0], lines.last().unwrap());
+    assert_eq!(last.step, 15000);
+    assert!(last.loss < first.loss / 50.0, "loss {} -> {}", first.loss, last.loss);
+    let (r0, r1) = (first.priv_rmse.unwrap(), last.priv_rmse.unwrap());
+    assert!(r0 > 0.05 && r1 < 0.01, "privileged RMSE {r0} m -> {r1} m");
+    for f in [files::MODEL, files::EMA] {
+        let size = std::fs::metadata(dir.join(f)).unwrap().len();
+        assert!(size < 20 * 1024 * 1024, "{f}: {size} bytes");
+    }
+}
