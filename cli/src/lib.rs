@@ -14,5 +14,6 @@ pub mod graph;
 pub mod memory;
 pub mod operators;
 pub mod policy;
+pub mod probe;
 pub mod soak;
 pub mod vjepa;

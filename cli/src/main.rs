@@ -380,6 +380,22 @@ enum ModelCmd {
         #[arg(long)]
         keys: bool,
     },
+    /// The privileged head (`data.privileged`) on another dataset: per task and value its RMSE, the
+    /// training-mean predictor's, and the mean 3-D error of each position (a held-out probe).
+    Probe {
+        #[arg(long)]
+        run: PathBuf,
+        /// A dataset recorded with the run's privileged feature (a held-out seed).
+        #[arg(long)]
+        data: PathBuf,
+        /// Probe every N-th frame.
+        #[arg(long, default_value_t = 1)]
+        every: usize,
+        #[arg(long, default_value_t = 64)]
+        batch: usize,
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Predicted vs true future frames at the gate's frames of one demonstration (a stage-2 run with a pixel head).
     Future {
         #[arg(long)]
@@ -703,6 +719,9 @@ fn main() -> anyhow::Result<()> {
             vjepa::probe(&m.model, m.config.as_deref(), &data, &view, &state, json.as_deref())
         }
         Cmd::Model { cmd: ModelCmd::Info { preset, keys } } => policy::model_info(&preset, keys),
+        Cmd::Model { cmd: ModelCmd::Probe { run, data, every, batch, json } } => {
+            unimpa::probe::probe(&run, &data, every, batch, json.as_deref())
+        }
         Cmd::Model { cmd: ModelCmd::Future { run, data, episode, rows, out } } => {
             unimpa::future::future(&run, &data, episode, rows, &out)
         }

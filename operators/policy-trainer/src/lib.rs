@@ -34,6 +34,7 @@ use unimpa_model::tokenizer::WordHashTokenizer;
 use unimpa_model::{train, Observation, Policy, Rng};
 
 pub mod node;
+pub mod probe;
 
 pub use unimpa_plot as plot;
 
@@ -112,6 +113,32 @@ impl PrivilegedData {
         if let Some(&bad) = p.dims.iter().find(|&&d| d >= n) {
             bail!("key 'data.privileged.dims': index {bad} is outside the {n} values of '{}'", p.feature);
         }
+        let norm = Self::normalizer(s, p, mode).with_context(|| origin.clone())?;
+        let mut values = Vec::with_capacity(ds.num_frames() * p.dims.len());
+        for i in 0..ds.num_frames() {
+            let row = ds.row(&p.feature, i).with_context(|| format!("{}: frame {i} of '{}'", ds.root.display(), p.feature))?;
+            if row.len() != n {
+                bail!("{}: frame {i} of '{}' has {} values, the stats {n}", ds.root.display(), p.feature, row.len());
+            }
+            values.extend(p.dims.iter().map(|&d| row[d]));
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            bail!("{}: '{}' frame {} holds a non-finite value", ds.root.display(), p.feature, i / p.dims.len());
+        }
+        Ok(Self { values, dim: p.dims.len(), norm })
+    }
+
+    /// The normaliser of `p.dims` of a feature from that feature's statistics `s` (all its
+    /// values): the training dataset's, or a run's `stats.json` when probing other data.
+    pub fn normalizer(
+        s: &unimpa_datasets::FeatureStats,
+        p: &unimpa_model::run::PrivilegedConfig,
+        mode: &str,
+    ) -> anyhow::Result<Normalizer> {
+        let n = s.mean.len();
+        if let Some(&bad) = p.dims.iter().find(|&&d| d >= n) {
+            bail!("key 'data.privileged.dims': index {bad} is outside the {n} values of '{}'", p.feature);
+        }
         let pick = |v: &[f64]| -> Vec<f64> {
             if v.len() == n {
                 p.dims.iter().map(|&d| v[d]).collect()
@@ -131,19 +158,7 @@ impl PrivilegedData {
             q90: pick(&s.q90),
             q99: pick(&s.q99),
         };
-        let norm = Normalizer::from_stats(&p.feature, &sub, norm_mode(mode)?).with_context(|| origin.clone())?;
-        let mut values = Vec::with_capacity(ds.num_frames() * p.dims.len());
-        for i in 0..ds.num_frames() {
-            let row = ds.row(&p.feature, i).with_context(|| format!("{}: frame {i} of '{}'", ds.root.display(), p.feature))?;
-            if row.len() != n {
-                bail!("{}: frame {i} of '{}' has {} values, the stats {n}", ds.root.display(), p.feature, row.len());
-            }
-            values.extend(p.dims.iter().map(|&d| row[d]));
-        }
-        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-            bail!("{}: '{}' frame {} holds a non-finite value", ds.root.display(), p.feature, i / p.dims.len());
-        }
-        Ok(Self { values, dim: p.dims.len(), norm })
+        Ok(Normalizer::from_stats(&p.feature, &sub, norm_mode(mode)?)?)
     }
 
     /// The normalised targets of `frames`, `[B * P]`.

@@ -244,6 +244,19 @@ fn privileged_targets_train_the_head_and_bad_keys_are_refused() {
     let loaded = unimpa_model::run::load_run(&run, &candle_core::Device::Cpu).unwrap();
     assert_eq!(loaded.cfg.model.privileged_dim, 2);
 
+    // The probe on the training data: the training-mean predictor's RMSE is each value's
+    // standard deviation (over every frame, the stats' own), and the trained head is below it.
+    let r = policy_trainer::probe::probe(&loaded, &ds, 1, 5).unwrap();
+    assert_eq!(r.all.frames, ds.num_frames());
+    assert_eq!(r.tasks.values().map(|e| e.frames).sum::<usize>(), ds.num_frames());
+    for (i, &d) in [1usize, 0].iter().enumerate() {
+        let sd = s.std[d];
+        assert!((r.all.rmse_train_mean[i] - sd).abs() < 0.02 * sd + 1e-4, "{:?} vs std {sd}", r.all.rmse_train_mean);
+        assert!(r.all.rmse[i] < 0.9 * r.all.rmse_train_mean[i], "the head learned nothing: {:?}", r.all);
+    }
+    assert!(r.all.position_error.is_empty(), "2 values hold no 3-D position");
+    assert_eq!(policy_trainer::probe::probe(&loaded, &ds, 2, 64).unwrap().all.frames, ds.num_frames().div_ceil(2));
+
     for (data, want) in [
         (", privileged: {feature: observation.environment_state, dims: [0]}", "has no such feature"),
         (", privileged: {feature: observation.state, dims: [0, 2]}", "index 2 is outside the 2 values"),
