@@ -18,6 +18,8 @@
 # observation.environment_state, as `unimpa data generate` does):
 #   privileged the privileged head regresses the object's and the goal's positions
 #              (obs_full 4..7 and 36..39) from the image tokens, weight 1
+#   privileged-token  the same, and the head's estimate (gradient stopped) enters
+#              the prefix as one more token the action expert reads
 # SEED 2 is the validation seed: what is chosen here is never chosen on the
 # test seed 1, which the README's headline numbers use. Resumable: finished
 # runs and evaluations are kept. Writes $OUT/recipe.md and $OUT/eval/*.json.
@@ -70,7 +72,10 @@ for part in $PARTS; do
       evaluate stem128 "$OUT/stem128" ;;
     privileged) train privileged --set data.augment.shift=0 --set 'data.privileged.dims=[4, 5, 6, 36, 37, 38]'
       evaluate privileged "$OUT/privileged" ;;
-    *) echo "unknown part '$part' (expected: full no-shift no-ema replan-2 ensemble tok128 stem128 privileged)" >&2; exit 2 ;;
+    privileged-token) train privileged-token --set data.augment.shift=0 --set 'data.privileged.dims=[4, 5, 6, 36, 37, 38]' \
+        --set model.privileged_token=true
+      evaluate privileged-token "$OUT/privileged-token" ;;
+    *) echo "unknown part '$part' (expected: full no-shift no-ema replan-2 ensemble tok128 stem128 privileged privileged-token)" >&2; exit 2 ;;
   esac
 done
 
@@ -96,7 +101,7 @@ for part, name, how in rows:
     d = 100 * (full["average_success"] - off["average_success"])
     print(f"| {part} | {pct(full)} | {pct(off)} | {d:+.1f} | {how} |")
 print("\nPer task (success %):\n")
-names = ["full"] + [r[1] for r in rows] + ["tok128", "stem128"]
+names = ["full"] + [r[1] for r in rows] + ["tok128", "stem128", "privileged", "privileged-token"]
 tasks = sorted(full["tasks"]) if full else []
 print("| run | " + " | ".join(tasks) + " | average |")
 print("|---|" + "---:|" * (len(tasks) + 1))

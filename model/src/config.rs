@@ -164,6 +164,13 @@ pub struct PolicyConfig {
     /// expert never reads it and a robot never sends it. 0 in every preset (no head).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub privileged_dim: usize,
+    /// The privileged head's estimate (from the images alone, gradient stopped) enters the
+    /// backbone as one more prefix token (`privileged_in_proj`), so the action expert reads
+    /// the located targets directly; the head stays trained by its own target only. Needs
+    /// `privileged_dim > 0`; at deploy the head runs on the camera images (a robot still sends
+    /// no privileged values). Off in every preset.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub privileged_token: bool,
 }
 
 fn is_zero(x: &usize) -> bool {
@@ -216,6 +223,7 @@ impl PolicyConfig {
             world: None,
             prior_condition: false,
             privileged_dim: 0,
+            privileged_token: false,
         };
         if let Some(base_name) = name.strip_prefix("unimpa-") {
             // The baseline preset plus a World Expert shaped like its action
@@ -316,6 +324,9 @@ impl PolicyConfig {
         };
         if self.privileged_dim > N {
             anyhow::bail!("key 'privileged_dim' = {}: expected 0 (no privileged head) to {N}", self.privileged_dim);
+        }
+        if self.privileged_token && self.privileged_dim == 0 {
+            anyhow::bail!("key 'privileged_token' = true: expected a privileged head to read (privileged_dim > 0, set by 'data.privileged')");
         }
         let v = &self.vision;
         let mut sizes = vec![
@@ -471,6 +482,7 @@ impl PolicyConfig {
         self.views * self.vision.tokens_per_image()
             + self.max_text_tokens
             + if self.state_encoding == StateEncoding::PrefixTokens { self.state_dim } else { 0 }
+            + usize::from(self.privileged_token)
     }
 
     /// Action-block length (state token + K action tokens).

@@ -74,6 +74,8 @@ pub struct Policy {
     prior_in_proj: Option<Linear>,
     /// `privileged_dim > 0`: every image token of every view -> simulator-only state (training only).
     privileged_head: Option<Linear>,
+    /// `privileged_token`: the head's estimate -> one backbone prefix token.
+    privileged_in_proj: Option<Linear>,
     world: Option<WorldParts>,
 }
 
@@ -173,6 +175,10 @@ impl Policy {
                     linear(n, cfg.privileged_dim, true, vb.pp("privileged_head"))
                 })
                 .transpose()?,
+            privileged_in_proj: cfg
+                .privileged_token
+                .then(|| linear(cfg.privileged_dim, cfg.backbone.width, true, vb.pp("privileged_in_proj")))
+                .transpose()?,
             world,
         })
     }
@@ -254,6 +260,13 @@ impl Policy {
         head.forward(&vision.flatten_from(1)?)
     }
 
+    /// The privileged head read from an observation's images: [B, privileged_dim]
+    /// (normalised like the training targets). The action expert is not run.
+    pub fn privileged_of(&self, obs: &Observation) -> Result<Tensor> {
+        let (_, vision) = self.embed_prefix_parts(obs)?;
+        self.privileged(&vision)
+    }
+
     /// [`embed_prefix`](Self::embed_prefix) plus the vision tower's tokens [B, V * N, w_vision].
     fn embed_prefix_parts(&self, obs: &Observation) -> Result<(StreamTokens, Tensor)> {
         let c = &self.cfg;
@@ -292,8 +305,16 @@ impl Policy {
             valid.extend(std::iter::repeat_n(true, v * n));
             valid.extend_from_slice(&obs.text_valid[r * l..(r + 1) * l]);
             valid.extend(std::iter::repeat_n(true, per_row - l));
+            if self.privileged_in_proj.is_some() {
+                valid.push(true); // the privileged estimate's token, last
+            }
         }
-        let x = Tensor::cat(&[&img, &txt], 1)?;
+        let mut x = Tensor::cat(&[&img, &txt], 1)?;
+        if let Some(proj) = &self.privileged_in_proj {
+            // The estimate the action expert reads; L_priv alone trains the head.
+            let est = self.privileged(&vis)?.detach();
+            x = Tensor::cat(&[&x, &proj.forward(&est)?.unsqueeze(1)?], 1)?;
+        }
         let t = x.dim(1)?;
         Ok((StreamTokens { stream: BACKBONE, x, blocks: vec![PREFIX_BLOCK; t], valid: Some(valid), cond: None }, vis))
     }

@@ -669,3 +669,64 @@ fn privileged_head_reads_the_vision_tokens_and_learns_to_locate_a_dot() {
     let after = mse(&held, &held_t);
     assert!(after < 0.1 && after < before / 3.0, "held-out dot MSE {before} -> {after}: the head did not learn to locate it");
 }
+
+/// `privileged_token`: the head's estimate enters the prefix as one more token that the
+/// action expert reads (through the cache as in one joint forward), with the gradient of the
+/// flow loss stopped at the head: only its own target trains it, while `privileged_in_proj`
+/// and the vision tower (through the other tokens) learn from the flow loss.
+#[test]
+fn privileged_token_feeds_the_heads_estimate_to_the_action_expert_and_stops_its_gradient() {
+    let mut cfg = PolicyConfig::preset("tiny").unwrap();
+    cfg.privileged_dim = 2;
+    let plain_len = cfg.prefix_len();
+    cfg.privileged_token = true;
+    assert_eq!(cfg.prefix_len(), plain_len + 1);
+    cfg.validate().unwrap();
+    let (vm, p) = build(&cfg, 32);
+    let dev = Device::Cpu;
+    let o = obs(&cfg, 3, 50);
+    let x = randn((3, cfg.chunk, cfg.action_dim), 51);
+    let rho = Tensor::new(&[0.1f32, 0.5, 0.9], &dev).unwrap();
+    let cache = p.prefix_cache(&o).unwrap();
+    assert_eq!(cache.len(), cfg.prefix_len());
+    let cached = p.velocity(&cache, &o.state, &x, &rho).unwrap();
+    let full = p.velocity_full(&o, &x, &rho).unwrap();
+    assert!(max_abs_diff(&cached, &full) < 1e-4, "cached and joint forwards differ");
+
+    // Moving the head's estimate moves the actions, unless privileged_in_proj is zero.
+    let data = vm.data().lock().unwrap();
+    let (hb, pw, pb) = (
+        data["privileged_head.bias"].clone(),
+        data["privileged_in_proj.weight"].clone(),
+        data["privileged_in_proj.bias"].clone(),
+    );
+    drop(data);
+    let b0 = hb.as_tensor().copy().unwrap();
+    hb.set(&(&b0 + 3.0).unwrap()).unwrap();
+    let moved = p.velocity_full(&o, &x, &rho).unwrap();
+    assert!(max_abs_diff(&moved, &full) > 1e-3, "the action expert does not read the estimate");
+    pw.set(&pw.as_tensor().zeros_like().unwrap()).unwrap();
+    pb.set(&pb.as_tensor().zeros_like().unwrap()).unwrap();
+    let zeroed = p.velocity_full(&o, &x, &rho).unwrap();
+    hb.set(&b0).unwrap();
+    let zeroed_back = p.velocity_full(&o, &x, &rho).unwrap();
+    assert!(max_abs_diff(&zeroed, &zeroed_back) < 1e-6, "the estimate reaches the actions other than through privileged_in_proj");
+
+    // The flow loss's gradient: none at the head, some at the projection in.
+    let (vm, p) = build(&cfg, 33);
+    let noise = randn((3, cfg.chunk, cfg.action_dim), 52);
+    let actions = randn((3, cfg.chunk, cfg.action_dim), 53);
+    let loss = p.flow_loss(&o, &actions, &noise, &rho).unwrap();
+    let g = loss.backward().unwrap();
+    let data = vm.data().lock().unwrap();
+    let norm = |name: &str| -> f32 {
+        g.get(data[name].as_tensor()).map_or(0.0, |t| t.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+    };
+    assert_eq!(norm("privileged_head.weight"), 0.0, "the flow loss trains the head");
+    assert!(norm("privileged_in_proj.weight") > 0.0, "no flow gradient at privileged_in_proj");
+
+    let mut bad = PolicyConfig::preset("tiny").unwrap();
+    bad.privileged_token = true;
+    let e = bad.validate().unwrap_err().to_string();
+    assert!(e.contains("privileged_token") && e.contains("privileged_dim"), "{e}");
+}
