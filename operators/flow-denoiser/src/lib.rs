@@ -67,6 +67,9 @@ pub struct FlowDenoiser {
     pub biased: usize,
     /// Chunks that read world K/V from the `world-expert` node.
     pub world_from_input: usize,
+    /// Priors that arrived with `PRIOR=off` (a graph that still runs the action-prior
+    /// node, say to evaluate a run trained without one): ignored, logged once.
+    pub priors_ignored: usize,
     dev: Device,
     /// `Some(lambda_p)` with `PRIOR=bias`.
     lambda_p: Option<f32>,
@@ -91,6 +94,7 @@ impl FlowDenoiser {
             chunks: 0,
             biased: 0,
             world_from_input: 0,
+            priors_ignored: 0,
             dev,
             lambda_p: None,
             prior_condition: false,
@@ -362,7 +366,12 @@ impl Operator for FlowDenoiser {
             ("prior", Payload::Tensor(tm)) => {
                 let key = ids(p, "prior")?;
                 if !self.uses_prior() {
-                    bail!("port 'prior': a prior arrived but env PRIOR is off; dropped");
+                    // Configured, not malformed: the graph's choice, so one warning, not one error per plan.
+                    self.priors_ignored += 1;
+                    if self.priors_ignored == 1 {
+                        tracing::warn!("port 'prior': env PRIOR is off, so the priors arriving here are ignored (logged once)");
+                    }
+                    return Ok(());
                 }
                 match (get_str(p, "prior", "variant")?, self.prior_condition) {
                     (Some("condition-only"), false) => bail!(
