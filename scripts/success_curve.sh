@@ -12,7 +12,8 @@
 #   e.g. scripts/success_curve.sh long configs/train/small-recipe.yml graphs/deploy/metaworld-baseline.yml 2500
 #
 #   DATA (default data/mw100), EPISODES (default 20), SEED (default 2), TRAIN_SET
-#   (extra `--set` arguments of the training command, e.g. "--set train.steps=15000").
+#   (extra `--set` arguments of the training command, e.g. "--set train.steps=15000"),
+#   EVAL_SET (extra arguments of `unimpa eval`, e.g. "--set PRIOR=off --set BANK=...").
 #   Rerun to resume: the training continues from its checkpoint and points already
 #   evaluated are kept.
 set -euo pipefail
@@ -34,7 +35,8 @@ evaluate() { # SNAPSHOT_DIR STEP
   local out="runs/curve/$NAME@$2.json"
   [ -e "$out" ] && return 0
   echo "== step $2: evaluating $1"
-  $U eval --graph "$GRAPH" --checkpoint "$1" --episodes "${EPISODES:-20}" --seed "${SEED:-2}" --json "$out.partial"
+  # shellcheck disable=SC2086
+  $U eval --graph "$GRAPH" --checkpoint "$1" --episodes "${EPISODES:-20}" --seed "${SEED:-2}" --json "$out.partial" ${EVAL_SET:-}
   mv "$out.partial" "$out"
   python3 - "$out" "$2" >> "runs/curve/$NAME.jsonl" <<'PY'
 import json, sys
