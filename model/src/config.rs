@@ -325,9 +325,7 @@ impl PolicyConfig {
         if self.privileged_dim > N {
             anyhow::bail!("key 'privileged_dim' = {}: expected 0 (no privileged head) to {N}", self.privileged_dim);
         }
-        if self.privileged_token && self.privileged_dim == 0 {
-            anyhow::bail!("key 'privileged_token' = true: expected a privileged head to read (privileged_dim > 0, set by 'data.privileged')");
-        }
+
         let v = &self.vision;
         let mut sizes = vec![
             ("vision.image_size".to_string(), v.image_size, 1 << 12),

@@ -114,6 +114,9 @@ pub struct ForwardParts {
 impl Policy {
     pub fn new(cfg: &PolicyConfig, vb: VarBuilder) -> Result<Self> {
         cfg.validate().map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        if cfg.privileged_token && cfg.privileged_dim == 0 {
+            candle_core::bail!("key 'privileged_token' = true: expected a privileged head to read (privileged_dim > 0)");
+        }
         let pg = vb.pp("paligemma_with_expert");
         let m = pg.pp("paligemma.model");
         let (wb, wa) = (cfg.backbone.width, cfg.action_expert.width);

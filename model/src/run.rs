@@ -358,6 +358,11 @@ impl TrainConfig {
                 );
             }
         }
+        if self.model.privileged_token && self.model.privileged_dim == 0 {
+            anyhow::bail!(
+                "key 'model.privileged_token' = true: expected a privileged head to read ('data.privileged' sets one; model.privileged_dim is 0)"
+            );
+        }
         if self.model.privileged_dim != want {
             anyhow::bail!(
                 "key 'model.privileged_dim' = {}: expected {want}, the length of 'data.privileged.dims' (the head predicts those values)",

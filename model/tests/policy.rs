@@ -725,8 +725,10 @@ fn privileged_token_feeds_the_heads_estimate_to_the_action_expert_and_stops_its_
     assert_eq!(norm("privileged_head.weight"), 0.0, "the flow loss trains the head");
     assert!(norm("privileged_in_proj.weight") > 0.0, "no flow gradient at privileged_in_proj");
 
-    let mut bad = PolicyConfig::preset("tiny").unwrap();
-    bad.privileged_token = true;
-    let e = bad.validate().unwrap_err().to_string();
-    assert!(e.contains("privileged_token") && e.contains("privileged_dim"), "{e}");
+    let text = "model: {preset: tiny, privileged_token: true}\ndata: {views: [a, b], state: s, action: a}\ntrain: {steps: 1, batch_size: 1, lr: 1.0}\n";
+    let e = unimpa_model::run::TrainConfig::from_yaml_str(text, "bad").unwrap_err().to_string();
+    assert!(e.contains("'model.privileged_token' = true") && e.contains("data.privileged"), "{e}");
+    let ok = text.replace("action: a}", "action: a, privileged: {feature: s, dims: [0, 1]}}");
+    let c = unimpa_model::run::TrainConfig::from_yaml_str(&ok, "ok").unwrap();
+    assert!(c.model.privileged_token && c.model.privileged_dim == 2);
 }
