@@ -102,7 +102,8 @@ for part, name, how in rows:
     print(f"| {part} | {pct(full)} | {pct(off)} | {d:+.1f} | {how} |")
 print("\nPer task (success %):\n")
 names = ["full"] + [r[1] for r in rows] + ["tok128", "stem128", "privileged", "privileged-token"]
-tasks = sorted(full["tasks"]) if full else []
+first = next((v for v in map(load, names) if v), None)
+tasks = sorted(first["tasks"]) if first else []
 print("| run | " + " | ".join(tasks) + " | average |")
 print("|---|" + "---:|" * (len(tasks) + 1))
 for n in names:
