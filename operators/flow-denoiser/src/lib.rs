@@ -309,7 +309,15 @@ impl Operator for FlowDenoiser {
                 if !(l.is_finite() && l >= 0.0) {
                     bail!("env LAMBDA_P = {l}: expected a number >= 0");
                 }
-                me = me.with_prior(l)?;
+                if me.run.cfg.stage2.as_ref().is_some_and(|s2| s2.prior.is_none()) {
+                    // Deployed as it was trained: a run whose flow never saw a biased source.
+                    tracing::warn!(
+                        "env PRIOR = bias, but this checkpoint was trained without an action prior (its stage2.prior is \
+                         null): the flow source stays plain Gaussian, as in training, and arriving priors are ignored"
+                    );
+                } else {
+                    me = me.with_prior(l)?;
+                }
             }
             "condition" => me = me.with_prior_condition()?,
             other => bail!("env PRIOR = {other:?}: expected off, bias or condition"),
@@ -562,6 +570,30 @@ mod tests {
         // The step-8 plan is still waiting; its valid prior completes it.
         assert_eq!(chunk_of(&disp.handle("prior", prior_arr(), &p8t)).len(), 16);
         assert_eq!((disp.op.chunks, disp.op.biased), (4, 3));
+    }
+
+    /// A run trained without an action prior (`stage2.prior: null`) is deployed as it was
+    /// trained even in a graph that asks for PRIOR=bias: a prefix alone makes its chunk, from
+    /// plain noise, and the priors that still arrive are ignored (not counted as bad input).
+    #[test]
+    fn a_run_trained_without_a_prior_ignores_prior_bias() {
+        let d = tempfile::tempdir().unwrap();
+        let mut cfg = tiny_train_config();
+        cfg.model = unimpa_model::PolicyConfig::preset("unimpa-tiny").unwrap();
+        cfg.stage2 = Some(serde_yaml::from_str("{prior: null, lambda_p: 0.0}").unwrap());
+        init_run(d.path(), &cfg, 3, &unit_stats_json(&[("observation.state", 4), ("action", 4)])).unwrap();
+        let mut disp = Dispatcher::<FlowDenoiser>::new(&env_with(d.path(), "PRIOR", "bias")).unwrap();
+        assert!(!disp.op.uses_prior());
+        let (buf, p) = prefix_bytes(&disp.op, [0.1, 0.2, -0.3, 0.0]);
+        let a = chunk_of(&disp.handle("prefix", Arc::new(UInt8Array::from(buf.clone())), &p));
+        let plain = disp.op.denoise(&Bundle::decode("prefix", Arc::new(UInt8Array::from(buf)), &p).unwrap(), 2, 7).unwrap();
+        assert_eq!(a, plain);
+        let mut m = TensorMsg::from_vec(&[4, 4], vec![0.5f32; 16]).unwrap().params();
+        m.insert("episode".into(), Parameter::Integer(2));
+        m.insert("step".into(), Parameter::Integer(8));
+        assert!(disp.handle("prior", Arc::new(Float32Array::from(vec![0.5f32; 16])), &m).is_empty());
+        assert_eq!(disp.counters.failed.values().sum::<u64>() + disp.counters.rejected.values().sum::<u64>(), 0);
+        assert_eq!((disp.op.priors_ignored, disp.op.biased, disp.op.chunks), (1, 0, 1));
     }
 
     /// A UniMPA-tiny run trained with `stage2.prior_use: condition` (model.prior_condition).
