@@ -172,3 +172,45 @@ fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
         assert!(size < 20 * 1024 * 1024, "{f}: {size} bytes");
     }
 }
+
+/// The committed `checkpoints/unimpa-mw100-priv`: UniMPA's model (the World Expert's tokens
+/// in the joint forward) trained with the action loss and the privileged head only, as the
+/// docs state (configs/train/unimpa-small.yml with L_lat, the pixel head and the prior off,
+/// EMA, 15000 steps, snapshots every 2500), at its last step; the head learned to locate the
+/// targets while the loss fell; it deploys in the unchanged metaworld.yml (trained without a
+/// prior, so the denoiser keeps the plain source there).
+#[test]
+fn shipped_unimpa_privileged_checkpoint_loads_and_matches_the_documented_command() {
+    let dir = root().join("checkpoints/unimpa-mw100-priv");
+    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/train/unimpa-small.yml")).unwrap();
+    let sets: Vec<String> = [
+        "train.snapshot_every=2500",
+        "stage2.bank=data/mw100/features/bank-memory-small.umb",
+        "stage2.prior=null",
+        "stage2.lambda_p=0.0",
+        "stage2.lambda_lat=0.0",
+        "train.ema=0.999",
+        "train.steps=15000",
+        "data.privileged.dims=[4,5,6,36,37,38]",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let documented = TrainConfig::from_yaml_with_overrides(&text, "unimpa-small.yml", &sets).unwrap();
+    assert_eq!(run.cfg, documented, "checkpoints/unimpa-mw100-priv was not trained with the documented command");
+    assert!(run.cfg.model.world.is_some(), "UniMPA's model has a World Expert");
+    assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
+    assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
+    let lines: Vec<policy_trainer::Metrics> =
+        std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let (first, last) = (&lines[0], lines.last().unwrap());
+    assert_eq!(last.step, 15000);
+    assert!(last.loss < first.loss / 50.0, "loss {} -> {}", first.loss, last.loss);
+    let (r0, r1) = (first.priv_rmse.unwrap(), last.priv_rmse.unwrap());
+    assert!(r0 > 0.05 && r1 < 0.01, "privileged RMSE {r0} m -> {r1} m");
+    for f in [files::MODEL, files::EMA] {
+        let size = std::fs::metadata(dir.join(f)).unwrap().len();
+        assert!(size < 20 * 1024 * 1024, "{f}: {size} bytes");
+    }
+}
