@@ -9,6 +9,9 @@
 #   bank ...`, docs/memory-bank.md): --set GROW=1 --set BANK=<a copy of it>. The default BANK is the
 #   shipped deployment bank (`unimpa memory deploy-bank`: the same entries without the visual side).
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
+# The default CHECKPOINT is checkpoints/unimpa-mw100-priv (UniMPA's model trained with the action loss and
+# the privileged head, 82.8% on seed 1; trained without a prior, so the denoiser keeps the plain source
+# and ignores PRIOR: bias); the full stage-2 run (L_lat, L_pix, prior) is checkpoints/unimpa-small-pix.
 # Differs from metaworld-baseline.yml only by the world-expert, action-prior and memory-writer
 # nodes and the denoiser's WORLD/PRIOR/LAMBDA_P.
 nodes:
@@ -43,7 +46,7 @@ nodes:
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-small-pix
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
       IMAGE_SIZE: 128
 
   - id: world-expert
@@ -53,7 +56,7 @@ nodes:
     outputs: [world]
     shared_memory_pool_size: 32MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-small-pix
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
 
   - id: action-prior
     path: ../../target/debug/action-prior
@@ -92,7 +95,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-small-pix
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
       CHUNK: 10
       NOISE_SEED: 0
       WORLD: input
@@ -111,7 +114,7 @@ nodes:
       REPLAN_STEPS: 5
       ENSEMBLE: 0          # ACT temporal ensembling weight m (0 = off: execute the newest chunk)
       NORM: mean_std
-      STATS: ../../checkpoints/unimpa-small-pix/stats.json
+      STATS: ../../checkpoints/unimpa-mw100-priv/stats.json
 
   # The last stage before the robot: limits, holds on non-finite input, clamp events
   # (operators/safety-envelope). The sim waits for every action, so no watchdog here;

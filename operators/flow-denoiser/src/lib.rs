@@ -377,7 +377,10 @@ impl Operator for FlowDenoiser {
                     // Configured, not malformed: the graph's choice, so one warning, not one error per plan.
                     self.priors_ignored += 1;
                     if self.priors_ignored == 1 {
-                        tracing::warn!("port 'prior': env PRIOR is off, so the priors arriving here are ignored (logged once)");
+                        tracing::warn!(
+                            "port 'prior': this node uses no action prior (env PRIOR=off, or a checkpoint trained without \
+                             one), so the priors arriving here are ignored (logged once)"
+                        );
                     }
                     return Ok(());
                 }
