@@ -160,17 +160,7 @@ fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
     assert_eq!(run.cfg, documented, "checkpoints/small-mw100-priv was not trained with the documented command");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
-    let lines: Vec<policy_trainer::Metrics> =
-        std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
-    let (first, last) = (&lines[0], lines.last().unwrap());
-    assert_eq!(last.step, 15000);
-    assert!(last.loss < first.loss / 50.0, "loss {} -> {}", first.loss, last.loss);
-    let (r0, r1) = (first.priv_rmse.unwrap(), last.priv_rmse.unwrap());
-    assert!(r0 > 0.05 && r1 < 0.01, "privileged RMSE {r0} m -> {r1} m");
-    for f in [files::MODEL, files::EMA] {
-        let size = std::fs::metadata(dir.join(f)).unwrap().len();
-        assert!(size < 20 * 1024 * 1024, "{f}: {size} bytes");
-    }
+    privileged_run_learned(&dir, 15000);
 }
 
 /// The committed `checkpoints/unimpa-mw100-priv`: UniMPA's model (the World Expert's tokens
@@ -202,10 +192,16 @@ fn shipped_unimpa_privileged_checkpoint_loads_and_matches_the_documented_command
     assert!(run.cfg.model.world.is_some(), "UniMPA's model has a World Expert");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
+    privileged_run_learned(&dir, 15000);
+}
+
+/// A shipped privileged-head run: its metrics end at `steps`, the loss fell 50x, the head's
+/// RMSE fell from over 5 cm to under 1 cm, and each weights file is under 20 MB.
+fn privileged_run_learned(dir: &std::path::Path, steps: usize) {
     let lines: Vec<policy_trainer::Metrics> =
         std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let (first, last) = (&lines[0], lines.last().unwrap());
-    assert_eq!(last.step, 15000);
+    assert_eq!(last.step, steps);
     assert!(last.loss < first.loss / 50.0, "loss {} -> {}", first.loss, last.loss);
     let (r0, r1) = (first.priv_rmse.unwrap(), last.priv_rmse.unwrap());
     assert!(r0 > 0.05 && r1 < 0.01, "privileged RMSE {r0} m -> {r1} m");
