@@ -325,7 +325,6 @@ impl PolicyConfig {
         if self.privileged_dim > N {
             anyhow::bail!("key 'privileged_dim' = {}: expected 0 (no privileged head) to {N}", self.privileged_dim);
         }
-
         let v = &self.vision;
         let mut sizes = vec![
             ("vision.image_size".to_string(), v.image_size, 1 << 12),
