@@ -67,8 +67,8 @@ pub struct FlowDenoiser {
     pub biased: usize,
     /// Chunks that read world K/V from the `world-expert` node.
     pub world_from_input: usize,
-    /// Priors that arrived with `PRIOR=off` (a graph that still runs the action-prior
-    /// node, say to evaluate a run trained without one): ignored, logged once.
+    /// Priors that arrived while none is in use (`PRIOR=off`, or a run trained without
+    /// one, in a graph that still runs the action-prior node): ignored, logged once.
     pub priors_ignored: usize,
     dev: Device,
     /// `Some(lambda_p)` with `PRIOR=bias`.
@@ -106,12 +106,21 @@ impl FlowDenoiser {
     }
 
     /// Turns on prototype-biased flow with strength `lambda_p`; priors arrive
-    /// in raw units and are normalised with the checkpoint's `stats.json`.
+    /// in raw units and are normalised with the checkpoint's `stats.json`. A run
+    /// trained without a prior (`stage2.prior: null`) is deployed as it was trained:
+    /// the source stays plain Gaussian, with one warning.
     pub fn with_prior(mut self, lambda_p: f32) -> anyhow::Result<Self> {
         if self.run.policy.reads_prior() {
             bail!(
                 "env PRIOR = bias: this checkpoint reads the prior as a condition (model.prior_condition); use PRIOR=condition"
             );
+        }
+        if self.run.cfg.stage2.as_ref().is_some_and(|s2| s2.prior.is_none()) {
+            tracing::warn!(
+                "env PRIOR = bias, but this checkpoint was trained without an action prior (its stage2.prior is null): \
+                 the flow source stays plain Gaussian, as in training, and arriving priors are ignored"
+            );
+            return Ok(self);
         }
         self.load_action_norm()?;
         self.lambda_p = Some(lambda_p);
@@ -309,15 +318,7 @@ impl Operator for FlowDenoiser {
                 if !(l.is_finite() && l >= 0.0) {
                     bail!("env LAMBDA_P = {l}: expected a number >= 0");
                 }
-                if me.run.cfg.stage2.as_ref().is_some_and(|s2| s2.prior.is_none()) {
-                    // Deployed as it was trained: a run whose flow never saw a biased source.
-                    tracing::warn!(
-                        "env PRIOR = bias, but this checkpoint was trained without an action prior (its stage2.prior is \
-                         null): the flow source stays plain Gaussian, as in training, and arriving priors are ignored"
-                    );
-                } else {
-                    me = me.with_prior(l)?;
-                }
+                me = me.with_prior(l)?;
             }
             "condition" => me = me.with_prior_condition()?,
             other => bail!("env PRIOR = {other:?}: expected off, bias or condition"),
