@@ -109,11 +109,9 @@ impl PrivilegedData {
                 ds.root.display()
             )
         })?;
+        // Checks `p.dims` against the feature's width.
+        let norm = Self::normalizer(s, p, mode).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
         let n = s.mean.len();
-        if let Some(&bad) = p.dims.iter().find(|&&d| d >= n) {
-            bail!("key 'data.privileged.dims': index {bad} is outside the {n} values of '{}'", p.feature);
-        }
-        let norm = Self::normalizer(s, p, mode).with_context(|| origin.clone())?;
         let mut values = Vec::with_capacity(ds.num_frames() * p.dims.len());
         for i in 0..ds.num_frames() {
             let row = ds.row(&p.feature, i).with_context(|| format!("{}: frame {i} of '{}'", ds.root.display(), p.feature))?;

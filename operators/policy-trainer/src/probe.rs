@@ -92,7 +92,7 @@ pub fn probe(run: &LoadedRun, ds: &LeRobotDataset, every: usize, batch: usize) -
     let stats = unimpa_datasets::reader::read_stats_json(&stats_path)?;
     let fs = stats.get(&p.feature).with_context(|| format!("{origin}: no statistics for '{}'", p.feature))?;
     // The run's normalisers (the ones it trained with), not the probed dataset's.
-    let norm = PrivilegedData::normalizer(fs, p, &d.norm).with_context(|| origin.clone())?;
+    let norm = PrivilegedData::normalizer(fs, p, &d.norm).map_err(|e| anyhow::anyhow!("{origin}: {e}"))?;
     let state_norm = crate::normalizer(&stats, &d.state, &d.norm, &origin)?;
     // The probed values, read and checked like training targets.
     let truth = PrivilegedData::load(ds, p, &d.norm)?;
