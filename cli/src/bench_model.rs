@@ -122,6 +122,7 @@ fn export(
         text_valid: x.obs.text_valid[..l].to_vec(),
         state: x.obs.state.narrow(0, 0, 1)?,
         prior: None,
+        privileged: None,
     };
     let chunk = policy.sample(&policy.plan_cache(&one)?, &one.state, &x.noise.narrow(0, 0, 1)?)?;
     let scalar = |t: &Tensor| t.to_scalar::<f32>().map(f64::from);

@@ -70,6 +70,7 @@ pub fn future(run: &Path, data: &Path, episode: usize, rows: usize, out: &Path) 
             text_valid: tk.valid,
             state: Tensor::from_slice(&st, (1, m.state_dim), &dev)?,
             prior: None,
+            privileged: None,
         };
         let (z, _) = lr.policy.world_step(&lr.policy.prefix_cache(&obs)?)?;
         let z = z.context("no World Expert")?;

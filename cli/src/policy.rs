@@ -101,7 +101,7 @@ pub(crate) fn random_obs(cfg: &PolicyConfig, b: usize, rng: &mut Rng) -> anyhow:
     )?;
     let t = WordHashTokenizer::new(cfg.text_vocab(), cfg.max_text_tokens).encode("pick up the puck and place it at the goal");
     let state = Tensor::from_vec(rng.normals(b * cfg.state_dim), (b, cfg.state_dim), &Device::Cpu)?;
-    Ok(Observation { images, text: t.ids.repeat(b), text_valid: t.valid.repeat(b), state, prior: None })
+    Ok(Observation { images, text: t.ids.repeat(b), text_valid: t.valid.repeat(b), state, prior: None, privileged: None })
 }
 
 pub(crate) fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {

@@ -45,6 +45,10 @@ pub struct Observation {
     /// action expert, for a policy with `prior_condition` ("Prior as
     /// Condition Only"); None for every other policy.
     pub prior: Option<Tensor>,
+    /// The privileged values [B, privileged_dim] (normalised) the privileged token reads
+    /// instead of the head's estimate: training with `data.privileged.teacher_noise` only;
+    /// None at deploy and for every other policy.
+    pub privileged: Option<Tensor>,
 }
 
 impl Observation {
@@ -277,6 +281,14 @@ impl Policy {
         if v != c.views {
             candle_core::bail!("observation has {v} views, the model expects {}", c.views);
         }
+        if let Some(given) = &obs.privileged {
+            if self.privileged_in_proj.is_none() {
+                candle_core::bail!("privileged values given with the observation, but this policy has no privileged token");
+            }
+            if given.dims() != [b, c.privileged_dim] {
+                candle_core::bail!("privileged values: expected [{b}, {}], got {:?}", c.privileged_dim, given.dims());
+            }
+        }
         let l = c.max_text_tokens;
         if obs.text.len() != b * l || obs.text_valid.len() != b * l {
             candle_core::bail!("instruction ids: expected {} ({b} x {l}), got {}", b * l, obs.text.len());
@@ -314,8 +326,12 @@ impl Policy {
         }
         let mut x = Tensor::cat(&[&img, &txt], 1)?;
         if let Some(proj) = &self.privileged_in_proj {
-            // The estimate the action expert reads; L_priv alone trains the head.
-            let est = self.privileged(&vis)?.detach();
+            // The estimate the action expert reads (L_priv alone trains the head), or in
+            // teacher-forced training the values given with the observation.
+            let est = match &obs.privileged {
+                Some(given) => given.clone(),
+                None => self.privileged(&vis)?.detach(),
+            };
             x = Tensor::cat(&[&x, &proj.forward(&est)?.unsqueeze(1)?], 1)?;
         }
         let t = x.dim(1)?;

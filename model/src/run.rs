@@ -45,6 +45,13 @@ pub struct PrivilegedConfig {
     pub dims: Vec<usize>,
     #[serde(default = "default_privileged_weight")]
     pub weight: f64,
+    /// With `model.privileged_token`: in training the token reads the true values plus
+    /// Gaussian noise of this std (normalised units; the head's held-out error is about
+    /// 0.2-0.3 there) instead of the head's estimate, so the action expert learns to rely
+    /// on the token from the first step (teacher forcing); at deploy it reads the estimate
+    /// as before. Absent: the token reads the estimate in training too.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher_noise: Option<f64>,
 }
 
 fn default_privileged_feature() -> String {
@@ -356,6 +363,16 @@ impl TrainConfig {
                     p.dims,
                     p.weight
                 );
+            }
+        }
+        if let Some(p) = &self.data.privileged {
+            if let Some(n) = p.teacher_noise {
+                if !(n.is_finite() && n >= 0.0) || !self.model.privileged_token {
+                    anyhow::bail!(
+                        "key 'data.privileged.teacher_noise' = {n}: expected a std >= 0 together with \
+                         'model.privileged_token': true (it is the noise on the values that token reads in training)"
+                    );
+                }
             }
         }
         if self.model.privileged_token && self.model.privileged_dim == 0 {

@@ -39,7 +39,7 @@ fn obs(cfg: &PolicyConfig, b: usize, seed: u64) -> Observation {
         &Device::Cpu,
     )
     .unwrap();
-    Observation { images, text, text_valid: valid, state, prior: None }
+    Observation { images, text, text_valid: valid, state, prior: None, privileged: None }
 }
 
 fn randn(shape: (usize, usize, usize), seed: u64) -> Tensor {
@@ -731,4 +731,55 @@ fn privileged_token_feeds_the_heads_estimate_to_the_action_expert_and_stops_its_
     let ok = text.replace("action: a}", "action: a, privileged: {feature: s, dims: [0, 1]}}");
     let c = unimpa_model::run::TrainConfig::from_yaml_str(&ok, "ok").unwrap();
     assert!(c.model.privileged_token && c.model.privileged_dim == 2);
+}
+
+/// Teacher forcing of the privileged token (`data.privileged.teacher_noise`): values given
+/// with the observation replace the head's estimate, exactly (the same actions as a head
+/// whose estimate equals them), and are refused with a wrong shape or without the token.
+#[test]
+fn privileged_token_reads_given_values_in_place_of_the_estimate() {
+    let mut cfg = PolicyConfig::preset("tiny").unwrap();
+    cfg.privileged_dim = 2;
+    cfg.privileged_token = true;
+    let (vm, p) = build(&cfg, 34);
+    let dev = Device::Cpu;
+    let mut o = obs(&cfg, 3, 60);
+    let x = randn((3, cfg.chunk, cfg.action_dim), 61);
+    let rho = Tensor::new(&[0.2f32, 0.5, 0.8], &dev).unwrap();
+    let estimate = p.privileged_of(&o).unwrap();
+    let own = p.velocity_full(&o, &x, &rho).unwrap();
+    // Given values equal to the estimate: the same actions.
+    o.privileged = Some(estimate.clone());
+    let same = p.velocity_full(&o, &x, &rho).unwrap();
+    assert!(max_abs_diff(&same, &own) < 1e-5, "given values equal to the estimate changed the actions");
+    // Other values: other actions, and the head no longer matters.
+    o.privileged = Some((&estimate + 2.0).unwrap());
+    let given = p.velocity_full(&o, &x, &rho).unwrap();
+    assert!(max_abs_diff(&given, &own) > 1e-3, "the given values do not reach the action expert");
+    let data = vm.data().lock().unwrap();
+    let hb = data["privileged_head.bias"].clone();
+    drop(data);
+    hb.set(&(hb.as_tensor() + 5.0).unwrap()).unwrap();
+    let head_moved = p.velocity_full(&o, &x, &rho).unwrap();
+    assert!(max_abs_diff(&head_moved, &given) < 1e-6, "the head's estimate still reaches the actions");
+    // Through the cache too.
+    let cached = p.velocity(&p.prefix_cache(&o).unwrap(), &o.state, &x, &rho).unwrap();
+    assert!(max_abs_diff(&cached, &given) < 1e-4);
+
+    o.privileged = Some(Tensor::zeros((3, 3), candle_core::DType::F32, &dev).unwrap());
+    let e = p.velocity_full(&o, &x, &rho).unwrap_err().to_string();
+    assert!(e.contains("expected [3, 2]"), "{e}");
+    let mut plain = cfg.clone();
+    plain.privileged_token = false;
+    let (_, q) = build(&plain, 35);
+    o.privileged = Some(estimate);
+    let e = q.velocity_full(&o, &x, &rho).unwrap_err().to_string();
+    assert!(e.contains("no privileged token"), "{e}");
+
+    let text = "model: {preset: tiny}\ndata: {views: [a, b], state: s, action: a, privileged: {feature: s, dims: [0, 1], teacher_noise: 0.3}}\ntrain: {steps: 1, batch_size: 1, lr: 1.0}\n";
+    let e = unimpa_model::run::TrainConfig::from_yaml_str(text, "bad").unwrap_err().to_string();
+    assert!(e.contains("'data.privileged.teacher_noise' = 0.3") && e.contains("privileged_token"), "{e}");
+    let ok = text.replace("preset: tiny}", "preset: tiny, privileged_token: true}");
+    let c = unimpa_model::run::TrainConfig::from_yaml_str(&ok, "ok").unwrap();
+    assert_eq!(c.data.privileged.unwrap().teacher_noise, Some(0.3));
 }

@@ -32,6 +32,7 @@ fn obs(cfg: &PolicyConfig, b: usize, rng: &mut Rng) -> Observation {
         text_valid,
         state: uniform(rng, &[b, cfg.state_dim], -1.0, 1.0),
         prior: None,
+        privileged: None,
     }
 }
 

@@ -713,6 +713,7 @@ impl Learner {
             text_valid,
             state: Tensor::from_vec(state, (b, m.state_dim), dev)?,
             prior: None,
+            privileged: None,
         };
         Ok((
             obs,
@@ -722,12 +723,32 @@ impl Learner {
         ))
     }
 
+    /// `data.privileged` for batch `raw` at this step: the head's targets [B, P]
+    /// (normalised) and, with `teacher_noise` sigma, what the privileged token reads in
+    /// training instead of the head's estimate: the targets plus sigma x N(0, 1), seeded
+    /// by (train.seed, step). Both None without `data.privileged`.
+    pub fn privileged_inputs(&self, raw: &RawBatch) -> anyhow::Result<(Option<Tensor>, Option<Tensor>)> {
+        let Some(pd) = &self.privileged else { return Ok((None, None)) };
+        let target = Tensor::from_vec(pd.targets(&raw.frames)?, (raw.batch, pd.dim), &self.dev)?;
+        let Some(sigma) = self.cfg.data.privileged.as_ref().and_then(|p| p.teacher_noise) else {
+            return Ok((Some(target), None));
+        };
+        // Teacher forcing: the true values, blurred by about the head's held-out error,
+        // instead of the head's (early on meaningless) estimate.
+        let mut rng = Rng::derive(self.cfg.train.seed, self.step as u64, 3);
+        let blur = (Tensor::from_vec(rng.normals(target.elem_count()), target.dims(), &self.dev)? * sigma)?;
+        let teacher = (&target + blur)?;
+        Ok((Some(target), Some(teacher)))
+    }
+
     /// One optimiser step on `raw`; returns (loss, grad norm before clipping, lr).
     pub fn train_step(&mut self, raw: &RawBatch) -> anyhow::Result<(f64, f64, f64)> {
         let t = &self.cfg.train;
         let lr = train::lr_at(self.step, t.lr, t.warmup, t.steps, t.final_lr_ratio);
         let clip = (t.grad_clip > 0.0).then_some(t.grad_clip);
         let (mut obs, actions, mut noise, rho) = self.tensors(raw)?;
+        let (privileged_target, teacher) = self.privileged_inputs(raw)?;
+        obs.privileged = teacher;
         let vision;
         let mut loss = match (&self.stage2, &self.cfg.stage2) {
             (Some(sd), Some(s2)) => {
@@ -765,10 +786,9 @@ impl Learner {
                 t.l_act
             }
         };
-        if let (Some(pd), Some(p)) = (&self.privileged, &self.cfg.data.privileged) {
+        if let (Some(pd), Some(p), Some(target)) = (&self.privileged, &self.cfg.data.privileged, privileged_target) {
             let vision = vision.context("privileged head: the forward gave no vision tokens")?;
             let pred = self.policy.privileged(&vision)?;
-            let target = Tensor::from_vec(pd.targets(&raw.frames)?, (raw.batch, pd.dim), &self.dev)?;
             let l_priv = (&pred - &target)?.sqr()?.mean_all()?;
             // The same error in the feature's own units (metres for positions).
             let (mut pv, mut tv) = (pred.detach().flatten_all()?.to_vec1::<f32>()?, target.flatten_all()?.to_vec1::<f32>()?);

@@ -130,6 +130,7 @@ pub fn probe(run: &LoadedRun, ds: &LeRobotDataset, every: usize, batch: usize) -
             text_valid: valid,
             state: Tensor::from_vec(st, (b, m.state_dim), &dev)?,
             prior: None,
+            privileged: None,
         };
         let mut pred = run.policy.privileged_of(&obs)?.flatten_all()?.to_vec1::<f32>()?;
         norm.unnormalize(&mut pred);

@@ -270,3 +270,43 @@ fn privileged_targets_train_the_head_and_bad_keys_are_refused() {
             .to_string();
     assert!(e.contains("'model.privileged_dim' = 3: expected 2"), "{e}");
 }
+
+/// `data.privileged.teacher_noise`: the privileged token reads the head's targets plus
+/// sigma x N(0, 1) in training (the deviation from the targets has std sigma and no bias,
+/// the same draw at the same step), the head keeps learning its own target, and the run
+/// trains and loads.
+#[test]
+fn teacher_noise_feeds_blurred_targets_to_the_privileged_token() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 4);
+    let key = ", privileged: {feature: observation.state, dims: [1, 0], teacher_noise: 0.5}";
+    let overrides = ["model.privileged_token=true".into(), "train.steps=40".into(), "train.batch_size=32".into()];
+    let cfg = TrainConfig::from_yaml_with_overrides(&config_text(key, ""), "teacher test", &overrides).unwrap();
+    let run = tmp.path().join("run");
+    let mut t = Trainer::new(cfg, &ds, &run).unwrap();
+    let raw = t.source.next_batch().unwrap();
+    let (target, teacher) = t.learner.privileged_inputs(&raw).unwrap();
+    let (target, teacher) = (target.unwrap(), teacher.unwrap());
+    assert_eq!(teacher.dims(), [32, 2]);
+    let d: Vec<f32> = (&teacher - &target).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let mean = d.iter().map(|x| f64::from(*x)).sum::<f64>() / d.len() as f64;
+    let sd = (d.iter().map(|x| (f64::from(*x) - mean).powi(2)).sum::<f64>() / d.len() as f64).sqrt();
+    // 64 draws: the sample std is within ~20% of 0.5, the mean within ~3 standard errors.
+    assert!((sd - 0.5).abs() < 0.12 && mean.abs() < 0.2, "teacher noise std {sd}, mean {mean}");
+    let (_, again) = t.learner.privileged_inputs(&raw).unwrap();
+    assert_eq!(again.unwrap().to_vec2::<f32>().unwrap(), teacher.to_vec2::<f32>().unwrap(), "not seeded by the step");
+    let lines = t.run(None).unwrap();
+    let (l0, l1) = (lines[0].l_priv.unwrap(), lines.last().unwrap().l_priv.unwrap());
+    assert!(l1 < l0, "L_priv {l0} -> {l1}: the head stopped learning");
+    let loaded = unimpa_model::run::load_run(&run, &candle_core::Device::Cpu).unwrap();
+    assert!(loaded.cfg.model.privileged_token);
+    assert_eq!(loaded.cfg.data.privileged.unwrap().teacher_noise, Some(0.5));
+
+    // Without the key the token reads the estimate: no teacher values.
+    let plain = ", privileged: {feature: observation.state, dims: [1, 0]}";
+    let cfg = TrainConfig::from_yaml_with_overrides(&config_text(plain, ""), "teacher test", &overrides[..1]).unwrap();
+    let mut t = Trainer::new(cfg, &ds, &tmp.path().join("plain")).unwrap();
+    let raw = t.source.next_batch().unwrap();
+    let (target, teacher) = t.learner.privileged_inputs(&raw).unwrap();
+    assert!(target.is_some() && teacher.is_none());
+}

@@ -203,6 +203,7 @@ impl VlmPrefix {
             text_valid: tk.valid,
             state: Tensor::from_slice(&state, (1, m.state_dim), &self.dev)?,
             prior: None,
+            privileged: None,
         };
         Ok((self.run.policy.prefix_cache(&obs)?, state))
     }

@@ -60,6 +60,7 @@ fn prefix_message_round_trips_exactly() {
         text_valid: WordHashTokenizer::new(cfg.text_vocab(), cfg.max_text_tokens).encode("push the puck").valid,
         state: Tensor::new(&[[0.1f32, -0.2, 0.3, 0.0]], &Device::Cpu).unwrap(),
         prior: None,
+        privileged: None,
     };
     let cache = op.run.policy.prefix_cache(&obs).unwrap();
     let st = [0.1f32, -0.2, 0.3, 0.0];

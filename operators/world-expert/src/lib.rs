@@ -189,6 +189,7 @@ mod tests {
             text_valid: t.valid,
             state: Tensor::from_slice(&state, (1, 4), &Device::Cpu).unwrap(),
             prior: None,
+            privileged: None,
         };
         let cache = run.policy.prefix_cache(&obs).unwrap();
         let (mut store, mut valid) = (Vec::new(), Vec::new());
