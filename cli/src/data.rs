@@ -13,16 +13,38 @@ pub const GENERATE_GRAPH: &str = include_str!("../../graphs/data/generate.yml");
 
 pub const DEFAULT_TASKS: &str = "reach,push,pick-place,drawer-open,button-press-topdown";
 
+#[derive(Debug, Clone, clap::Args)]
 pub struct GenerateArgs {
+    #[arg(long, default_value = DEFAULT_TASKS)]
     pub tasks: String,
+    #[arg(long, default_value_t = 10)]
     pub episodes_per_task: usize,
+    #[arg(long, default_value_t = 128)]
     pub image_size: usize,
+    #[arg(long)]
     pub out: PathBuf,
+    #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    #[arg(long, default_value_t = 200)]
     pub max_steps: usize,
+    /// Graph to run (default: the built-in graphs/data/generate.yml).
+    #[arg(long)]
     pub graph: Option<PathBuf>,
-    /// Parallel sim/expert/recorder graphs (each a shard of the episodes, merged after).
+    /// Parallel sim/expert/recorder graphs; each records every N-th episode and the
+    /// shards are merged in episode order (the same dataset as one worker, byte for byte).
+    #[arg(long, default_value_t = 1)]
     pub workers: usize,
+    /// Std of Gaussian noise added to the x/y/z expert action the sim executes (its
+    /// ACTION_NOISE), redrawn every --action-noise-hold steps. DART-style: the recorded
+    /// action stays the expert's clean one, so the data holds states off the expert's
+    /// path labelled with its corrections. 0: off.
+    #[arg(long, default_value_t = 0.0)]
+    pub action_noise: f64,
+    #[arg(long, default_value_t = 10)]
+    pub action_noise_hold: usize,
+    /// The tasks that get --action-noise (comma list; empty: every task).
+    #[arg(long, default_value = "")]
+    pub action_noise_tasks: String,
 }
 
 /// Locates the repository's `graphs/` next to the binary's source tree, for
@@ -42,6 +64,13 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
     let tasks: Vec<&str> = a.tasks.split(',').map(str::trim).filter(|t| !t.is_empty()).collect();
     if tasks.is_empty() {
         bail!("--tasks: expected a comma-separated list of Meta-World tasks, e.g. {DEFAULT_TASKS}");
+    }
+    if !(0.0..=2.0).contains(&a.action_noise) || a.action_noise_hold == 0 {
+        bail!(
+            "--action-noise {} --action-noise-hold {}: expected a std in [0, 2] and a hold >= 1 step",
+            a.action_noise,
+            a.action_noise_hold
+        );
     }
     let total = tasks.len() * a.episodes_per_task;
     if a.workers == 0 || a.workers > total {
@@ -76,6 +105,9 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
             ("SEED".into(), a.seed.to_string()),
             ("MAX_STEPS".into(), a.max_steps.to_string()),
             ("SHARD".into(), format!("{i}/{}", a.workers)),
+            ("ACTION_NOISE".into(), a.action_noise.to_string()),
+            ("ACTION_NOISE_HOLD".into(), a.action_noise_hold.to_string()),
+            ("ACTION_NOISE_TASKS".into(), a.action_noise_tasks.clone()),
             ("OUT".into(), out.to_string_lossy().to_string()),
             ("RESULTS".into(), out.join("sim_episodes.jsonl").to_string_lossy().to_string()),
         ];

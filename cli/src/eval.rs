@@ -31,6 +31,10 @@ pub struct TaskResult {
     /// Wilson score 95% interval of the success rate.
     pub ci95: [f64; 2],
     pub mean_steps: f64,
+    /// Median over the failed episodes of how far they ended from success (metres,
+    /// the sim's `final_distance`: hand to goal for reach, object to goal for push
+    /// and pick-place); `None` without failures or without the field.
+    pub failure_distance_median: Option<f64>,
 }
 
 /// Wilson score interval of `k` successes in `n` trials at normal quantile `z`
@@ -60,12 +64,25 @@ pub fn average(per: &BTreeMap<String, TaskResult>) -> (f64, [f64; 2]) {
 
 pub fn summarize(rows: &[serde_json::Value]) -> (BTreeMap<String, TaskResult>, f64) {
     let mut per: BTreeMap<String, TaskResult> = BTreeMap::new();
+    let mut missed: BTreeMap<String, Vec<f64>> = BTreeMap::new();
     for r in rows {
         let task = r.get("task").and_then(|t| t.as_str()).unwrap_or("?").to_string();
+        let success = r.get("success").and_then(|s| s.as_bool()).unwrap_or(false);
+        if let Some(d) = r.get("final_distance").and_then(|d| d.as_f64()).filter(|d| d.is_finite() && !success) {
+            missed.entry(task.clone()).or_default().push(d);
+        }
         let e = per.entry(task).or_default();
         e.episodes += 1;
-        e.successes += usize::from(r.get("success").and_then(|s| s.as_bool()).unwrap_or(false));
+        e.successes += usize::from(success);
         e.mean_steps += r.get("steps").and_then(|s| s.as_f64()).unwrap_or(0.0);
+    }
+    for (task, mut d) in missed {
+        d.sort_by(f64::total_cmp);
+        let m = d.len() / 2;
+        let median = if d.len() % 2 == 1 { d[m] } else { 0.5 * (d[m - 1] + d[m]) };
+        if let Some(e) = per.get_mut(&task) {
+            e.failure_distance_median = Some(median);
+        }
     }
     for e in per.values_mut() {
         e.success_rate = e.successes as f64 / e.episodes.max(1) as f64;
@@ -135,6 +152,11 @@ pub fn derive_eval_graph(a: &EvalArgs, work: &Path, results: &Path) -> anyhow::R
     }
     for kv in &a.set {
         let (k, v) = kv.split_once('=').with_context(|| format!("--set {kv}: expected KEY=VALUE"))?;
+        // The run's own keys: an override would change the episodes the evaluation waits for
+        // and counts (`--set TASKS=reach` ran 20 episodes and then failed waiting for 100).
+        if let Some(flag) = own_flag(k.trim()) {
+            bail!("--set {kv}: the evaluation sets {} itself; use {flag} instead", k.trim());
+        }
         if !has_env_key(&text, k.trim()) {
             // A warning, not an error: callers such as the experiment runner pass one set of keys
             // to graphs with and without the nodes that read them.
@@ -223,28 +245,43 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
 }
 
 /// The success table `unimpa eval` prints: per task the success rate with its
-/// Wilson 95% interval and the mean episode length, then the average.
+/// Wilson 95% interval, the mean episode length and where the failures ended
+/// (median distance from success), then the average.
 pub fn table(per: &BTreeMap<String, TaskResult>, seed: u64) -> String {
     use std::fmt::Write;
     let mut s = String::new();
-    let _ = writeln!(s, "| task (seed {seed:<3})          | episodes | success | 95% interval | mean steps |");
-    let _ = writeln!(s, "|-------------------------|---------:|--------:|-------------:|-----------:|");
+    let _ = writeln!(s, "| task (seed {seed:<3})          | episodes | success | 95% interval | mean steps | failures end at |");
+    let _ = writeln!(s, "|-------------------------|---------:|--------:|-------------:|-----------:|----------------:|");
+    let cm = |d: Option<f64>| d.map_or("-".to_string(), |d| format!("{:.1} cm", 100.0 * d));
     let pct = |ci: [f64; 2]| format!("{:.0}-{:.0}%", 100.0 * ci[0], 100.0 * ci[1]);
     for (t, r) in per {
         let _ = writeln!(
             s,
-            "| {t:<23} | {:>8} | {:>6.0}% | {:>12} | {:>10.1} |",
+            "| {t:<23} | {:>8} | {:>6.0}% | {:>12} | {:>10.1} | {:>15} |",
             r.episodes,
             100.0 * r.success_rate,
             pct(r.ci95),
-            r.mean_steps
+            r.mean_steps,
+            cm(r.failure_distance_median)
         );
     }
     let (avg, ci) = average(per);
     let n: usize = per.values().map(|r| r.episodes).sum();
     let steps = per.values().map(|r| r.mean_steps * r.episodes as f64).sum::<f64>() / n.max(1) as f64;
-    let _ = writeln!(s, "| {:<23} | {n:>8} | {:>6.1}% | {:>12} | {steps:>10.1} |", "average", 100.0 * avg, pct(ci));
+    let _ = writeln!(s, "| {:<23} | {n:>8} | {:>6.1}% | {:>12} | {steps:>10.1} | {:>15} |", "average", 100.0 * avg, pct(ci), "");
     s
+}
+
+/// The command-line flag that sets sim env key `key`, for the keys `unimpa eval` sets itself.
+fn own_flag(key: &str) -> Option<&'static str> {
+    match key {
+        "TASKS" => Some("--tasks"),
+        "EPISODES_PER_TASK" => Some("--episodes"),
+        "SEED" => Some("--seed"),
+        "MAX_STEPS" => Some("--max-steps"),
+        "RESULTS" => Some("--json (the results file is the evaluation's own)"),
+        _ => None,
+    }
 }
 
 /// Whether any node of a graph file has env key `key`.
@@ -340,19 +377,51 @@ mod tests {
     }
 
     #[test]
+    fn set_refuses_the_keys_the_evaluation_sets_itself() {
+        let work = std::env::temp_dir().join(format!("unimpa-eval-set-test-{}", std::process::id()));
+        let graph = Path::new(env!("CARGO_MANIFEST_DIR")).join("graphs/deploy/metaworld-nn-copy.yml");
+        let args = |set: &str| EvalArgs {
+            graph: graph.clone(),
+            checkpoint: None,
+            tasks: "reach,push".into(),
+            episodes: 2,
+            seed: 1,
+            max_steps: None,
+            json: None,
+            set: vec![set.to_string()],
+        };
+        for (kv, flag) in [("TASKS=reach", "--tasks"), ("SEED=3", "--seed"), ("EPISODES_PER_TASK=5", "--episodes")] {
+            let err = derive_eval_graph(&args(kv), &work, &work.join("r.jsonl")).unwrap_err().to_string();
+            assert!(err.contains(kv) && err.contains(flag), "{err}");
+        }
+        // Another key still goes through, into the derived graph.
+        let (g, _) = derive_eval_graph(&args("IMAGE_SIZE=96"), &work, &work.join("r.jsonl")).unwrap();
+        let text = std::fs::read_to_string(g).unwrap();
+        assert!(text.contains("TASKS: reach,push") && text.contains("96"), "{text}");
+        let _ = std::fs::remove_dir_all(&work);
+    }
+
+    #[test]
     fn summary_has_rates_intervals_and_steps() {
         let rows: Vec<serde_json::Value> = (0..10)
-            .map(|i| serde_json::json!({"task": "reach", "success": i < 3, "steps": if i < 3 { 50 } else { 200 }}))
+            .map(|i| {
+                let d = if i < 3 { 0.049 } else { 0.06 + 0.01 * i as f64 };
+                serde_json::json!({"task": "reach", "success": i < 3, "steps": if i < 3 { 50 } else { 200 }, "final_distance": d})
+            })
             .chain((0..10).map(|_| serde_json::json!({"task": "push", "success": true, "steps": 80})))
             .collect();
         let (per, avg) = summarize(&rows);
         assert!((avg - 0.65).abs() < 1e-12);
         assert_eq!(per["reach"].successes, 3);
         assert!((per["reach"].mean_steps - 155.0).abs() < 1e-12);
+        // The 7 failures ended at 9..15 cm: median 12 cm; successes do not count, push has no field.
+        assert!((per["reach"].failure_distance_median.unwrap() - 0.12).abs() < 1e-12);
+        assert_eq!(per["push"].failure_distance_median, None);
         assert_eq!(per["push"].ci95, wilson(10, 10, 1.96));
         let (_, ci) = average(&per);
         assert_eq!(ci, wilson(13, 20, 1.96));
         let t = table(&per, 1);
         assert!(t.contains("| reach") && t.contains("30%") && t.contains("65.0%") && t.contains("(seed 1"), "{t}");
+        assert!(t.contains("12.0 cm"), "{t}");
     }
 }

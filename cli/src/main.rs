@@ -537,27 +537,7 @@ enum GraphCmd {
 #[derive(Subcommand)]
 enum DataCmd {
     /// Record scripted-expert demonstrations in Meta-World as a LeRobot v3.0 dataset.
-    Generate {
-        #[arg(long, default_value = data::DEFAULT_TASKS)]
-        tasks: String,
-        #[arg(long, default_value_t = 10)]
-        episodes_per_task: usize,
-        #[arg(long, default_value_t = 128)]
-        image_size: usize,
-        #[arg(long)]
-        out: PathBuf,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        #[arg(long, default_value_t = 200)]
-        max_steps: usize,
-        /// Graph to run (default: the built-in graphs/data/generate.yml).
-        #[arg(long)]
-        graph: Option<PathBuf>,
-        /// Parallel sim/expert/recorder graphs; each records every N-th episode and the
-        /// shards are merged in episode order (the same dataset as one worker, byte for byte).
-        #[arg(long, default_value_t = 1)]
-        workers: usize,
-    },
+    Generate(data::GenerateArgs),
     /// Print episodes, frames, tasks and features of a dataset.
     Info {
         dir: PathBuf,
@@ -606,9 +586,7 @@ fn main() -> anyhow::Result<()> {
             print!("{}", s.to_yaml());
             Ok(())
         }
-        Cmd::Data { cmd: DataCmd::Generate { tasks, episodes_per_task, image_size, out, seed, max_steps, graph, workers } } => {
-            data::generate(&data::GenerateArgs { tasks, episodes_per_task, image_size, out, seed, max_steps, graph, workers })
-        }
+        Cmd::Data { cmd: DataCmd::Generate(args) } => data::generate(&args),
         Cmd::Curve { run, out } => eval::curve(&run, out.as_deref()),
         Cmd::Soak { graph, checkpoint, tasks, episodes, seed, bank, every, warmup, mut set, out } => {
             set.insert(0, "GROW=1".into());

@@ -18,6 +18,9 @@ nodes:
       TASKS: reach,push,pick-place,drawer-open,button-press-topdown
       EPISODES_PER_TASK: 10
       SEED: 0
+      ACTION_NOISE: 0      # std of noise on the executed x/y/z action (DART-style; the recorder keeps the clean one)
+      ACTION_NOISE_HOLD: 10 # steps each noise draw is held
+      ACTION_NOISE_TASKS: "" # the tasks that get it (empty: all)
       MAX_STEPS: 200
       IMAGE_SIZE: 128
       RESULTS: ""

@@ -137,6 +137,19 @@ def _int_var(
     return value
 
 
+def _float_var(env: Mapping[str, str], name: str, default: float, lo: float, hi: float) -> float:
+    raw = env.get(name, "").strip()
+    if raw == "":
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not (lo <= value <= hi):  # also refuses nan
+        raise ConfigError(f"{name}={raw!r}: expected a number in [{lo}, {hi}]")
+    return value
+
+
 def _flag_var(env: Mapping[str, str], name: str, default: bool) -> bool:
     raw = env.get(name, "").strip().lower()
     if raw == "":
@@ -170,12 +183,23 @@ class SimConfig:
     shard: tuple[int, int] = (0, 1)
     # PERTURB / PERTURB_STRENGTH / PERTURB_SEED (perturb.py); clean by default.
     perturb: PerturbConfig = PerturbConfig()
+    # ACTION_NOISE / ACTION_NOISE_HOLD: Gaussian noise of this std added to the executed
+    # x/y/z action (not the gripper), redrawn every HOLD steps and held in between, seeded
+    # by the episode's seed. For demonstrations (DART-style): the sim executes the noisy
+    # action while the recorder keeps the expert's clean one, so the data holds states off
+    # the expert's path labelled with the expert's correction. 0 (off) by default.
+    action_noise: float = 0.0
+    action_noise_hold: int = 10
+    # ACTION_NOISE_TASKS: the tasks that get it (comma list; empty: every task). The
+    # scripted push, pick-place and drawer-open experts mostly fail under std 0.5 held 10
+    # steps (3%, 33% and 43% kept), reach keeps 96%.
+    action_noise_tasks: tuple[str, ...] = ()
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "SimConfig":
         """Parse and validate TASKS, EPISODES_PER_TASK, SEED, MAX_STEPS,
         IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS, VIDEO_DIR, VIDEO_STRIDE, MUJOCO_GL,
-        SHARD and PERTURB / PERTURB_STRENGTH / PERTURB_SEED."""
+        SHARD, PERTURB / PERTURB_STRENGTH / PERTURB_SEED and ACTION_NOISE / ACTION_NOISE_HOLD."""
         env = os.environ if env is None else env
         raw_tasks = env.get("TASKS", "").strip() or DEFAULT_TASKS
         tasks = tuple(t.strip() for t in raw_tasks.split(","))
@@ -216,6 +240,13 @@ class SimConfig:
             raise ConfigError(
                 f"SHARD={raw_shard!r}: shard {si} has no episode of the {episodes * len(tasks)} in the run"
             )
+        raw_noise = env.get("ACTION_NOISE_TASKS", "").strip()
+        noise_tasks = tuple(t.strip() for t in raw_noise.split(",") if t.strip())
+        for task in noise_tasks:
+            if task not in tasks:
+                raise ConfigError(
+                    f"ACTION_NOISE_TASKS={raw_noise!r}: {task!r} is not one of TASKS ({', '.join(tasks)})"
+                )
         video_dir = env.get("VIDEO_DIR", "").strip()
         if video_dir and not render:
             raise ConfigError(f"VIDEO_DIR={video_dir!r}: videos need RENDER=1 (the camera images)")
@@ -238,6 +269,9 @@ class SimConfig:
             video_dir=video_dir,
             video_stride=_int_var(env, "VIDEO_STRIDE", 1, 1, MAX_PATH_LENGTH),
             mujoco_gl=gl,
+            action_noise=_float_var(env, "ACTION_NOISE", 0.0, 0.0, 2.0),
+            action_noise_hold=_int_var(env, "ACTION_NOISE_HOLD", 10, 1, MAX_PATH_LENGTH),
+            action_noise_tasks=noise_tasks,
         )
 
     @property
@@ -371,7 +405,13 @@ class MetaWorldSim:
         self.seed = -1
         self.t = 0
         self.succeeded = False
+        # Meta-World's info["obj_to_target"]: the distance (m) its success test
+        # thresholds (hand to goal for reach, object to goal for push and pick-place).
+        self.distance = float("nan")
+        self.min_distance = float("nan")
         self.obs = np.zeros(OBS_DIM)
+        self._noise_rng = np.random.default_rng(0)
+        self._noise = np.zeros(3)
         self.perturber = Perturber(config.perturb)
 
     # -- environment ---------------------------------------------------
@@ -435,6 +475,9 @@ class MetaWorldSim:
         if perturbed:
             self.perturber.after_reset(self._env)
         self.episode, self.t, self.succeeded = episode, 0, False
+        self.distance = self.min_distance = float("nan")
+        self._noise_rng = np.random.default_rng([self.seed, 7])
+        self._noise = np.zeros(3)
         self.obs = np.asarray(obs, dtype=np.float64)
         return self.obs
 
@@ -443,10 +486,20 @@ class MetaWorldSim:
         if self.t >= self.config.max_steps:
             raise RuntimeError(f"episode {self.episode} already reached MAX_STEPS")
         action = np.clip(np.asarray(action, dtype=np.float32), -1.0, 1.0)
+        noisy = not self.config.action_noise_tasks or self.task in self.config.action_noise_tasks
+        if self.config.action_noise > 0.0 and noisy:
+            if self.t % self.config.action_noise_hold == 0:
+                self._noise = self._noise_rng.normal(0.0, self.config.action_noise, 3)
+            action = action.copy()
+            action[:3] = np.clip(action[:3] + self._noise, -1.0, 1.0)
         obs, _reward, terminated, truncated, info = self._env.step(action)
         self.obs = np.asarray(obs, dtype=np.float64)
         self.t += 1
         success = bool(info.get("success", 0.0))
+        distance = info.get("obj_to_target")
+        if distance is not None and np.isfinite(distance):
+            self.distance = float(distance)
+            self.min_distance = float(np.fmin(self.min_distance, self.distance))
         first = success and not self.succeeded
         self.succeeded = self.succeeded or success
         reason = ""
@@ -644,6 +697,11 @@ class SimNode:
             "success": bool(sim.succeeded),
             "steps": sim.t,
         }
+        if np.isfinite(sim.distance):
+            # How far a failure ended from success (Meta-World's thresholds: reach 5 cm,
+            # push 5 cm, pick-place 7 cm), for `unimpa eval`'s per-task medians.
+            row["final_distance"] = round(sim.distance, 4)
+            row["min_distance"] = round(sim.min_distance, 4)
         if sim.perturber.config.active:
             row["perturb"] = sim.perturber.summary()
         self.results.append(row)

@@ -212,6 +212,12 @@ def test_expert_reaches_success(sim, expert):
             break
     assert result.reason == "success" and result.first_success
     assert sim.succeeded and sim.t < sim.config.max_steps
+    # The distance the success test thresholds: the fingers' centre (reach) or the
+    # puck (push) to the goal.
+    base = sim._env.unwrapped
+    subject = base.tcp_center if sim.task == "reach" else sim.obs[4:7]
+    assert sim.distance == pytest.approx(np.linalg.norm(subject - base._target_pos), abs=1e-6)
+    assert sim.distance <= 0.05 and sim.min_distance <= sim.distance
 
 
 def test_seeding(sim):
@@ -383,7 +389,12 @@ def test_node_messages(sim, expert, capsys):
     assert all(m["success"] for m in done)
     rows = [json.loads(line) for line in Path(cfg.results).read_text().splitlines()]
     assert [r["episode"] for r in rows] == [0, 1, 2, 3]
-    assert set(rows[0]) == {"task", "task_index", "episode", "seed", "success", "steps"}
+    assert set(rows[0]) == {
+        "task", "task_index", "episode", "seed", "success", "steps", "final_distance", "min_distance"
+    }
+    # Successes stop at the step that crossed Meta-World's threshold (5 cm for both tasks);
+    # the closest approach is never farther than the end.
+    assert all(r["min_distance"] <= r["final_distance"] <= 0.05 for r in rows)
     assert [r["task"] for r in rows] == ["reach", "reach", "push", "push"]
     assert all(r["success"] and r["steps"] == m["steps"] for r, m in zip(rows, done))
     node.close()
@@ -411,3 +422,41 @@ def test_expert_rejects_bad_input(expert):
     assert np.all(np.abs(action) <= 1)
     meta = metaworld_expert.action_metadata({"episode": 3, "step": 7, "task": "push"})
     assert meta == {"dtype": "float32", "shape": [4], "episode": 3, "step": 7}
+
+
+def test_action_noise_is_seeded_held_and_spares_the_gripper():
+    """ACTION_NOISE: the executed x/y/z action gets held, seeded noise; the gripper none."""
+    env = dict(BASE_ENV, RENDER="0", ACTION_NOISE="0.5", ACTION_NOISE_HOLD="5")
+    noisy = ms.MetaWorldSim(ms.SimConfig.from_env(env))
+    clean = ms.MetaWorldSim(ms.SimConfig.from_env(dict(BASE_ENV, RENDER="0")))
+    draws, paths = [], []
+    for _ in range(2):
+        noisy.reset(0)
+        steps = []
+        for _ in range(10):
+            noisy.step(np.zeros(4))
+            steps.append(noisy._noise.copy())
+        draws.append(steps)
+        paths.append(noisy.obs[:3].copy())
+    clean.reset(0)
+    for _ in range(10):
+        clean.step(np.zeros(4))
+    np.testing.assert_array_equal(paths[0], paths[1])  # seeded by the episode
+    np.testing.assert_array_equal(draws[0][0], draws[0][4])  # held for 5 steps
+    assert not np.array_equal(draws[0][4], draws[0][5])  # then redrawn
+    assert np.linalg.norm(paths[0] - clean.obs[:3]) > 0.01  # it moved the hand
+    assert noisy._noise.shape == (3,)  # x/y/z only: the gripper is not perturbed
+    for bad in ("-0.1", "nan", "x"):
+        with pytest.raises(ms.ConfigError, match="ACTION_NOISE="):
+            ms.SimConfig.from_env(dict(BASE_ENV, ACTION_NOISE=bad))
+    # ACTION_NOISE_TASKS: only the listed tasks are perturbed.
+    only_push = ms.MetaWorldSim(ms.SimConfig.from_env(dict(env, ACTION_NOISE_TASKS="push")))
+    only_push.reset(0)  # a reach episode: clean
+    for _ in range(10):
+        only_push.step(np.zeros(4))
+    np.testing.assert_array_equal(only_push.obs, clean.obs)
+    only_push.close()
+    with pytest.raises(ms.ConfigError, match="ACTION_NOISE_TASKS='drawer-open'"):
+        ms.SimConfig.from_env(dict(BASE_ENV, ACTION_NOISE_TASKS="drawer-open"))
+    noisy.close()
+    clean.close()
