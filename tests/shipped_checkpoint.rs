@@ -210,3 +210,28 @@ fn privileged_run_learned(dir: &std::path::Path, steps: usize) {
         assert!(size < 20 * 1024 * 1024, "{f}: {size} bytes");
     }
 }
+
+/// The committed `checkpoints/small-mw100-dart`: the privileged-head recipe of
+/// `small-mw100-priv` (no shift, 15000 steps, the head on the object's and the goal's
+/// positions) trained on `data/mw100-dart`, whose reach demonstrations were recorded with
+/// DART-style noise on the executed action (`unimpa data generate --action-noise 0.5
+/// --action-noise-tasks reach`), by `scripts/train_seeds.sh` (which sets train.seed).
+#[test]
+fn shipped_dart_checkpoint_loads_and_matches_the_documented_command() {
+    let dir = root().join("checkpoints/small-mw100-dart");
+    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
+    let text = std::fs::read_to_string(root().join("configs/train/small-recipe.yml")).unwrap();
+    let sets: Vec<String> =
+        ["train.seed=0", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+    let documented = TrainConfig::from_yaml_with_overrides(&text, "small-recipe.yml", &sets).unwrap();
+    assert_eq!(run.cfg, documented, "checkpoints/small-mw100-dart was not trained with the documented command");
+    assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
+    assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
+    privileged_run_learned(&dir, 15000);
+    // Trained on the DART dataset: 496 episodes (reach kept 96 of 100), 34,950 frames.
+    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["observation.state"]["count"][0].as_f64(), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
+}
