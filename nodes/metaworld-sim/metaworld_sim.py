@@ -34,7 +34,7 @@ import numpy as np
 import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from perturb import PerturbConfig, PerturbError, Perturber  # noqa: E402
+from perturb import PerturbConfig, PerturbError, Perturber, number_var  # noqa: E402
 from video import EpisodeVideo  # noqa: E402
 
 LOG = logging.getLogger("metaworld-sim")
@@ -137,19 +137,6 @@ def _int_var(
     return value
 
 
-def _float_var(env: Mapping[str, str], name: str, default: float, lo: float, hi: float) -> float:
-    raw = env.get(name, "").strip()
-    if raw == "":
-        return default
-    try:
-        value = float(raw)
-    except ValueError:
-        value = float("nan")
-    if not (lo <= value <= hi):  # also refuses nan
-        raise ConfigError(f"{name}={raw!r}: expected a number in [{lo}, {hi}]")
-    return value
-
-
 def _flag_var(env: Mapping[str, str], name: str, default: bool) -> bool:
     raw = env.get(name, "").strip().lower()
     if raw == "":
@@ -192,7 +179,7 @@ class SimConfig:
     action_noise_hold: int = 10
     # ACTION_NOISE_TASKS: the tasks that get it (comma list; empty: every task). The
     # scripted push, pick-place and drawer-open experts mostly fail under std 0.5 held 10
-    # steps (3%, 33% and 43% kept), reach keeps 96%.
+    # steps (3%, 33% and 43% kept in a partial run), reach keeps 96%.
     action_noise_tasks: tuple[str, ...] = ()
 
     @classmethod
@@ -252,6 +239,7 @@ class SimConfig:
             raise ConfigError(f"VIDEO_DIR={video_dir!r}: videos need RENDER=1 (the camera images)")
         try:
             perturb = PerturbConfig.from_env(env)
+            action_noise = number_var(env, "ACTION_NOISE", 0.0, float, 0.0, 2.0, "a number in [0, 2]")
         except PerturbError as exc:
             raise ConfigError(str(exc)) from None
         return cls(
@@ -269,7 +257,7 @@ class SimConfig:
             video_dir=video_dir,
             video_stride=_int_var(env, "VIDEO_STRIDE", 1, 1, MAX_PATH_LENGTH),
             mujoco_gl=gl,
-            action_noise=_float_var(env, "ACTION_NOISE", 0.0, 0.0, 2.0),
+            action_noise=action_noise,
             action_noise_hold=_int_var(env, "ACTION_NOISE_HOLD", 10, 1, MAX_PATH_LENGTH),
             action_noise_tasks=noise_tasks,
         )

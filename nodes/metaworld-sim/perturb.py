@@ -96,8 +96,8 @@ class PerturbConfig:
                     )
             if len(set(kinds)) != len(kinds):
                 raise PerturbError(f"PERTURB={raw!r}: expected each perturbation at most once")
-        strength = _number(env, "PERTURB_STRENGTH", 1.0, float, 0.0, 3.0, "a number in [0, 3]")
-        seed = int(_number(env, "PERTURB_SEED", 0, int, 0, None, "an integer >= 0"))
+        strength = number_var(env, "PERTURB_STRENGTH", 1.0, float, 0.0, 3.0, "a number in [0, 3]")
+        seed = int(number_var(env, "PERTURB_SEED", 0, int, 0, None, "an integer >= 0"))
         return cls(kinds=kinds, strength=strength, seed=seed)
 
     @property
@@ -105,7 +105,8 @@ class PerturbConfig:
         return bool(self.kinds) and self.strength > 0
 
 
-def _number(env: Mapping[str, str], name: str, default: float, cast: Any, lo: float, hi: float | None, expected: str) -> float:
+def number_var(env: Mapping[str, str], name: str, default: float, cast: Any, lo: float, hi: float | None, expected: str) -> float:
+    """Env var `name` as `cast` within [lo, hi] (finite), `default` when unset; PerturbError otherwise."""
     raw = env.get(name, "").strip()
     if raw == "":
         return default
