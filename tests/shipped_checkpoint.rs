@@ -150,13 +150,10 @@ fn shipped_unimpa_pix_checkpoint_loads_and_matches_the_documented_config() {
 fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
     let dir = root().join("checkpoints/small-mw100-priv");
     let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let text = std::fs::read_to_string(root().join("configs/train/small-recipe.yml")).unwrap();
-    let sets: Vec<String> =
-        ["train.snapshot_every=5000", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-    let documented = TrainConfig::from_yaml_with_overrides(&text, "small-recipe.yml", &sets).unwrap();
+    let documented = documented_config(
+        "small-recipe.yml",
+        &["train.snapshot_every=5000", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"],
+    );
     assert_eq!(run.cfg, documented, "checkpoints/small-mw100-priv was not trained with the documented command");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
@@ -173,26 +170,31 @@ fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
 fn shipped_unimpa_privileged_checkpoint_loads_and_matches_the_documented_command() {
     let dir = root().join("checkpoints/unimpa-mw100-priv");
     let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let text = std::fs::read_to_string(root().join("configs/train/unimpa-small.yml")).unwrap();
-    let sets: Vec<String> = [
-        "train.snapshot_every=2500",
-        "stage2.bank=data/mw100/features/bank-memory-small.umb",
-        "stage2.prior=null",
-        "stage2.lambda_p=0.0",
-        "stage2.lambda_lat=0.0",
-        "train.ema=0.999",
-        "train.steps=15000",
-        "data.privileged.dims=[4,5,6,36,37,38]",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    let documented = TrainConfig::from_yaml_with_overrides(&text, "unimpa-small.yml", &sets).unwrap();
+    let documented = documented_config(
+        "unimpa-small.yml",
+        &[
+            "train.snapshot_every=2500",
+            "stage2.bank=data/mw100/features/bank-memory-small.umb",
+            "stage2.prior=null",
+            "stage2.lambda_p=0.0",
+            "stage2.lambda_lat=0.0",
+            "train.ema=0.999",
+            "train.steps=15000",
+            "data.privileged.dims=[4,5,6,36,37,38]",
+        ],
+    );
     assert_eq!(run.cfg, documented, "checkpoints/unimpa-mw100-priv was not trained with the documented command");
     assert!(run.cfg.model.world.is_some(), "UniMPA's model has a World Expert");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
     privileged_run_learned(&dir, 15000);
+}
+
+/// `configs/train/<file>` with the `--set` overrides a documented command passes.
+fn documented_config(file: &str, sets: &[&str]) -> TrainConfig {
+    let text = std::fs::read_to_string(root().join("configs/train").join(file)).unwrap();
+    let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
+    TrainConfig::from_yaml_with_overrides(&text, file, &sets).unwrap()
 }
 
 /// A shipped privileged-head run: its metrics end at `steps`, the loss fell 50x, the head's
@@ -220,13 +222,10 @@ fn privileged_run_learned(dir: &std::path::Path, steps: usize) {
 fn shipped_dart_checkpoint_loads_and_matches_the_documented_command() {
     let dir = root().join("checkpoints/small-mw100-dart");
     let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let text = std::fs::read_to_string(root().join("configs/train/small-recipe.yml")).unwrap();
-    let sets: Vec<String> =
-        ["train.seed=0", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-    let documented = TrainConfig::from_yaml_with_overrides(&text, "small-recipe.yml", &sets).unwrap();
+    let documented = documented_config(
+        "small-recipe.yml",
+        &["train.seed=0", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"],
+    );
     assert_eq!(run.cfg, documented, "checkpoints/small-mw100-dart was not trained with the documented command");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
