@@ -13,6 +13,10 @@
 //! | [`geglu`] | `gelu_tanh(a) * b` (Gemma's MLP) | `da = g b gelu'(a)`, `db = g gelu(a)` |
 //! | [`softmax_last_dim`], [`masked_softmax`] | `softmax(x [+ mask])` | `dx = y (g - sum g y)` |
 //! | [`rope`] | `x cos + [-x2, x1] sin` (tables broadcast over heads) | `dx = g cos + rot^T(g sin)` |
+//! | [`attention_gqa`] | `softmax(scale q k^T + mask) v`, grouped K/V heads, one node | probabilities recomputed per group; `dq, dk, dv` by four products |
+//! | [`linear`], [`add_trailing`] | `x W^T + b` as one 2-D product and a bias add | `db` = row sums (candle's broadcast reduction is strided) |
+//! | [`modulate`] | `x (1 + scale) + shift`, scale and shift `[B, 1, D]` | `dx = g (1 + scale)`, `dscale = sum_t g x`, `dshift = sum_t g` |
+//! | [`gated_residual`] | `x + y gate`, gate `[B, 1, D]` | `dx = g`, `dy = g gate`, `dgate = sum_t g y` |
 //! | [`adamw_update`] | in place, no allocation: the moments from g, then theta from m, v | (an optimizer step) |
 //!
 //! They run for contiguous f32 tensors on the CPU (every model of the project); any other
@@ -669,6 +673,555 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op3(&cos.contiguous()?, &sin.contiguous()?, Rope { transpose: false })
 }
 
+// ---------------------------------------------------------------- attention
+
+/// `dst [m, n] = alpha * lhs [m, k] rhs [k, n]` (row-major dst) on one thread, with each operand's
+/// (row stride, column stride) so a transposed operand is read in place. Checks that every index
+/// the strides reach lies inside the slices before handing the pointers to gemm.
+#[allow(clippy::too_many_arguments)]
+fn matmul_into(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    lhs: (&[f32], usize, usize),
+    rhs: (&[f32], usize, usize),
+    alpha: f32,
+) -> Result<()> {
+    let reach = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs + 1;
+    if m == 0 || n == 0 || k == 0 {
+        dst[..m * n].iter_mut().for_each(|v| *v = 0.0);
+        return Ok(());
+    }
+    if dst.len() < m * n || lhs.0.len() < reach(m, k, lhs.1, lhs.2) || rhs.0.len() < reach(k, n, rhs.1, rhs.2) {
+        bail!("fused-attention: a {m}x{k} by {k}x{n} product does not fit its buffers");
+    }
+    // SAFETY: the checks above keep every element gemm reads or writes inside the three slices
+    // (dst is row-major m x n; lhs and rhs are read at row * rs + col * cs), and dst does not
+    // alias the inputs (a `&mut` slice).
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            lhs.0.as_ptr(),
+            lhs.2 as isize,
+            lhs.1 as isize,
+            rhs.0.as_ptr(),
+            rhs.2 as isize,
+            rhs.1 as isize,
+            0.0,
+            alpha,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+    Ok(())
+}
+
+/// Shapes of one grouped-query attention: q `[B, H, T, Dh]`, k and v `[B, Hkv, S, Dh]`, mask
+/// `[B or 1, 1, T, S]`.
+#[derive(Debug, Clone, Copy)]
+struct AttDims {
+    b: usize,
+    h: usize,
+    hkv: usize,
+    t: usize,
+    s: usize,
+    dh: usize,
+    /// the mask's batch stride in rows (0: one mask for the whole batch)
+    mask_batch: usize,
+}
+
+impl AttDims {
+    fn new(q: &[usize], k: &[usize], v: &[usize], mask: Option<&[usize]>) -> Result<Self> {
+        let (&[b, h, t, dh], &[bk, hkv, s, dk]) = (q, k) else {
+            bail!("fused-attention: q {q:?} and k {k:?} must be [B, H, T, Dh] and [B, Hkv, S, Dh]")
+        };
+        if bk != b || dk != dh || v != k || hkv == 0 || h % hkv != 0 {
+            bail!("fused-attention: q {q:?}, k {k:?}, v {v:?}: k and v must be [B, Hkv, S, Dh] with H a multiple of Hkv");
+        }
+        let mask_batch = match mask {
+            None => 0,
+            Some(&[mb, 1, mt, ms]) if (mb == b || mb == 1) && mt == t && ms == s => usize::from(mb == b && b > 1) * t,
+            Some(m) => bail!("fused-attention: mask {m:?} must be [{b} or 1, 1, {t}, {s}]"),
+        };
+        Ok(Self { b, h, hkv, t, s, dh, mask_batch })
+    }
+
+    /// Rows of the scores of one K/V group: its `rep` query heads stacked over the tokens.
+    fn rows(&self) -> usize {
+        self.h / self.hkv * self.t
+    }
+
+    /// The softmax probabilities of group (batch `bi`, group `g`) into `p` `[rows, S]`.
+    fn probabilities(
+        &self,
+        p: &mut [f32],
+        q: &[f32],
+        k: &[f32],
+        mask: Option<&[f32]>,
+        scale: f32,
+        bi: usize,
+        g: usize,
+    ) -> Result<()> {
+        let (rows, s, dh) = (self.rows(), self.s, self.dh);
+        let qg = &q[(bi * self.hkv + g) * rows * dh..][..rows * dh];
+        let kg = &k[(bi * self.hkv + g) * s * dh..][..s * dh];
+        // scores = scale * Q K^T: K [S, Dh] read as K^T [Dh, S] (row stride 1, column stride Dh).
+        matmul_into((rows, s, dh), p, (qg, dh, 1), (kg, 1, dh), scale)?;
+        for (r, row) in p.chunks_exact_mut(s).enumerate() {
+            if let Some(m) = mask {
+                let mrow = &m[(bi * self.mask_batch + r % self.t) * s..][..s];
+                row.iter_mut().zip(mrow).for_each(|(x, m)| *x += m);
+            }
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0f32;
+            for x in row.iter_mut() {
+                *x = (*x - max).exp();
+                sum += *x;
+            }
+            let inv = 1.0 / sum;
+            row.iter_mut().for_each(|x| *x *= inv);
+        }
+        Ok(())
+    }
+}
+
+fn cpu_slice<'a>(st: &'a candle_core::Storage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    match st {
+        candle_core::Storage::Cpu(s) => slice(s, l, op),
+        _ => bail!("{op}: CPU tensors only"),
+    }
+}
+
+/// Splits a backward kernel's packed output `[d1 | d2 | d3]` into gradients shaped like `like`.
+fn unpack3(packed: &Tensor, like: [&Tensor; 3]) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let mut off = 0;
+    let mut part = |t: &Tensor| -> Result<Option<Tensor>> {
+        let n = t.elem_count();
+        let p = packed.narrow(0, off, n)?.reshape(t.shape())?;
+        off += n;
+        Ok(Some(p))
+    };
+    Ok((part(like[0])?, part(like[1])?, part(like[2])?))
+}
+
+/// The attention core `softmax(scale q k^T + mask) v` of grouped-query attention as one node of
+/// candle's graph (it was 8: scale, 4 reshapes, 2 products, softmax, each with a gradient buffer
+/// to zero-fill and add in the backward pass). The mask is a constant held by the op.
+struct Attention {
+    scale: f32,
+    mask: Option<Tensor>,
+}
+
+/// Backward of [`Attention`]: (k, v, dO) with q held -> `[dq | dk | dv]`; the probabilities are
+/// recomputed per group (cheaper here than keeping them: S <= a few hundred keys).
+struct AttentionBwd {
+    scale: f32,
+    mask: Option<Tensor>,
+    q: Tensor,
+}
+
+impl CustomOp3 for Attention {
+    fn name(&self) -> &'static str {
+        "fused-attention"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let d = AttDims::new(l1.dims(), l2.dims(), l3.dims(), self.mask.as_ref().map(|m| m.dims()))?;
+        let (q, k, v) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
+        let guard = self.mask.as_ref().map(|m| m.storage_and_layout());
+        let mask = match &guard {
+            Some((st, l)) => Some(cpu_slice(st, l, op)?),
+            None => None,
+        };
+        let (rows, s, dh) = (d.rows(), d.s, d.dh);
+        let mut out = vec![0f32; q.len()];
+        let mut p = vec![0f32; rows * s];
+        for bi in 0..d.b {
+            for g in 0..d.hkv {
+                d.probabilities(&mut p, q, k, mask, self.scale, bi, g)?;
+                let vg = &v[(bi * d.hkv + g) * s * dh..][..s * dh];
+                let og = &mut out[(bi * d.hkv + g) * rows * dh..][..rows * dh];
+                matmul_into((rows, dh, s), og, (&p, s, 1), (vg, dh, 1), 1.0)?;
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        v: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let bwd = AttentionBwd { scale: self.scale, mask: self.mask.clone(), q: q.clone() };
+        unpack3(&k.apply_op3_no_bwd(v, &g.contiguous()?, &bwd)?, [q, k, v])
+    }
+}
+
+impl CustomOp3 for AttentionBwd {
+    fn name(&self) -> &'static str {
+        "fused-attention-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let d = AttDims::new(self.q.dims(), l1.dims(), l2.dims(), self.mask.as_ref().map(|m| m.dims()))?;
+        if l3.dims() != self.q.dims() {
+            bail!("{op}: output gradient {:?} != q {:?}", l3.dims(), self.q.dims());
+        }
+        let (k, v, go) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
+        let (qst, ql) = self.q.storage_and_layout();
+        let q = cpu_slice(&qst, ql, op)?;
+        let guard = self.mask.as_ref().map(|m| m.storage_and_layout());
+        let mask = match &guard {
+            Some((st, l)) => Some(cpu_slice(st, l, op)?),
+            None => None,
+        };
+        let (rows, s, dh) = (d.rows(), d.s, d.dh);
+        let (nq, nk) = (q.len(), k.len());
+        let mut out = vec![0f32; nq + 2 * nk];
+        let (dq, rest) = out.split_at_mut(nq);
+        let (dk, dv) = rest.split_at_mut(nk);
+        let (mut p, mut dp) = (vec![0f32; rows * s], vec![0f32; rows * s]);
+        for bi in 0..d.b {
+            for g in 0..d.hkv {
+                let (qo, ko) = ((bi * d.hkv + g) * rows * dh, (bi * d.hkv + g) * s * dh);
+                let (qg, kg, vg, gog) = (&q[qo..][..rows * dh], &k[ko..][..s * dh], &v[ko..][..s * dh], &go[qo..][..rows * dh]);
+                d.probabilities(&mut p, q, k, mask, self.scale, bi, g)?;
+                // dV = P^T dO (P [rows, S] read transposed)
+                matmul_into((s, dh, rows), &mut dv[ko..][..s * dh], (&p, 1, s), (gog, dh, 1), 1.0)?;
+                // dP = dO V^T, then dS = P (dP - sum(dP P)) per row
+                matmul_into((rows, s, dh), &mut dp, (gog, dh, 1), (vg, 1, dh), 1.0)?;
+                for (pr, dr) in p.chunks_exact(s).zip(dp.chunks_exact_mut(s)) {
+                    let dot = pr.iter().zip(dr.iter()).map(|(p, d)| p * d).sum::<f32>();
+                    dr.iter_mut().zip(pr).for_each(|(d, p)| *d = p * (*d - dot));
+                }
+                // dQ = scale dS K, dK = scale dS^T Q
+                matmul_into((rows, dh, s), &mut dq[qo..][..rows * dh], (&dp, s, 1), (kg, dh, 1), self.scale)?;
+                matmul_into((s, dh, rows), &mut dk[ko..][..s * dh], (&dp, 1, s), (qg, dh, 1), self.scale)?;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(nq + 2 * nk)))
+    }
+}
+
+/// Grouped-query attention `softmax(scale q k^T + mask) v` for q `[B, H, T, Dh]`, k and v
+/// `[B, Hkv, S, Dh]` (each K/V head serves `H / Hkv` consecutive query heads, no repeat) and an
+/// additive mask `[B or 1, 1, T, S]` (a constant: no gradient) -> `[B, H, T, Dh]`. Fused: one
+/// pass per K/V group forward, the probabilities recomputed in the backward pass; otherwise
+/// [`reference::attention_gqa`].
+pub fn attention_gqa(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+    let mut ts = vec![q, k, v];
+    ts.extend(mask);
+    let fits = AttDims::new(q.dims(), k.dims(), v.dims(), mask.map(|m| m.dims())).is_ok();
+    if !fusable(&ts) || !fits {
+        return reference::attention_gqa(q, k, v, mask, scale);
+    }
+    let mask = mask.map(|m| copies::contiguous(m, "attention.mask")).transpose()?;
+    let op = Attention { scale: scale as f32, mask };
+    q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
+}
+
+// ---------------------------------------------------------------- broadcast adds and modulation
+
+// candle differentiates a broadcast by summing the gradient back over the broadcast dims with
+// its generic reduction, which for any dim but the last pays two integer divisions per element
+// and dim: 14% of a baseline training step under `perf` went there (the bias of every linear
+// layer, the position table, the adaptive norms' [B, 1, W] scale, shift and gate). The ops
+// below sum those gradients with contiguous row loops instead.
+
+/// Sums the `len / m` consecutive chunks of length `m` of `g` into one chunk.
+fn sum_chunks(g: &[f32], m: usize) -> Vec<f32> {
+    let mut out = vec![0f32; m];
+    for c in g.chunks_exact(m) {
+        out.iter_mut().zip(c).for_each(|(o, v)| *o += v);
+    }
+    out
+}
+
+/// `x + y` where y's shape is the trailing part of x's (a bias `[D]` over `[..., D]`, a position
+/// table `[T, W]` over `[N, T, W]`).
+struct AddTrailing;
+
+/// Backward of [`AddTrailing`] for y: the gradient summed over the leading chunks.
+struct SumChunks {
+    m: usize,
+}
+
+impl CustomOp2 for AddTrailing {
+    fn name(&self) -> &'static str {
+        "fused-add-trailing"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, y) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?);
+        let m = y.len();
+        if m == 0 || x.len() % m != 0 {
+            bail!("fused-add-trailing: {:?} is not a trailing part of {:?}", l2.dims(), l1.dims());
+        }
+        let mut out = x.to_vec();
+        for c in out.chunks_exact_mut(m) {
+            c.iter_mut().zip(y).for_each(|(o, v)| *o += v);
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+    fn bwd(&self, _x: &Tensor, y: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let dy = g.contiguous()?.apply_op1_no_bwd(&SumChunks { m: y.elem_count() })?.reshape(y.shape())?;
+        Ok((Some(g.clone()), Some(dy)))
+    }
+}
+
+impl CustomOp1 for SumChunks {
+    fn name(&self) -> &'static str {
+        "fused-sum-chunks"
+    }
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = slice(s, l, self.name())?;
+        if self.m == 0 || g.len() % self.m != 0 {
+            bail!("fused-sum-chunks: {} elements are not chunks of {}", g.len(), self.m);
+        }
+        Ok((CpuStorage::F32(sum_chunks(g, self.m)), Shape::from(self.m)))
+    }
+}
+
+/// `x + y` for `y` shaped like the trailing dims of `x` (a bias, a position table); any other
+/// pair of shapes takes `broadcast_add`.
+pub fn add_trailing(x: &Tensor, y: &Tensor) -> Result<Tensor> {
+    let (xd, yd) = (x.dims(), y.dims());
+    let trailing = yd.len() <= xd.len() && xd[xd.len() - yd.len()..] == *yd && y.elem_count() > 0;
+    if !fusable(&[x, y]) || !trailing {
+        return x.broadcast_add(y);
+    }
+    x.contiguous()?.apply_op2(&y.contiguous()?, AddTrailing)
+}
+
+/// Checks x `[B, T, D]` against per-row tensors `[B, 1, D]`; returns (B, T, D).
+fn rows_layout(x: &Layout, rows: &[&Layout], op: &str) -> Result<(usize, usize, usize)> {
+    let &[b, t, d] = x.dims() else { bail!("{op}: x must be [B, T, D], got {:?}", x.dims()) };
+    for r in rows {
+        if r.dims() != [b, 1, d] {
+            bail!("{op}: expected a [{b}, 1, {d}] row tensor, got {:?}", r.dims());
+        }
+    }
+    Ok((b, t, d))
+}
+
+/// pi0.5's adaptive-norm modulation `x * (1 + scale) + shift`, x `[B, T, D]`, scale and shift
+/// `[B, 1, D]`.
+struct Modulate;
+
+/// (x, scale, g) -> `[dx (B T D) | dscale (B D) | dshift (B D)]`.
+struct ModulateBwd;
+
+impl CustomOp3 for Modulate {
+    fn name(&self) -> &'static str {
+        "fused-modulate"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, t, d) = rows_layout(l1, &[l2, l3], self.name())?;
+        let (x, sc, sh) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let mut out = vec![0f32; x.len()];
+        for (i, (xr, yr)) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)).enumerate() {
+            let r = (i / t) * d;
+            let (sc, sh) = (&sc[r..r + d], &sh[r..r + d]);
+            for j in 0..d {
+                yr[j] = xr[j] * (1.0 + sc[j]) + sh[j];
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        scale: &Tensor,
+        shift: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        unpack3(&x.apply_op3_no_bwd(scale, &g.contiguous()?, &ModulateBwd)?, [x, scale, shift])
+    }
+}
+
+impl CustomOp3 for ModulateBwd {
+    fn name(&self) -> &'static str {
+        "fused-modulate-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, t, d) = rows_layout(l1, &[l2], self.name())?;
+        let (x, sc, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let (n, r) = (x.len(), b * d);
+        let mut out = vec![0f32; n + 2 * r];
+        let (dx, rest) = out.split_at_mut(n);
+        let (dsc, dsh) = rest.split_at_mut(r);
+        for i in 0..b * t {
+            let (row, o) = ((i / t) * d, i * d);
+            for j in 0..d {
+                let gv = g[o + j];
+                dx[o + j] = gv * (1.0 + sc[row + j]);
+                dsc[row + j] += gv * x[o + j];
+                dsh[row + j] += gv;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(n + 2 * r)))
+    }
+}
+
+/// `x * (1 + scale) + shift` for x `[B, T, D]` and scale, shift `[B, 1, D]` (pi0.5's adaptive
+/// RMSNorm after the normalisation); other shapes take the broadcast ops.
+pub fn modulate(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+    let rows = |t: &Tensor| matches!(x.dims(), &[b, _, d] if t.dims() == [b, 1, d]);
+    if !fusable(&[x, scale, shift]) || !rows(scale) || !rows(shift) {
+        return reference::modulate(x, scale, shift);
+    }
+    x.contiguous()?.apply_op3(&scale.contiguous()?, &shift.contiguous()?, Modulate)
+}
+
+/// The gated residual `x + y * gate`, x and y `[B, T, D]`, gate `[B, 1, D]`.
+struct GatedResidual;
+
+/// (y, gate, g) -> `[dy (B T D) | dgate (B D)]`.
+struct GatedResidualBwd;
+
+impl CustomOp3 for GatedResidual {
+    fn name(&self) -> &'static str {
+        "fused-gated-residual"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (_, t, d) = rows_layout(l1, &[l3], self.name())?;
+        if l2.dims() != l1.dims() {
+            bail!("fused-gated-residual: x {:?} and y {:?} differ in shape", l1.dims(), l2.dims());
+        }
+        let (x, y, gate) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let mut out = vec![0f32; x.len()];
+        for i in 0..x.len() / d {
+            let (row, o) = ((i / t) * d, i * d);
+            for j in 0..d {
+                out[o + j] = x[o + j] + y[o + j] * gate[row + j];
+            }
+        }
+        Ok((CpuStorage::F32(out), l1.shape().clone()))
+    }
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        y: &Tensor,
+        gate: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let out = y.apply_op3_no_bwd(gate, &g.contiguous()?, &GatedResidualBwd)?;
+        let n = y.elem_count();
+        Ok((
+            Some(g.clone()),
+            Some(out.narrow(0, 0, n)?.reshape(y.shape())?),
+            Some(out.narrow(0, n, gate.elem_count())?.reshape(gate.shape())?),
+        ))
+    }
+}
+
+impl CustomOp3 for GatedResidualBwd {
+    fn name(&self) -> &'static str {
+        "fused-gated-residual-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (b, t, d) = rows_layout(l1, &[l2], self.name())?;
+        let (y, gate, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
+        let (n, r) = (y.len(), b * d);
+        let mut out = vec![0f32; n + r];
+        let (dy, dgate) = out.split_at_mut(n);
+        for i in 0..b * t {
+            let (row, o) = ((i / t) * d, i * d);
+            for j in 0..d {
+                let gv = g[o + j];
+                dy[o + j] = gv * gate[row + j];
+                dgate[row + j] += gv * y[o + j];
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(n + r)))
+    }
+}
+
+/// `x + y * gate` for x, y `[B, T, D]` and gate `[B, 1, D]` (the adaptive block's gated
+/// residual); other shapes take the broadcast ops.
+pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    let fits = matches!(x.dims(), &[b, _, d] if gate.dims() == [b, 1, d]) && y.dims() == x.dims();
+    if !fusable(&[x, y, gate]) || !fits {
+        return reference::gated_residual(x, y, gate);
+    }
+    x.contiguous()?.apply_op3(&y.contiguous()?, &gate.contiguous()?, GatedResidual)
+}
+
+/// A linear layer `x W^T (+ b)` for x `[..., in]` and W `[out, in]` (the checkpoint's layout):
+/// one 2-D product over all leading dims (so W's gradient is one product too, not a per-batch
+/// product summed over the batch), then [`add_trailing`] for the bias.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let dims = x.dims();
+    let Some((&k, lead)) = dims.split_last() else { bail!("linear: the input is a scalar") };
+    let x2 = if dims.len() == 2 { x.clone() } else { x.contiguous()?.reshape((lead.iter().product::<usize>(), k))? };
+    let y = x2.matmul(&w.t()?)?;
+    let mut out_dims = lead.to_vec();
+    out_dims.push(w.dim(0)?);
+    let y = y.reshape(out_dims)?;
+    match b {
+        Some(b) => add_trailing(&y, b),
+        None => Ok(y),
+    }
+}
+
 // ---------------------------------------------------------------- copies
 
 /// Contiguous copies at named sites of the attention (issue "CPU speed": no avoidable copies).
@@ -855,6 +1408,33 @@ pub mod reference {
         let x2 = x.narrow(D::Minus1, half, half)?;
         let rot = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
         x.broadcast_mul(cos)? + rot.broadcast_mul(sin)?
+    }
+
+    /// Grouped-query attention as primitive ops: the query heads of one K/V group folded into
+    /// the token axis (no repeat of K/V), two products around the masked softmax.
+    pub fn attention_gqa(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
+        let (b, h, t, dh) = q.dims4()?;
+        let (_, hkv, s, _) = k.dims4()?;
+        if hkv == 0 || h % hkv != 0 {
+            candle_core::bail!("attention: {h} query heads are not a multiple of {hkv} K/V heads");
+        }
+        let qg = (q * scale)?.reshape((b, hkv, h / hkv * t, dh))?;
+        let scores = qg.matmul(&k.t()?)?.reshape((b, h, t, s))?;
+        let p = match mask {
+            Some(m) => super::masked_softmax(&scores, m)?,
+            None => super::softmax_last_dim(&scores)?,
+        };
+        p.reshape((b, hkv, h / hkv * t, s))?.matmul(v)?.reshape((b, h, t, dh))
+    }
+
+    /// `x * (1 + scale) + shift` as broadcast ops.
+    pub fn modulate(x: &Tensor, scale: &Tensor, shift: &Tensor) -> Result<Tensor> {
+        x.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(shift)
+    }
+
+    /// `x + y * gate` as broadcast ops.
+    pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+        x + y.broadcast_mul(gate)?
     }
 
     pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {

@@ -17,9 +17,9 @@
 //! `h_t = exp(dt_t A) h_{t-1} + dt_t B_t x_t`, `y_t = C_t h_t + D x_t`;
 //! `out = out_proj(y * silu(z))`, added to the residual stream.
 
-use crate::nn::linear;
+use crate::nn::{linear, Linear};
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -17,9 +17,9 @@
 //! visual_mamba: `(S_t, h_t) = Mamba(Patch(I_t), h_{t-1})`).
 
 use crate::mamba::{Mamba, MambaConfig, State};
-use crate::nn::{gelu_tanh, linear};
+use crate::nn::{gelu_tanh, linear, Linear};
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -335,7 +335,7 @@ impl MemoryEncoders {
     /// positions, so the pooled key still sees the order of the actions).
     pub fn action_tokens(&self, history: &Tensor) -> Result<Tensor> {
         let a = &self.action;
-        let h = a.key_in.forward(&history.contiguous()?)?.broadcast_add(&a.key_pos)?;
+        let h = crate::fused::add_trailing(&a.key_in.forward(&history.contiguous()?)?, &a.key_pos)?;
         a.key_out.forward(&gelu_tanh(&h)?)
     }
 
@@ -392,7 +392,8 @@ impl MemoryEncoders {
         for (v, vs) in self.visual.iter().enumerate() {
             let p = self.visual_tokens(v, &w.features.narrow(2, v, 1)?.squeeze(2)?.contiguous()?)?; // [B, T, N_v, dm]
             keys_v.push(l2_normalize(&p.mean(2)?)?);
-            let x = vs.patch_embed.forward(&w.patches.narrow(2, v, 1)?.squeeze(2)?.contiguous()?)?.broadcast_add(&vs.pos)?;
+            let x = vs.patch_embed.forward(&w.patches.narrow(2, v, 1)?.squeeze(2)?.contiguous()?)?;
+            let x = crate::fused::add_trailing(&x, &vs.pos)?;
             let (s, st) = Self::along_time(&vs.mamba, &x, state.visual.get(v), temporal)?;
             new_state.visual.push(st.unwrap_or_else(|| state.visual[v].clone()));
             p_v.push(p.reshape((bt, cfg.feature_tokens, dm))?);

@@ -14,9 +14,9 @@
 
 use crate::config::GemmaConfig;
 use crate::fused::copies;
-use crate::nn::{gated_residual, linear, GeGlu, Norm, Rope};
+use crate::nn::{gated_residual, linear, GeGlu, Linear, Norm, Rope};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 /// Large negative logit for masked keys: `exp` underflows to exactly 0.
 const MASKED: f32 = -1e30;
@@ -262,7 +262,6 @@ impl MultiStream {
         }
 
         let (h, hkv, dh) = (self.num_heads, self.num_kv_heads, self.head_dim);
-        let rep = h / hkv;
         let scale = 1.0 / (dh as f64).sqrt();
         let mut xs: Vec<Tensor> = inputs.iter().map(|s| s.x.clone()).collect();
         let mut alive = vec![true; inputs.len()];
@@ -302,8 +301,6 @@ impl MultiStream {
                 let v_new = v_all.narrow(2, t_cache, t_all - t_cache)?;
                 new_kv.push((k_new, v_new));
             }
-            // K^T as a strided view: gemm reads the column-major rhs directly, no copy.
-            let k_t = k_all.transpose(2, 3)?; // [B, Hkv, Dh, T_all]
             for i in 0..inputs.len() {
                 let Some(q) = qs[i].take() else {
                     alive[i] = false;
@@ -311,12 +308,8 @@ impl MultiStream {
                 };
                 let t = lens[i];
                 let layer = &self.streams[inputs[i].stream].layers[l];
-                // Grouped-query attention without repeating K/V: fold the query
-                // heads of one K/V group into the token axis.
-                let qg = (q * scale)?.reshape((b, hkv, rep * t, dh))?;
-                let scores = qg.matmul(&k_t)?.reshape((b, h, t, t_all))?;
-                let p = crate::fused::masked_softmax(&scores, &masks[i])?.reshape((b, hkv, rep * t, t_all))?;
-                let att = p.matmul(&v_all)?.reshape((b, h, t, dh))?.transpose(1, 2)?;
+                // Grouped-query attention without repeating K/V (one fused node; K read in place).
+                let att = crate::fused::attention_gqa(&q, &k_all, &v_all, Some(&masks[i]), scale)?.transpose(1, 2)?;
                 let att = copies::contiguous(&att, "attention.merge_heads")?.reshape((b, t, h * dh))?;
                 let Some((o_proj, post_norm, mlp)) = &layer.post else {
                     alive[i] = false;

@@ -4,15 +4,41 @@
 //! ops as the fallback off the CPU / f32 path.
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
-/// A linear layer whose weight keeps the checkpoint's `[out, in]` layout.
-pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
-    if bias {
-        candle_nn::linear(in_dim, out_dim, vb)
-    } else {
-        candle_nn::linear_no_bias(in_dim, out_dim, vb)
+/// A linear layer `x W^T + b` whose weight keeps the checkpoint's `[out, in]` layout (keys
+/// `weight`, `bias`, as candle_nn's), run as one 2-D product over all leading dims and a fused
+/// bias add ([`crate::fused::linear`]): candle_nn's `Linear` adds the bias with `broadcast_add`,
+/// whose gradient candle sums with its slow strided reduction.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
     }
+    /// `[out, in]`
+    pub fn weight(&self) -> &Tensor {
+        &self.weight
+    }
+    pub fn bias(&self) -> Option<&Tensor> {
+        self.bias.as_ref()
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        crate::fused::linear(x, &self.weight, self.bias.as_ref())
+    }
+}
+
+/// A linear layer with candle_nn's initialisation (so a seed gives the same initial weights).
+pub fn linear(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
+    let l = if bias { candle_nn::linear(in_dim, out_dim, vb)? } else { candle_nn::linear_no_bias(in_dim, out_dim, vb)? };
+    Ok(Linear::new(l.weight().clone(), l.bias().cloned()))
 }
 
 /// `x / sqrt(mean(x^2) + eps)` over the last dim.
@@ -60,7 +86,7 @@ impl AdaRmsNorm {
         let scale = m.narrow(D::Minus1, 0, self.dim)?;
         let shift = m.narrow(D::Minus1, self.dim, self.dim)?;
         let gate = m.narrow(D::Minus1, 2 * self.dim, self.dim)?;
-        let y = rms_normalize(x, self.eps)?.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(&shift)?;
+        let y = crate::fused::modulate(&rms_normalize(x, self.eps)?, &scale, &shift)?;
         Ok((y, gate))
     }
 }
@@ -96,7 +122,7 @@ impl Norm {
 /// `x + gate * y` (plain residual without a gate).
 pub fn gated_residual(x: &Tensor, y: &Tensor, gate: Option<&Tensor>) -> Result<Tensor> {
     match gate {
-        Some(g) => x + y.broadcast_mul(g)?,
+        Some(g) => crate::fused::gated_residual(x, y, g),
         None => x + y,
     }
 }

@@ -8,9 +8,9 @@
 //! per frame by the trigger gate's `m_t`.
 
 use crate::memory::{CrossAttention, Mlp};
-use crate::nn::{linear, LayerNorm};
+use crate::nn::{linear, LayerNorm, Linear};
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -128,7 +128,7 @@ impl PixelHead {
     pub fn forward(&self, z_tr: &Tensor, u_bar: &Tensor) -> Result<Tensor> {
         let b = z_tr.dim(0)?;
         let mix = self.up_mix.unsqueeze(0)?.broadcast_as((b, self.cfg.queries(), self.cfg.world_tokens))?.contiguous()?;
-        let mut x = self.up_proj.forward(&mix.matmul(&z_tr.contiguous()?)?)?.broadcast_add(&self.pos)?;
+        let mut x = crate::fused::add_trailing(&self.up_proj.forward(&mix.matmul(&z_tr.contiguous()?)?)?, &self.pos)?;
         let mem = self.memory_proj.forward(&u_bar.contiguous()?)?;
         for l in &self.layers {
             let h = l.norm1.forward(&x)?;

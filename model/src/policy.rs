@@ -14,11 +14,11 @@
 
 use crate::config::{PolicyConfig, StateEncoding, TimeConditioning};
 use crate::multistream::{KvCache, MultiStream, Stream, StreamTokens};
-use crate::nn::{linear, sincos_time_embedding};
+use crate::nn::{linear, sincos_time_embedding, Linear};
 use crate::tokenizer::state_tokens;
 use crate::vision::VisionTower;
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Embedding, Linear, VarBuilder};
+use candle_nn::{Embedding, VarBuilder};
 
 /// Block index of the VLM prefix in the cumulative mask.
 pub const PREFIX_BLOCK: u32 = 0;

@@ -15,9 +15,9 @@
 //! 32 px patches.
 
 use crate::config::VisionConfig;
-use crate::nn::{gelu_tanh, linear, LayerNorm};
+use crate::nn::{gelu_tanh, linear, LayerNorm, Linear};
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 
 #[derive(Debug, Clone)]
 struct EncoderLayer {
@@ -109,8 +109,9 @@ impl VisionTower {
         let g = e / p;
         // Unfold into patches ordered row-major over the grid, each (c, py, px) like the conv kernel.
         let patches = map.reshape((n, c, g, p, g, p))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n, g * g, c * p * p))?;
-        let wmat = self.patch_weight.reshape((w, c * p * p))?.t()?;
-        let mut x = patches.broadcast_matmul(&wmat)?.broadcast_add(&self.patch_bias)?.broadcast_add(&self.position_embedding)?;
+        let wmat = self.patch_weight.reshape((w, c * p * p))?;
+        let x = crate::fused::linear(&patches, &wmat, Some(&self.patch_bias))?;
+        let mut x = crate::fused::add_trailing(&x, &self.position_embedding)?;
         let heads = self.cfg.num_heads;
         let dh = w / heads;
         let t = g * g;
@@ -120,8 +121,7 @@ impl VisionTower {
             let split =
                 |lin: &Linear| -> Result<Tensor> { lin.forward(&y)?.reshape((n, t, heads, dh))?.transpose(1, 2)?.contiguous() };
             let (q, k, v) = (split(&l.q_proj)?, split(&l.k_proj)?, split(&l.v_proj)?);
-            let att = crate::fused::softmax_last_dim(&(q * scale)?.matmul(&k.t()?)?)?;
-            let o = att.matmul(&v)?.transpose(1, 2)?.reshape((n, t, w))?;
+            let o = crate::fused::attention_gqa(&q, &k, &v, None, scale)?.transpose(1, 2)?.reshape((n, t, w))?;
             x = (x + l.out_proj.forward(&o)?)?;
             let y = l.layer_norm2.forward(&x)?;
             x = (x.clone() + l.fc2.forward(&gelu_tanh(&l.fc1.forward(&y)?)?)?)?;
@@ -141,6 +141,6 @@ pub fn stem_stage(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> 
     }
     let (h2, w2) = (h / 2, w / 2);
     let patches = x.reshape((n, c, h2, 2, w2, 2))?.permute((0, 2, 4, 1, 3, 5))?.reshape((n, h2 * w2, c * 4))?;
-    let y = patches.broadcast_matmul(&weight.reshape((c_out, c * 4))?.t()?)?.broadcast_add(bias)?;
+    let y = crate::fused::linear(&patches, &weight.reshape((c_out, c * 4))?, Some(bias))?;
     gelu_tanh(&y)?.reshape((n, h2, w2, c_out))?.permute((0, 3, 1, 2))?.contiguous()
 }

@@ -32,9 +32,9 @@
 //! `sqrt(N_v) x sqrt(N_v)` cells (paper: 16 tokens = 4 x 4). Each pooled token
 //! keeps a spatial region, which the memory keys and `L_lat` targets need.
 
-use crate::nn::{linear, LayerNorm};
+use crate::nn::{linear, LayerNorm, Linear};
 use candle_core::{Device, Module, Result, Tensor, D};
-use candle_nn::{Linear, VarBuilder};
+use candle_nn::VarBuilder;
 use serde::{Deserialize, Serialize};
 
 /// The fields of HF's `VJEPA2Config` that shape the model (a `config.json`
@@ -401,8 +401,8 @@ impl VJepaEncoder {
     pub fn embed(&self, pixels: &Tensor) -> Result<(Tensor, (usize, usize, usize))> {
         let (x, grid) = self.tubelets(pixels)?;
         let d = self.cfg.hidden_size;
-        let wmat = self.patch_weight.reshape((d, ()))?.t()?;
-        Ok((x.broadcast_matmul(&wmat)?.broadcast_add(&self.patch_bias)?, grid))
+        let wmat = self.patch_weight.reshape((d, ()))?;
+        Ok((crate::fused::linear(&x, &wmat, Some(&self.patch_bias))?, grid))
     }
 
     /// Runs the blocks and the final norm on embedded tokens with ids `ids`

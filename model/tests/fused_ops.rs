@@ -2,7 +2,7 @@
 //! they replace: forward values and gradients to <= 1e-5 (relative to the largest magnitude),
 //! and a central finite-difference check of the hand-written backward passes.
 
-use candle_core::{DType, Device, Tensor, Var, D};
+use candle_core::{DType, Device, IndexOp, Tensor, Var, D};
 use unimpa_model::fused::{self, reference};
 
 /// Deterministic uniform values in [-scale, scale) (a small LCG; no global RNG in tests).
@@ -261,4 +261,130 @@ fn rope_matches_the_composition_and_finite_differences() {
     // Mismatched tables are an error naming the shapes.
     let e = fused::rope(&x, &tensor(&[2, 1, 4, 16], 1, 1.0), &tensor(&[2, 1, 4, 16], 2, 1.0)).unwrap_err().to_string();
     assert!(e.contains("fused-rope") && e.contains("[2, 1, 4, 16]"), "{e}");
+}
+
+#[test]
+fn broadcast_adds_and_the_adaptive_modulation_match_the_composition_and_finite_differences() {
+    // A bias [D] over [B, T, D] and a position table [T, D] over [N, T, D].
+    let x = tensor(&[3, 5, 8], 21, 2.0);
+    check(
+        "add_trailing bias",
+        &[x.clone(), tensor(&[8], 22, 1.0)],
+        |t| fused::add_trailing(&t[0], &t[1]).unwrap(),
+        |t| t[0].broadcast_add(&t[1]).unwrap(),
+    );
+    check(
+        "add_trailing table",
+        &[x.clone(), tensor(&[5, 8], 23, 1.0)],
+        |t| fused::add_trailing(&t[0], &t[1]).unwrap(),
+        |t| t[0].broadcast_add(&t[1]).unwrap(),
+    );
+    // pi0.5's [B, 1, D] scale, shift and gate.
+    let rows = |seed| tensor(&[3, 1, 8], seed, 0.8);
+    check(
+        "modulate",
+        &[x.clone(), rows(24), rows(25)],
+        |t| fused::modulate(&t[0], &t[1], &t[2]).unwrap(),
+        |t| reference::modulate(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    check(
+        "gated_residual",
+        &[x.clone(), tensor(&[3, 5, 8], 26, 1.5), rows(27)],
+        |t| fused::gated_residual(&t[0], &t[1], &t[2]).unwrap(),
+        |t| reference::gated_residual(&t[0], &t[1], &t[2]).unwrap(),
+    );
+    // The composition written out, so the reference is not the code under test.
+    let (xs, sc, sh) = (flat(&x), flat(&rows(24)), flat(&rows(25)));
+    let y = flat(&fused::modulate(&x, &rows(24), &rows(25)).unwrap());
+    let (b, t, d) = (2, 4, 6); // element [2, 4, 6]
+    let (i, r) = ((b * 5 + t) * 8 + d, b * 8 + d);
+    assert!((y[i] - (xs[i] * (1.0 + sc[r]) + sh[r])).abs() < 1e-6);
+    // Shapes the kernels do not cover take the broadcast ops and give the same numbers.
+    let full_gate = tensor(&[3, 5, 8], 28, 1.0);
+    let g = fused::gated_residual(&x, &x, &full_gate).unwrap();
+    assert_eq!(rel(&g, &(&x + x.mul(&full_gate).unwrap()).unwrap()), 0.0);
+    let lead = tensor(&[3, 1, 1], 29, 1.0);
+    assert_eq!(rel(&fused::add_trailing(&x, &lead).unwrap(), &x.broadcast_add(&lead).unwrap()), 0.0);
+}
+
+#[test]
+fn fused_linear_matches_candle_nn_linear_with_and_without_bias() {
+    use candle_core::Module;
+    let w = tensor(&[6, 8], 31, 0.5);
+    let b = tensor(&[6], 32, 0.5);
+    for (name, x) in
+        [("2-d", tensor(&[7, 8], 33, 1.0)), ("3-d", tensor(&[2, 7, 8], 34, 1.0)), ("4-d", tensor(&[2, 3, 4, 8], 35, 1.0))]
+    {
+        check(
+            &format!("linear {name} + bias"),
+            &[x.clone(), w.clone(), b.clone()],
+            |t| fused::linear(&t[0], &t[1], Some(&t[2])).unwrap(),
+            |t| candle_nn::Linear::new(t[1].clone(), Some(t[2].clone())).forward(&t[0]).unwrap(),
+        );
+        check(
+            &format!("linear {name}"),
+            &[x.clone(), w.clone()],
+            |t| fused::linear(&t[0], &t[1], None).unwrap(),
+            |t| candle_nn::Linear::new(t[1].clone(), None).forward(&t[0]).unwrap(),
+        );
+    }
+    // A non-contiguous input (a transposed view) gives the same numbers.
+    let xt = tensor(&[2, 8, 7], 36, 1.0).transpose(1, 2).unwrap();
+    let y = fused::linear(&xt, &w, Some(&b)).unwrap();
+    let r = candle_nn::Linear::new(w.clone(), Some(b.clone())).forward(&xt.contiguous().unwrap()).unwrap();
+    assert!(rel(&y, &r) <= 1e-6);
+}
+
+/// Grouped-query attention written out: K/V heads repeated to the query heads, primitive ops.
+fn attention_composed(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Tensor {
+    let (h, hkv) = (q.dim(1).unwrap(), k.dim(1).unwrap());
+    let idx: Vec<u32> = (0..h as u32).map(|i| i / (h / hkv) as u32).collect();
+    let idx = Tensor::from_vec(idx, h, &Device::Cpu).unwrap();
+    let (k, v) = (k.index_select(&idx, 1).unwrap(), v.index_select(&idx, 1).unwrap());
+    let mut s = (q.matmul(&k.t().unwrap()).unwrap() * scale).unwrap();
+    if let Some(m) = mask {
+        s = s.broadcast_add(m).unwrap();
+    }
+    candle_nn::ops::softmax(&s, D::Minus1).unwrap().matmul(&v).unwrap()
+}
+
+#[test]
+fn grouped_query_attention_matches_the_composition_and_finite_differences() {
+    // 4 query heads on 2 K/V heads, 3 queries, 5 keys; the mask hides keys per batch row and query.
+    let (q, k, v) = (tensor(&[2, 4, 3, 4], 41, 1.0), tensor(&[2, 2, 5, 4], 42, 1.0), tensor(&[2, 2, 5, 4], 43, 1.0));
+    let mut m = vec![0f32; 2 * 3 * 5];
+    for (i, slot) in m.iter_mut().enumerate() {
+        let (bi, t, s) = (i / 15, (i / 5) % 3, i % 5);
+        if s > t + 2 || (bi == 1 && s == 0) {
+            *slot = -1e30;
+        }
+    }
+    let mask = Tensor::from_vec(m, (2, 1, 3, 5), &Device::Cpu).unwrap();
+    let scale = 0.5;
+    check(
+        "attention_gqa masked",
+        &[q.clone(), k.clone(), v.clone()],
+        |t| fused::attention_gqa(&t[0], &t[1], &t[2], Some(&mask), scale).unwrap(),
+        |t| attention_composed(&t[0], &t[1], &t[2], Some(&mask), scale),
+    );
+    // No mask, one K/V head per query head (the vision tower); a mask shared by the batch.
+    let k4 = tensor(&[2, 4, 5, 4], 44, 1.0);
+    check(
+        "attention_gqa plain",
+        &[q.clone(), k4.clone(), k4.affine(0.5, 0.1).unwrap()],
+        |t| fused::attention_gqa(&t[0], &t[1], &t[2], None, scale).unwrap(),
+        |t| attention_composed(&t[0], &t[1], &t[2], None, scale),
+    );
+    let shared = mask.narrow(0, 1, 1).unwrap();
+    let a = fused::attention_gqa(&q, &k, &v, Some(&shared), scale).unwrap();
+    assert!(rel(&a, &attention_composed(&q, &k, &v, Some(&shared), scale)) <= 1e-5);
+    // The reference composition (the fallback) agrees, and a hidden key gets no gradient.
+    assert!(rel(&a, &reference::attention_gqa(&q, &k, &v, Some(&shared), scale).unwrap()) <= 1e-5);
+    let kv = Var::from_tensor(&k).unwrap();
+    let g = loss(&fused::attention_gqa(&q, kv.as_tensor(), &v, Some(&mask), scale).unwrap(), 5).backward().unwrap();
+    let dk4 = g.get(kv.as_tensor()).unwrap().i((1, .., 0, ..)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert!(dk4.len() == 8 && dk4.iter().all(|v| *v == 0.0), "batch row 1 hides key 0 from every query: {dk4:?}");
+    // Shapes that do not fit are errors naming them.
+    let e = fused::attention_gqa(&q, &tensor(&[2, 3, 5, 4], 45, 1.0), &tensor(&[2, 3, 5, 4], 46, 1.0), None, scale).unwrap_err();
+    assert!(e.to_string().contains("multiple"), "{e}");
 }
