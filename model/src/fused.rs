@@ -675,7 +675,7 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 
 // ---------------------------------------------------------------- attention
 
-/// `dst [m, n] = alpha * lhs [m, k] rhs [k, n]` (row-major dst) on one thread, with each operand's
+/// `dst [m, n] = alpha * lhs [m, k] rhs [k, n]` (row-major dst), with each operand's
 /// (row stride, column stride) so a transposed operand is read in place. Checks that every index
 /// the strides reach lies inside the slices before handing the pointers to gemm.
 #[allow(clippy::too_many_arguments)]
@@ -686,14 +686,34 @@ fn matmul_into(
     rhs: (&[f32], usize, usize),
     alpha: f32,
 ) -> Result<()> {
+    gemm_into((m, n, k), dst, lhs, rhs, alpha, false)
+}
+
+/// [`matmul_into`], adding to what `dst` holds when `accumulate` (`dst += alpha lhs rhs`). Uses
+/// candle's matmul thread count (1 unless `RAYON_NUM_THREADS` says otherwise).
+fn gemm_into(
+    (m, n, k): (usize, usize, usize),
+    dst: &mut [f32],
+    lhs: (&[f32], usize, usize),
+    rhs: (&[f32], usize, usize),
+    alpha: f32,
+    accumulate: bool,
+) -> Result<()> {
     let reach = |rows: usize, cols: usize, rs: usize, cs: usize| (rows - 1) * rs + (cols - 1) * cs + 1;
+    if dst.len() < m * n {
+        bail!("fused matmul: a {m}x{n} product does not fit its {}-element output", dst.len());
+    }
     if m == 0 || n == 0 || k == 0 {
-        dst[..m * n].iter_mut().for_each(|v| *v = 0.0);
+        if !accumulate {
+            dst[..m * n].iter_mut().for_each(|v| *v = 0.0);
+        }
         return Ok(());
     }
-    if dst.len() < m * n || lhs.0.len() < reach(m, k, lhs.1, lhs.2) || rhs.0.len() < reach(k, n, rhs.1, rhs.2) {
-        bail!("fused-attention: a {m}x{k} by {k}x{n} product does not fit its buffers");
+    if lhs.0.len() < reach(m, k, lhs.1, lhs.2) || rhs.0.len() < reach(k, n, rhs.1, rhs.2) {
+        bail!("fused matmul: a {m}x{k} by {k}x{n} product does not fit its inputs");
     }
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: the checks above keep every element gemm reads or writes inside the three slices
     // (dst is row-major m x n; lhs and rhs are read at row * rs + col * cs), and dst does not
     // alias the inputs (a `&mut` slice).
@@ -705,19 +725,19 @@ fn matmul_into(
             dst.as_mut_ptr(),
             1,
             n as isize,
-            false,
+            accumulate,
             lhs.0.as_ptr(),
             lhs.2 as isize,
             lhs.1 as isize,
             rhs.0.as_ptr(),
             rhs.2 as isize,
             rhs.1 as isize,
-            0.0,
+            1.0,
             alpha,
             false,
             false,
             false,
-            gemm::Parallelism::None,
+            parallelism,
         );
     }
     Ok(())
@@ -1205,12 +1225,145 @@ pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op3(&y.contiguous()?, &gate.contiguous()?, GatedResidual)
 }
 
-/// A linear layer `x W^T (+ b)` for x `[..., in]` and W `[out, in]` (the checkpoint's layout):
-/// one 2-D product over all leading dims (so W's gradient is one product too, not a per-batch
-/// product summed over the batch), then [`add_trailing`] for the bias.
+/// Rows and widths of a linear layer: x `[..., K]` (N rows), W `[O, K]`, bias `[O]`.
+fn linear_dims(x: &Layout, w: &Layout, b: Option<&Layout>, op: &str) -> Result<(usize, usize, usize)> {
+    let (&[o, k], Some(&kx)) = (w.dims(), x.dims().last()) else {
+        bail!("{op}: x {:?} must be [..., K] and W {:?} [O, K]", x.dims(), w.dims())
+    };
+    if kx != k || b.is_some_and(|b| b.dims() != [o]) {
+        bail!(
+            "{op}: x {:?}, W {:?}, bias {:?} do not fit x [..., K], W [O, K], bias [O]",
+            x.dims(),
+            w.dims(),
+            b.map(|b| b.dims())
+        );
+    }
+    Ok((x.shape().elem_count() / k.max(1), o, k))
+}
+
+/// A linear layer `x W^T (+ b)` as one node of candle's graph (it was 4-5: the reshapes to and
+/// from 2-D, the transpose, the product, the bias add; each with a gradient buffer to fill and
+/// add). Forward: the bias rows, then gemm adds `x W^T` onto them. Inputs (x, W) or (x, W, b).
+struct LinearOp;
+
+/// Backward of [`LinearOp`]: (x, W, g) -> `[dx = g W | dW = g^T x | db = column sums of g]`.
+struct LinearBwd {
+    bias: bool,
+}
+
+fn linear_fwd(x: &[f32], w: &[f32], b: Option<&[f32]>, (n, o, k): (usize, usize, usize)) -> Result<Vec<f32>> {
+    let mut y = vec![0f32; n * o];
+    if let Some(b) = b {
+        y.chunks_exact_mut(o.max(1)).for_each(|r| r.copy_from_slice(b));
+    }
+    // W [O, K] read as W^T [K, O]: row stride 1, column stride K.
+    gemm_into((n, o, k), &mut y, (x, k, 1), (w, 1, k), 1.0, b.is_some())?;
+    Ok(y)
+}
+
+fn linear_shape(x: &Layout, o: usize) -> Shape {
+    let mut d = x.dims().to_vec();
+    if let Some(last) = d.last_mut() {
+        *last = o;
+    }
+    Shape::from(d)
+}
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        "fused-linear"
+    }
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let op = "fused-linear";
+        let dims = linear_dims(l1, l2, None, op)?;
+        let y = linear_fwd(slice(s1, l1, op)?, slice(s2, l2, op)?, None, dims)?;
+        Ok((CpuStorage::F32(y), linear_shape(l1, dims.1)))
+    }
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, g: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let out = x.apply_op3_no_bwd(w, &g.contiguous()?, &LinearBwd { bias: false })?;
+        let nx = x.elem_count();
+        Ok((Some(out.narrow(0, 0, nx)?.reshape(x.shape())?), Some(out.narrow(0, nx, w.elem_count())?.reshape(w.shape())?)))
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "fused-linear-bias"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = "fused-linear-bias";
+        let dims = linear_dims(l1, l2, Some(l3), op)?;
+        let y = linear_fwd(slice(s1, l1, op)?, slice(s2, l2, op)?, Some(slice(s3, l3, op)?), dims)?;
+        Ok((CpuStorage::F32(y), linear_shape(l1, dims.1)))
+    }
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        unpack3(&x.apply_op3_no_bwd(w, &g.contiguous()?, &LinearBwd { bias: true })?, [x, w, b])
+    }
+}
+
+impl CustomOp3 for LinearBwd {
+    fn name(&self) -> &'static str {
+        "fused-linear-bwd"
+    }
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let op = self.name();
+        let (n, o, k) = linear_dims(l1, l2, None, op)?;
+        let (x, w, g) = (slice(s1, l1, op)?, slice(s2, l2, op)?, slice(s3, l3, op)?);
+        if g.len() != n * o {
+            bail!("{op}: output gradient {:?} for {n} rows of {o}", l3.dims());
+        }
+        let nb = if self.bias { o } else { 0 };
+        let mut out = vec![0f32; n * k + o * k + nb];
+        let (dx, rest) = out.split_at_mut(n * k);
+        let (dw, db) = rest.split_at_mut(o * k);
+        gemm_into((n, k, o), dx, (g, o, 1), (w, k, 1), 1.0, false)?;
+        // dW = g^T x: g [N, O] read transposed (row stride 1, column stride O).
+        gemm_into((o, k, n), dw, (g, 1, o), (x, k, 1), 1.0, false)?;
+        if self.bias && o > 0 {
+            db.copy_from_slice(&sum_chunks(g, o));
+        }
+        Ok((CpuStorage::F32(out), Shape::from(n * k + o * k + nb)))
+    }
+}
+
+/// A linear layer `x W^T (+ b)` for x `[..., in]` and W `[out, in]` (the checkpoint's layout),
+/// fused ([`LinearOp`]: one node, W's gradient one product over all rows); other dtypes and
+/// devices take one 2-D product and a broadcast bias add.
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     let dims = x.dims();
     let Some((&k, lead)) = dims.split_last() else { bail!("linear: the input is a scalar") };
+    let mut ts = vec![x, w];
+    ts.extend(b);
+    if fusable(&ts) && w.rank() == 2 {
+        let (x, w) = (x.contiguous()?, w.contiguous()?);
+        return match b {
+            Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp),
+            None => x.apply_op2(&w, LinearOp),
+        };
+    }
     let x2 = if dims.len() == 2 { x.clone() } else { x.contiguous()?.reshape((lead.iter().product::<usize>(), k))? };
     let y = x2.matmul(&w.t()?)?;
     let mut out_dims = lead.to_vec();

@@ -328,6 +328,9 @@ fn fused_linear_matches_candle_nn_linear_with_and_without_bias() {
             |t| candle_nn::Linear::new(t[1].clone(), None).forward(&t[0]).unwrap(),
         );
     }
+    // An input of the wrong width is an error naming the shapes.
+    let e = fused::linear(&tensor(&[2, 7], 37, 1.0), &w, Some(&b)).unwrap_err().to_string();
+    assert!(e.contains("[2, 7]") && e.contains("[6, 8]"), "{e}");
     // A non-contiguous input (a transposed view) gives the same numbers.
     let xt = tensor(&[2, 8, 7], 36, 1.0).transpose(1, 2).unwrap();
     let y = fused::linear(&xt, &w, Some(&b)).unwrap();
