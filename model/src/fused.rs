@@ -1375,6 +1375,89 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     }
 }
 
+// ---------------------------------------------------------------- head split and merge
+
+/// `[B, A1, A2, D]` -> `[B, A2, A1, D]` as one copy and one node: the head split
+/// `[B, T, H, Dh] -> [B, H, T, Dh]` after a projection and the merge back before the output
+/// projection (each was 3 nodes: reshape, transpose, copy). Its backward is the inverse swap.
+struct SwapMid {
+    a1: usize,
+    a2: usize,
+    d: usize,
+    out: Shape,
+}
+
+impl CustomOp1 for SwapMid {
+    fn name(&self) -> &'static str {
+        "fused-swap-heads"
+    }
+    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let src = slice(st, l, self.name())?;
+        let (a1, a2, d) = (self.a1, self.a2, self.d);
+        let block = a1 * a2 * d;
+        if block == 0 || src.len() % block != 0 || src.len() != self.out.elem_count() {
+            bail!("fused-swap-heads: {:?} is not [B, {a1}, {a2}, {d}] for {:?}", l.dims(), self.out.dims());
+        }
+        let mut out = vec![0f32; src.len()];
+        for (sb, ob) in src.chunks_exact(block).zip(out.chunks_exact_mut(block)) {
+            for i in 0..a1 {
+                for j in 0..a2 {
+                    let (si, oi) = ((i * a2 + j) * d, (j * a1 + i) * d);
+                    ob[oi..oi + d].copy_from_slice(&sb[si..si + d]);
+                }
+            }
+        }
+        Ok((CpuStorage::F32(out), self.out.clone()))
+    }
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        let inv = SwapMid { a1: self.a2, a2: self.a1, d: self.d, out: arg.shape().clone() };
+        Ok(Some(g.contiguous()?.apply_op1_no_bwd(&inv)?))
+    }
+}
+
+/// Counts a real copy at `site` (see [`copies`]) when the swap moves data (both axes > 1).
+fn count_swap(site: Option<&'static str>, a1: usize, a2: usize) {
+    if let Some(site) = site {
+        if a1 > 1 && a2 > 1 {
+            copies::count(site);
+        }
+    }
+}
+
+/// Projected tokens `[B, T, n * Dh]` -> heads `[B, n, T, Dh]` (contiguous), one node; the copy
+/// is counted at `site` when given.
+pub fn split_heads(x: &Tensor, n: usize, dh: usize, site: Option<&'static str>) -> Result<Tensor> {
+    let (b, t, w) = x.dims3()?;
+    if w != n * dh {
+        bail!("split_heads: width {w} is not {n} heads x {dh}");
+    }
+    if !fusable(&[x]) {
+        let v = x.reshape((b, t, n, dh))?.transpose(1, 2)?;
+        return match site {
+            Some(site) => copies::contiguous(&v, site),
+            None => v.contiguous(),
+        };
+    }
+    count_swap(site, t, n);
+    x.contiguous()?.apply_op1(SwapMid { a1: t, a2: n, d: dh, out: Shape::from((b, n, t, dh)) })
+}
+
+/// Heads `[B, H, T, Dh]` -> tokens `[B, T, H * Dh]` (contiguous), one node; the copy is counted
+/// at `site` when given.
+pub fn merge_heads(x: &Tensor, site: Option<&'static str>) -> Result<Tensor> {
+    let (b, h, t, dh) = x.dims4()?;
+    if !fusable(&[x]) {
+        let v = x.transpose(1, 2)?;
+        let v = match site {
+            Some(site) => copies::contiguous(&v, site)?,
+            None => v.contiguous()?,
+        };
+        return v.reshape((b, t, h * dh));
+    }
+    count_swap(site, h, t);
+    x.contiguous()?.apply_op1(SwapMid { a1: h, a2: t, d: dh, out: Shape::from((b, t, h * dh)) })
+}
+
 // ---------------------------------------------------------------- copies
 
 /// Contiguous copies at named sites of the attention (issue "CPU speed": no avoidable copies).
@@ -1397,9 +1480,14 @@ pub mod copies {
     /// `t.contiguous()`, counting a real copy under `site`.
     pub fn contiguous(t: &Tensor, site: &'static str) -> Result<Tensor> {
         if !t.is_contiguous() {
-            COUNTS.with(|c| *c.borrow_mut().entry(site).or_default() += 1);
+            count(site);
         }
         t.contiguous()
+    }
+
+    /// Counts one real copy at `site` (a fused op that copies, e.g. the head split).
+    pub fn count(site: &'static str) {
+        COUNTS.with(|c| *c.borrow_mut().entry(site).or_default() += 1);
     }
 
     /// Copies counted on this thread since the last [`reset`].

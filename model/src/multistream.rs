@@ -13,7 +13,6 @@
 //! passes the same prefix cache to all 10 Euler steps.
 
 use crate::config::GemmaConfig;
-use crate::fused::copies;
 use crate::nn::{gated_residual, linear, GeGlu, Linear, Norm, Rope};
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
@@ -277,12 +276,11 @@ impl MultiStream {
             }
             for (i, s) in inputs.iter().enumerate() {
                 let layer = &self.streams[s.stream].layers[l];
-                let t = lens[i];
                 let (y, gate) = layer.input_layernorm.forward(&xs[i], s.cond.as_ref())?;
                 let (cos, sin) = &ropes[i];
                 // [B, T, n * Dh] -> [B, n, T, Dh]: the one copy per projection a batched matmul needs.
                 let heads = |p: &Linear, n: usize| -> Result<Tensor> {
-                    copies::contiguous(&p.forward(&y)?.reshape((b, t, n, dh))?.transpose(1, 2)?, "attention.split_heads")
+                    crate::fused::split_heads(&p.forward(&y)?, n, dh, Some("attention.split_heads"))
                 };
                 let k = Rope::apply(&heads(&layer.k_proj, hkv)?, cos, sin)?;
                 ks.push(k);
@@ -306,11 +304,10 @@ impl MultiStream {
                     alive[i] = false;
                     continue;
                 };
-                let t = lens[i];
                 let layer = &self.streams[inputs[i].stream].layers[l];
                 // Grouped-query attention without repeating K/V (one fused node; K read in place).
-                let att = crate::fused::attention_gqa(&q, &k_all, &v_all, Some(&masks[i]), scale)?.transpose(1, 2)?;
-                let att = copies::contiguous(&att, "attention.merge_heads")?.reshape((b, t, h * dh))?;
+                let att = crate::fused::attention_gqa(&q, &k_all, &v_all, Some(&masks[i]), scale)?;
+                let att = crate::fused::merge_heads(&att, Some("attention.merge_heads"))?;
                 let Some((o_proj, post_norm, mlp)) = &layer.post else {
                     alive[i] = false;
                     continue;

@@ -114,14 +114,12 @@ impl VisionTower {
         let mut x = crate::fused::add_trailing(&x, &self.position_embedding)?;
         let heads = self.cfg.num_heads;
         let dh = w / heads;
-        let t = g * g;
         let scale = 1.0 / (dh as f64).sqrt();
         for l in &self.layers {
             let y = l.layer_norm1.forward(&x)?;
-            let split =
-                |lin: &Linear| -> Result<Tensor> { lin.forward(&y)?.reshape((n, t, heads, dh))?.transpose(1, 2)?.contiguous() };
+            let split = |lin: &Linear| -> Result<Tensor> { crate::fused::split_heads(&lin.forward(&y)?, heads, dh, None) };
             let (q, k, v) = (split(&l.q_proj)?, split(&l.k_proj)?, split(&l.v_proj)?);
-            let o = crate::fused::attention_gqa(&q, &k, &v, None, scale)?.transpose(1, 2)?.reshape((n, t, w))?;
+            let o = crate::fused::merge_heads(&crate::fused::attention_gqa(&q, &k, &v, None, scale)?, None)?;
             x = (x + l.out_proj.forward(&o)?)?;
             let y = l.layer_norm2.forward(&x)?;
             x = (x.clone() + l.fc2.forward(&gelu_tanh(&l.fc1.forward(&y)?)?)?)?;

@@ -391,3 +391,25 @@ fn grouped_query_attention_matches_the_composition_and_finite_differences() {
     let e = fused::attention_gqa(&q, &tensor(&[2, 3, 5, 4], 45, 1.0), &tensor(&[2, 3, 5, 4], 46, 1.0), None, scale).unwrap_err();
     assert!(e.to_string().contains("multiple"), "{e}");
 }
+
+#[test]
+fn head_split_and_merge_match_the_views_and_invert_each_other() {
+    let x = tensor(&[2, 3, 8], 51, 1.0); // [B, T, 2 heads x 4]
+    check(
+        "split_heads",
+        &[x.clone()],
+        |t| fused::split_heads(&t[0], 2, 4, None).unwrap(),
+        |t| t[0].reshape((2, 3, 2, 4)).unwrap().transpose(1, 2).unwrap().contiguous().unwrap(),
+    );
+    let h = tensor(&[2, 2, 3, 4], 52, 1.0); // [B, H, T, Dh]
+    check(
+        "merge_heads",
+        &[h.clone()],
+        |t| fused::merge_heads(&t[0], None).unwrap(),
+        |t| t[0].transpose(1, 2).unwrap().contiguous().unwrap().reshape((2, 3, 8)).unwrap(),
+    );
+    let back = fused::merge_heads(&fused::split_heads(&x, 2, 4, None).unwrap(), None).unwrap();
+    assert_eq!(rel(&back, &x), 0.0);
+    let e = fused::split_heads(&x, 3, 4, None).unwrap_err().to_string();
+    assert!(e.contains("width 8 is not 3 heads x 4"), "{e}");
+}
