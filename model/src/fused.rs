@@ -480,6 +480,28 @@ impl MaskRows {
     }
 }
 
+/// Below this, `exp` is under f32's smallest normal number (1.2e-38) and the probability is taken
+/// as 0: glibc's `expf` handles underflow on a slow path that also sets `errno` (with the -1e30 of
+/// masked keys, 6% of a training step under `perf`), and a term below 1e-38 does not change a sum
+/// that is at least 1.
+const EXP_FLOOR: f32 = -87.0;
+
+/// `row = softmax(row)` in place (max-subtracted).
+#[inline]
+fn softmax_in_place(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0f32;
+    for y in row.iter_mut() {
+        let z = *y - max;
+        // NaN fails the comparison and goes through exp to the output, as in the composition.
+        *y = if z < EXP_FLOOR { 0.0 } else { z.exp() };
+        sum += *y;
+    }
+    // A fully masked row (all -inf) gives NaN, as the composition does (0/0).
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|y| *y *= inv);
+}
+
 fn softmax_rows(x: &[f32], mask: Option<(&[f32], &MaskRows)>, d: usize) -> Vec<f32> {
     let mut out = vec![0f32; x.len()];
     for (r, (xr, yr)) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)).enumerate() {
@@ -491,15 +513,7 @@ fn softmax_rows(x: &[f32], mask: Option<(&[f32], &MaskRows)>, d: usize) -> Vec<f
             }
             None => yr.copy_from_slice(xr),
         }
-        let max = yr.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for y in yr.iter_mut() {
-            *y = (*y - max).exp();
-            sum += *y;
-        }
-        // A fully masked row (all -inf) gives NaN, as the composition does (0/0).
-        let inv = 1.0 / sum;
-        yr.iter_mut().for_each(|y| *y *= inv);
+        softmax_in_place(yr);
     }
     out
 }
@@ -799,14 +813,7 @@ impl AttDims {
                 let mrow = &m[(bi * self.mask_batch + r % self.t) * s..][..s];
                 row.iter_mut().zip(mrow).for_each(|(x, m)| *x += m);
             }
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0f32;
-            for x in row.iter_mut() {
-                *x = (*x - max).exp();
-                sum += *x;
-            }
-            let inv = 1.0 / sum;
-            row.iter_mut().for_each(|x| *x *= inv);
+            softmax_in_place(row);
         }
         Ok(())
     }
@@ -833,18 +840,23 @@ fn unpack3(packed: &Tensor, like: [&Tensor; 3]) -> Result<(Option<Tensor>, Optio
 
 /// The attention core `softmax(scale q k^T + mask) v` of grouped-query attention as one node of
 /// candle's graph (it was 8: scale, 4 reshapes, 2 products, softmax, each with a gradient buffer
-/// to zero-fill and add in the backward pass). The mask is a constant held by the op.
+/// to zero-fill and add in the backward pass). The mask is a constant held by the op, and so are
+/// the probabilities of the last forward, for the backward pass (the composition kept them too,
+/// as the softmax output; the op is dropped with the graph, at once when nothing needs gradients).
 struct Attention {
     scale: f32,
     mask: Option<Tensor>,
+    saved: std::sync::Mutex<Option<Vec<f32>>>,
 }
 
-/// Backward of [`Attention`]: (k, v, dO) with q held -> `[dq | dk | dv]`; the probabilities are
-/// recomputed per group (cheaper here than keeping them: S <= a few hundred keys).
+/// Backward of [`Attention`]: (k, v, dO) with q held -> `[dq | dk | dv]`, from the forward's
+/// probabilities `p` (`[B, Hkv, rows, S]`), or recomputed per group if they are gone (a second
+/// backward over the same graph).
 struct AttentionBwd {
     scale: f32,
     mask: Option<Tensor>,
     q: Tensor,
+    p: Option<Vec<f32>>,
 }
 
 impl CustomOp3 for Attention {
@@ -870,14 +882,18 @@ impl CustomOp3 for Attention {
         };
         let (rows, s, dh) = (d.rows(), d.s, d.dh);
         let mut out = vec![0f32; q.len()];
-        let mut p = vec![0f32; rows * s];
+        let mut p_all = vec![0f32; d.b * d.hkv * rows * s];
         for bi in 0..d.b {
             for g in 0..d.hkv {
-                d.probabilities(&mut p, q, k, mask, self.scale, bi, g)?;
+                let p = &mut p_all[(bi * d.hkv + g) * rows * s..][..rows * s];
+                d.probabilities(p, q, k, mask, self.scale, bi, g)?;
                 let vg = &v[(bi * d.hkv + g) * s * dh..][..s * dh];
                 let og = &mut out[(bi * d.hkv + g) * rows * dh..][..rows * dh];
-                matmul_into((rows, dh, s), og, (&p, s, 1), (vg, dh, 1), 1.0)?;
+                matmul_into((rows, dh, s), og, (p, s, 1), (vg, dh, 1), 1.0)?;
             }
+        }
+        if let Ok(mut saved) = self.saved.lock() {
+            *saved = Some(p_all);
         }
         Ok((CpuStorage::F32(out), l1.shape().clone()))
     }
@@ -889,7 +905,8 @@ impl CustomOp3 for Attention {
         _res: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let bwd = AttentionBwd { scale: self.scale, mask: self.mask.clone(), q: q.clone() };
+        let p = self.saved.lock().ok().and_then(|mut s| s.take());
+        let bwd = AttentionBwd { scale: self.scale, mask: self.mask.clone(), q: q.clone(), p };
         unpack3(&k.apply_op3_no_bwd(v, &g.contiguous()?, &bwd)?, [q, k, v])
     }
 }
@@ -925,14 +942,24 @@ impl CustomOp3 for AttentionBwd {
         let mut out = vec![0f32; nq + 2 * nk];
         let (dq, rest) = out.split_at_mut(nq);
         let (dk, dv) = rest.split_at_mut(nk);
-        let (mut p, mut dp) = (vec![0f32; rows * s], vec![0f32; rows * s]);
+        let (mut p_buf, mut dp) = (Vec::new(), vec![0f32; rows * s]);
+        let kept = |all: &Vec<f32>| all.len() == d.b * d.hkv * rows * s;
+        if !self.p.as_ref().is_some_and(kept) {
+            p_buf = vec![0f32; rows * s];
+        }
         for bi in 0..d.b {
             for g in 0..d.hkv {
                 let (qo, ko) = ((bi * d.hkv + g) * rows * dh, (bi * d.hkv + g) * s * dh);
                 let (qg, kg, vg, gog) = (&q[qo..][..rows * dh], &k[ko..][..s * dh], &v[ko..][..s * dh], &go[qo..][..rows * dh]);
-                d.probabilities(&mut p, q, k, mask, self.scale, bi, g)?;
+                let p: &[f32] = match &self.p {
+                    Some(all) if kept(all) => &all[(bi * d.hkv + g) * rows * s..][..rows * s],
+                    _ => {
+                        d.probabilities(&mut p_buf, q, k, mask, self.scale, bi, g)?;
+                        &p_buf
+                    }
+                };
                 // dV = P^T dO (P [rows, S] read transposed)
-                matmul_into((s, dh, rows), &mut dv[ko..][..s * dh], (&p, 1, s), (gog, dh, 1), 1.0)?;
+                matmul_into((s, dh, rows), &mut dv[ko..][..s * dh], (p, 1, s), (gog, dh, 1), 1.0)?;
                 // dP = dO V^T, then dS = P (dP - sum(dP P)) per row
                 matmul_into((rows, s, dh), &mut dp, (gog, dh, 1), (vg, 1, dh), 1.0)?;
                 for (pr, dr) in p.chunks_exact(s).zip(dp.chunks_exact_mut(s)) {
@@ -951,7 +978,7 @@ impl CustomOp3 for AttentionBwd {
 /// Grouped-query attention `softmax(scale q k^T + mask) v` for q `[B, H, T, Dh]`, k and v
 /// `[B, Hkv, S, Dh]` (each K/V head serves `H / Hkv` consecutive query heads, no repeat) and an
 /// additive mask `[B or 1, 1, T, S]` (a constant: no gradient) -> `[B, H, T, Dh]`. Fused: one
-/// pass per K/V group forward, the probabilities recomputed in the backward pass; otherwise
+/// pass per K/V group forward, the probabilities kept for the backward pass; otherwise
 /// [`reference::attention_gqa`].
 pub fn attention_gqa(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, scale: f64) -> Result<Tensor> {
     let mut ts = vec![q, k, v];
@@ -961,7 +988,7 @@ pub fn attention_gqa(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, 
         return reference::attention_gqa(q, k, v, mask, scale);
     }
     let mask = mask.map(|m| copies::contiguous(m, "attention.mask")).transpose()?;
-    let op = Attention { scale: scale as f32, mask };
+    let op = Attention { scale: scale as f32, mask, saved: std::sync::Mutex::new(None) };
     q.contiguous()?.apply_op3(&k.contiguous()?, &v.contiguous()?, op)
 }
 

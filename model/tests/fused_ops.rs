@@ -387,6 +387,12 @@ fn grouped_query_attention_matches_the_composition_and_finite_differences() {
     let g = loss(&fused::attention_gqa(&q, kv.as_tensor(), &v, Some(&mask), scale).unwrap(), 5).backward().unwrap();
     let dk4 = g.get(kv.as_tensor()).unwrap().i((1, .., 0, ..)).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
     assert!(dk4.len() == 8 && dk4.iter().all(|v| *v == 0.0), "batch row 1 hides key 0 from every query: {dk4:?}");
+    // A second backward over the same graph (the kept probabilities are gone: recomputed) gives
+    // the same gradients.
+    let qv = Var::from_tensor(&q).unwrap();
+    let l = loss(&fused::attention_gqa(qv.as_tensor(), &k, &v, Some(&mask), scale).unwrap(), 6);
+    let (g1, g2) = (l.backward().unwrap(), l.backward().unwrap());
+    assert_eq!(rel(g1.get(qv.as_tensor()).unwrap(), g2.get(qv.as_tensor()).unwrap()), 0.0);
     // Shapes that do not fit are errors naming them.
     let e = fused::attention_gqa(&q, &tensor(&[2, 3, 5, 4], 45, 1.0), &tensor(&[2, 3, 5, 4], 46, 1.0), None, scale).unwrap_err();
     assert!(e.to_string().contains("multiple"), "{e}");
