@@ -5,12 +5,12 @@
 # flow-denoiser <- action-prior -> chunk-broker -> safety-envelope -> sim)
 # and print the success table per task (also written as JSON).
 #
-#   CKPT      run directory to evaluate (default: the shipped checkpoints/unimpa-mw100-priv, UniMPA's
-#             model trained on 100 demonstrations per task with the privileged head; the full
-#             stage-2 run is checkpoints/unimpa-small-pix)
+#   CKPT      run directory to evaluate (default: the shipped checkpoints/unimpa-mw100-dart, UniMPA's
+#             model trained on 100 demonstrations per task (DART-style reach demonstrations) with
+#             the privileged head; the full stage-2 run is checkpoints/unimpa-small-pix)
 #   EPISODES  episodes per task (default 10), SEED (default 1: held-out starts)
 #   BASELINE=1  the pi0.5-style baseline instead (graphs/deploy/metaworld-baseline.yml,
-#             checkpoints/small-mw100-priv, the same data and head)
+#             checkpoints/small-mw100-dart, the same data and head)
 #   TRAIN=1   (baseline) first record the demonstrations (data/demo) and train
 #             `small` into runs/small (~55 min on 2 cores), then evaluate that run
 set -euo pipefail
@@ -21,11 +21,11 @@ bash scripts/setup.sh
 U=./target/debug/unimpa
 GRAPH=graphs/deploy/metaworld.yml
 NAME=unimpa
-DEFAULT_CKPT=checkpoints/unimpa-mw100-priv
+DEFAULT_CKPT=checkpoints/unimpa-mw100-dart
 if [ "${BASELINE:-0}" = 1 ] || [ "${TRAIN:-0}" = 1 ]; then
   GRAPH=graphs/deploy/metaworld-baseline.yml
   NAME=baseline
-  DEFAULT_CKPT=checkpoints/small-mw100-priv
+  DEFAULT_CKPT=checkpoints/small-mw100-dart
 fi
 CKPT="${CKPT:-$DEFAULT_CKPT}"
 if [ "${TRAIN:-0}" = 1 ]; then

@@ -168,26 +168,55 @@ fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
 /// prior, so the denoiser keeps the plain source there).
 #[test]
 fn shipped_unimpa_privileged_checkpoint_loads_and_matches_the_documented_command() {
-    let dir = root().join("checkpoints/unimpa-mw100-priv");
-    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let documented = documented_config(
-        "unimpa-small.yml",
-        &[
-            "train.snapshot_every=2500",
-            "stage2.bank=data/mw100/features/bank-memory-small.umb",
-            "stage2.prior=null",
-            "stage2.lambda_p=0.0",
-            "stage2.lambda_lat=0.0",
-            "train.ema=0.999",
-            "train.steps=15000",
-            "data.privileged.dims=[4,5,6,36,37,38]",
-        ],
+    shipped_unimpa_head_run(
+        "unimpa-mw100-priv",
+        &["train.snapshot_every=2500", "stage2.bank=data/mw100/features/bank-memory-small.umb"],
     );
-    assert_eq!(run.cfg, documented, "checkpoints/unimpa-mw100-priv was not trained with the documented command");
+}
+
+/// The committed `checkpoints/unimpa-mw100-dart` (the main job's default): the same UniMPA
+/// recipe trained on `data/mw100-dart` (DART-style reach demonstrations) by
+/// `scripts/train_seeds.sh` (which sets train.seed), with that dataset's stage-1 bank.
+#[test]
+fn shipped_unimpa_dart_checkpoint_loads_and_matches_the_documented_command() {
+    let dir = shipped_unimpa_head_run(
+        "unimpa-mw100-dart",
+        &["train.seed=0", "stage2.bank=data/mw100-dart/features/bank-memory-small.umb"],
+    );
+    assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
+}
+
+/// A shipped UniMPA run of the head-only recipe (configs/train/unimpa-small.yml with L_lat, the
+/// pixel head and the prior off, EMA, 15000 steps, the head on the object's and the goal's
+/// positions; `sets` are the run's own overrides, given first): config, step, weights, learning.
+fn shipped_unimpa_head_run(name: &str, sets: &[&str]) -> std::path::PathBuf {
+    let dir = root().join("checkpoints").join(name);
+    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
+    let recipe = [
+        "stage2.prior=null",
+        "stage2.lambda_p=0.0",
+        "stage2.lambda_lat=0.0",
+        "train.ema=0.999",
+        "train.steps=15000",
+        "data.privileged.dims=[4,5,6,36,37,38]",
+    ];
+    let all: Vec<&str> = sets.iter().chain(&recipe).copied().collect();
+    assert_eq!(
+        run.cfg,
+        documented_config("unimpa-small.yml", &all),
+        "checkpoints/{name} was not trained with the documented command"
+    );
     assert!(run.cfg.model.world.is_some(), "UniMPA's model has a World Expert");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
     privileged_run_learned(&dir, 15000);
+    dir
+}
+
+/// The number of training frames a run's stats.json counted.
+fn trained_frames(dir: &std::path::Path) -> Option<f64> {
+    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("stats.json")).ok()?).ok()?;
+    stats["observation.state"]["count"][0].as_f64()
 }
 
 /// `configs/train/<file>` with the `--set` overrides a documented command passes.
@@ -231,6 +260,5 @@ fn shipped_dart_checkpoint_loads_and_matches_the_documented_command() {
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
     privileged_run_learned(&dir, 15000);
     // Trained on the DART dataset: 496 episodes (reach kept 96 of 100), 34,950 frames.
-    let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("stats.json")).unwrap()).unwrap();
-    assert_eq!(stats["observation.state"]["count"][0].as_f64(), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
+    assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
 }

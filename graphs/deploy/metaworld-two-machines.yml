@@ -47,7 +47,7 @@ nodes:
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
       IMAGE_SIZE: 128
 
   - id: world-expert
@@ -58,7 +58,7 @@ nodes:
     outputs: [world]
     shared_memory_pool_size: 32MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
 
   - id: action-prior
     deploy: {machine: policy}
@@ -100,7 +100,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
       CHUNK: 10
       NOISE_SEED: 0
       WORLD: input
@@ -119,7 +119,7 @@ nodes:
       CHUNK: 10
       REPLAN_STEPS: 5
       NORM: mean_std
-      STATS: ../../checkpoints/unimpa-mw100-priv/stats.json
+      STATS: ../../checkpoints/unimpa-mw100-dart/stats.json
 
   # The last stage before the robot: limits, holds on non-finite input, clamp events
   # (operators/safety-envelope). The sim waits for every action, so no watchdog here;

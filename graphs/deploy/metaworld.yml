@@ -9,9 +9,10 @@
 #   bank ...`, docs/memory-bank.md): --set GROW=1 --set BANK=<a copy of it>. The default BANK is the
 #   shipped deployment bank (`unimpa memory deploy-bank`: the same entries without the visual side).
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
-# The default CHECKPOINT is checkpoints/unimpa-mw100-priv (UniMPA's model trained with the action loss and
-# the privileged head, 82.8% on seed 1; trained without a prior, so the denoiser keeps the plain source
-# and ignores PRIOR: bias); the full stage-2 run (L_lat, L_pix, prior) is checkpoints/unimpa-small-pix.
+# The default CHECKPOINT is checkpoints/unimpa-mw100-dart (UniMPA's model trained with the action loss and
+# the privileged head on data/mw100-dart, 86.0% on seed 1; trained without a prior, so the denoiser keeps
+# the plain source and ignores PRIOR: bias); the full stage-2 run (L_lat, L_pix, prior) is
+# checkpoints/unimpa-small-pix.
 # Differs from metaworld-baseline.yml only by the world-expert, action-prior and memory-writer
 # nodes and the denoiser's WORLD/PRIOR/LAMBDA_P.
 nodes:
@@ -46,7 +47,7 @@ nodes:
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
       IMAGE_SIZE: 128
 
   - id: world-expert
@@ -56,7 +57,7 @@ nodes:
     outputs: [world]
     shared_memory_pool_size: 32MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
 
   - id: action-prior
     path: ../../target/debug/action-prior
@@ -95,7 +96,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-priv
+      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
       CHUNK: 10
       NOISE_SEED: 0
       WORLD: input
@@ -114,7 +115,7 @@ nodes:
       REPLAN_STEPS: 5
       ENSEMBLE: 0          # ACT temporal ensembling weight m (0 = off: execute the newest chunk)
       NORM: mean_std
-      STATS: ../../checkpoints/unimpa-mw100-priv/stats.json
+      STATS: ../../checkpoints/unimpa-mw100-dart/stats.json
 
   # The last stage before the robot: limits, holds on non-finite input, clamp events
   # (operators/safety-envelope). The sim waits for every action, so no watchdog here;
