@@ -7,9 +7,9 @@ use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 /// A linear layer `x W^T + b` whose weight keeps the checkpoint's `[out, in]` layout (keys
-/// `weight`, `bias`, as candle_nn's), run as one 2-D product over all leading dims and a fused
-/// bias add ([`crate::fused::linear`]): candle_nn's `Linear` adds the bias with `broadcast_add`,
-/// whose gradient candle sums with its slow strided reduction.
+/// `weight`, `bias`, as candle_nn's), run as one fused node with a hand-written backward
+/// ([`crate::fused::linear`]): candle_nn's `Linear` is 4-5 nodes and adds the bias with
+/// `broadcast_add`, whose gradient candle sums with its slow strided reduction.
 #[derive(Debug, Clone)]
 pub struct Linear {
     weight: Tensor,
