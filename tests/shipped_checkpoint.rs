@@ -148,16 +148,36 @@ fn shipped_unimpa_pix_checkpoint_loads_and_matches_the_documented_config() {
 /// locate them (RMSE under 1 cm at the end, from ~9 cm) while the loss fell.
 #[test]
 fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
-    let dir = root().join("checkpoints/small-mw100-priv");
+    shipped_head_run("small-mw100-priv", "small-recipe.yml", &["train.snapshot_every=5000"], &BASELINE_HEAD_RECIPE);
+}
+
+/// The `--set`s of the baseline's privileged-head recipe (small-recipe.yml): no shift, 15000
+/// steps, the head on the object's and the goal's positions.
+const BASELINE_HEAD_RECIPE: [&str; 3] = ["data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"];
+
+/// The `--set`s of UniMPA's head-only recipe (unimpa-small.yml): L_lat, the pixel head and the
+/// prior off, EMA, 15000 steps, the same head.
+const UNIMPA_HEAD_RECIPE: [&str; 6] = [
+    "stage2.prior=null",
+    "stage2.lambda_p=0.0",
+    "stage2.lambda_lat=0.0",
+    "train.ema=0.999",
+    "train.steps=15000",
+    "data.privileged.dims=[4,5,6,36,37,38]",
+];
+
+/// A shipped privileged-head run of `config` trained with `own` (the run's own overrides) and
+/// then `recipe`: the documented config, its last step 15000 with the 6-value head, the weight
+/// average for inference, and a head and loss that learned. Returns the run's directory and config.
+fn shipped_head_run(name: &str, config: &str, own: &[&str], recipe: &[&str]) -> (std::path::PathBuf, TrainConfig) {
+    let dir = root().join("checkpoints").join(name);
     let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let documented = documented_config(
-        "small-recipe.yml",
-        &["train.snapshot_every=5000", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"],
-    );
-    assert_eq!(run.cfg, documented, "checkpoints/small-mw100-priv was not trained with the documented command");
+    let sets: Vec<&str> = own.iter().chain(recipe).copied().collect();
+    assert_eq!(run.cfg, documented_config(config, &sets), "checkpoints/{name} was not trained with the documented command");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
     privileged_run_learned(&dir, 15000);
+    (dir, run.cfg)
 }
 
 /// The committed `checkpoints/unimpa-mw100-priv`: UniMPA's model (the World Expert's tokens
@@ -168,10 +188,9 @@ fn shipped_privileged_checkpoint_loads_and_matches_the_documented_command() {
 /// prior, so the denoiser keeps the plain source there).
 #[test]
 fn shipped_unimpa_privileged_checkpoint_loads_and_matches_the_documented_command() {
-    shipped_unimpa_head_run(
-        "unimpa-mw100-priv",
-        &["train.snapshot_every=2500", "stage2.bank=data/mw100/features/bank-memory-small.umb"],
-    );
+    let own = ["train.snapshot_every=2500", "stage2.bank=data/mw100/features/bank-memory-small.umb"];
+    let (_, cfg) = shipped_head_run("unimpa-mw100-priv", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE);
+    assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
 }
 
 /// The committed `checkpoints/unimpa-mw100-dart` (the main job's default): the same UniMPA
@@ -179,38 +198,10 @@ fn shipped_unimpa_privileged_checkpoint_loads_and_matches_the_documented_command
 /// `scripts/train_seeds.sh` (which sets train.seed), with that dataset's stage-1 bank.
 #[test]
 fn shipped_unimpa_dart_checkpoint_loads_and_matches_the_documented_command() {
-    let dir = shipped_unimpa_head_run(
-        "unimpa-mw100-dart",
-        &["train.seed=0", "stage2.bank=data/mw100-dart/features/bank-memory-small.umb"],
-    );
+    let own = ["train.seed=0", "stage2.bank=data/mw100-dart/features/bank-memory-small.umb"];
+    let (dir, cfg) = shipped_head_run("unimpa-mw100-dart", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE);
+    assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
     assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
-}
-
-/// A shipped UniMPA run of the head-only recipe (configs/train/unimpa-small.yml with L_lat, the
-/// pixel head and the prior off, EMA, 15000 steps, the head on the object's and the goal's
-/// positions; `sets` are the run's own overrides, given first): config, step, weights, learning.
-fn shipped_unimpa_head_run(name: &str, sets: &[&str]) -> std::path::PathBuf {
-    let dir = root().join("checkpoints").join(name);
-    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let recipe = [
-        "stage2.prior=null",
-        "stage2.lambda_p=0.0",
-        "stage2.lambda_lat=0.0",
-        "train.ema=0.999",
-        "train.steps=15000",
-        "data.privileged.dims=[4,5,6,36,37,38]",
-    ];
-    let all: Vec<&str> = sets.iter().chain(&recipe).copied().collect();
-    assert_eq!(
-        run.cfg,
-        documented_config("unimpa-small.yml", &all),
-        "checkpoints/{name} was not trained with the documented command"
-    );
-    assert!(run.cfg.model.world.is_some(), "UniMPA's model has a World Expert");
-    assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
-    assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
-    privileged_run_learned(&dir, 15000);
-    dir
 }
 
 /// The number of training frames a run's stats.json counted.
@@ -249,16 +240,7 @@ fn privileged_run_learned(dir: &std::path::Path, steps: usize) {
 /// --action-noise-tasks reach`), by `scripts/train_seeds.sh` (which sets train.seed).
 #[test]
 fn shipped_dart_checkpoint_loads_and_matches_the_documented_command() {
-    let dir = root().join("checkpoints/small-mw100-dart");
-    let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let documented = documented_config(
-        "small-recipe.yml",
-        &["train.seed=0", "data.augment.shift=0", "train.steps=15000", "data.privileged.dims=[4,5,6,36,37,38]"],
-    );
-    assert_eq!(run.cfg, documented, "checkpoints/small-mw100-dart was not trained with the documented command");
-    assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
-    assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
-    privileged_run_learned(&dir, 15000);
+    let (dir, _) = shipped_head_run("small-mw100-dart", "small-recipe.yml", &["train.seed=0"], &BASELINE_HEAD_RECIPE);
     // Trained on the DART dataset: 496 episodes (reach kept 96 of 100), 34,950 frames.
     assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
 }
