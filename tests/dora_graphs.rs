@@ -365,6 +365,32 @@ fn tiny_train_resume_and_one_closed_loop_episode() {
     let steps = v["episodes"][0]["steps"].as_u64().unwrap();
     assert!((1..=25).contains(&steps), "{v}");
     assert!(v["average_success"].as_f64().unwrap() >= 0.0);
+
+    // A message lost between two nodes (seen once in CI, docs/reliability.md) must not stall
+    // the lockstep loop: a link that drops the first plan's prefix sits between vlm-prefix and
+    // the denoiser; the broker asks again after REASK_MS and the episode runs its 25 steps.
+    let r = format!("{}/", root().display());
+    let dropped = w.join("dropped.txt");
+    let text = std::fs::read_to_string(&graph).unwrap().replace("../../", &r);
+    let wired = "      prefix: vlm-prefix/prefix\n    outputs: [action_chunk]";
+    assert!(text.contains(wired), "the denoiser's prefix input moved in {}", graph.display());
+    let lossy = text.replacen(wired, "      prefix: lossy/output\n    outputs: [action_chunk]", 1)
+        + &format!(
+            "\n  - id: lossy\n    path: {r}tests/nodes/lossy_link.py\n    inputs:\n      input: vlm-prefix/prefix\n    \
+             outputs: [output]\n    env:\n      STEP: 0\n      DROPPED: {}\n",
+            dropped.display()
+        );
+    let lossy_graph = w.join("lossy.yml");
+    std::fs::write(&lossy_graph, lossy).unwrap();
+    let json = w.join("eval-lossy.json");
+    unimpa(
+        &["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "25", "--set", "REASK_MS=500", "--graph"],
+        &[&lossy_graph, Path::new("--checkpoint"), &a, Path::new("--json"), &json],
+    );
+    assert_eq!(std::fs::read_to_string(&dropped).unwrap().lines().count(), 1, "the link dropped one prefix");
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(v["tasks"]["reach"]["episodes"], 1, "{v}");
+    assert_eq!(v["episodes"][0]["steps"].as_u64(), Some(steps), "the same episode as without the loss: {v}");
 }
 
 #[test]

@@ -44,10 +44,12 @@ nodes:
       action_chunk: action-prior/action_chunk
       state: sim/state
       episode: sim/episode
+      tick: dora/timer/millis/500   # checks for a plan left open longer than REASK_MS
     outputs: [action, plan_request]
     env:
       CHUNK: 10
       REPLAN_STEPS: 5
+      REASK_MS: 3000       # ask again for a chunk that has not come in 3 s (a lost message)
       NORM: mean_std
       STATS: ../../data/demo/meta/stats.json
 

@@ -62,10 +62,12 @@ nodes:
       action_chunk: flow-denoiser/action_chunk
       state: sim/obs_full
       episode: sim/episode
+      tick: dora/timer/millis/500   # checks for a plan left open longer than REASK_MS
     outputs: [action, plan_request]
     env:
       CHUNK: 10
       REPLAN_STEPS: 5
+      REASK_MS: 3000       # ask again for a chunk that has not come in 3 s (a lost message)
       ENSEMBLE: 0          # ACT temporal ensembling weight m (0 = off: execute the newest chunk)
       STATE_DIM: 39
       NORM: mean_std

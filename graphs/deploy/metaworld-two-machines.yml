@@ -114,10 +114,12 @@ nodes:
       action_chunk: flow-denoiser/action_chunk
       state: sim/state
       episode: sim/episode
+      tick: dora/timer/millis/500   # checks for a plan left open longer than REASK_MS
     outputs: [action, plan_request]
     env:
       CHUNK: 10
       REPLAN_STEPS: 5
+      REASK_MS: 3000       # ask again for a chunk that has not come in 3 s (a lost message)
       NORM: mean_std
       STATS: ../../checkpoints/unimpa-mw100-dart/stats.json
 

@@ -88,8 +88,9 @@ nodes:
       action_chunk: flow-denoiser/action_chunk
       state: sync/state
       episode: sync/episode
+      tick: dora/timer/millis/500   # checks for a plan left open longer than REASK_MS
     outputs: [action, plan_request, fault]
-    env: {CHUNK: 10, REPLAN_STEPS: 5, NORM: mean_std, STATS: ../../checkpoints/unimpa-small-pix/stats.json}
+    env: {CHUNK: 10, REASK_MS: 3000, REPLAN_STEPS: 5, NORM: mean_std, STATS: ../../checkpoints/unimpa-small-pix/stats.json}
 
   - id: safety
     path: ../../target/debug/safety-envelope

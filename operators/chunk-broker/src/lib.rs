@@ -10,6 +10,12 @@
 //! every stored chunk that covers it, weights `exp(-m * age)` with age 0 for
 //! the oldest chunk (ACT's temporal ensembling).
 //!
+//! A plan whose chunk never comes (a message lost between two nodes, seen
+//! once in CI: docs/reliability.md) would stall a lockstep loop. With a timer
+//! on `tick` and `REASK_MS` > 0, a request left open longer than `REASK_MS`
+//! is sent again (counted in `reasked`); a second answer to the same step, or
+//! one older than the newest chunk, is dropped as stale.
+//!
 //! Actions are un-normalised with the dataset statistics (`STATS`: a
 //! LeRobot dataset dir or its `meta/stats.json`; `NORM`: `mean_std`,
 //! `quantile` or `identity`), clipped to `[ACTION_LOW, ACTION_HIGH]`, and a
@@ -18,6 +24,7 @@
 use anyhow::{bail, Context};
 use std::collections::VecDeque;
 use std::path::Path;
+use std::time::{Duration, Instant};
 use unimpa_datasets::{FeatureStats, NormMode, Normalizer};
 use unimpa_msg::meta::{carry_ids, get_int, get_str};
 use unimpa_msg::node::env_parse;
@@ -30,7 +37,23 @@ pub struct PlanCounts {
     pub chunks: usize,
     pub answered: usize,
     pub reasked: usize,
+    /// Of `reasked`: requests sent again because no chunk came within `REASK_MS`.
+    pub timed_out: usize,
     pub dropped: usize,
+    /// Chunks for a step already planned (the late first answer to a request
+    /// asked again on the timer) or older than the newest chunk: dropped.
+    pub stale: usize,
+}
+
+/// The tick waiting for a chunk.
+#[derive(Debug, Clone)]
+struct Pending {
+    episode: i64,
+    step: i64,
+    /// The tick's metadata (the action that answers it carries its ids).
+    tick: MetadataParameters,
+    /// When the request for it was last sent.
+    asked: Instant,
 }
 
 /// One received chunk: the step it starts at and its [K, D] actions (un-normalised).
@@ -50,8 +73,9 @@ pub struct ChunkBroker {
     high: f32,
     episode: Option<i64>,
     chunks: VecDeque<Chunk>,
-    /// The tick waiting for a chunk: (episode, step, the tick's metadata).
-    pending: Option<(i64, i64, MetadataParameters)>,
+    pending: Option<Pending>,
+    /// `REASK_MS`: ask again for a plan open this long (None = never).
+    reask_after: Option<Duration>,
     last_safe: Vec<f32>,
     pub sent: usize,
     pub held: usize,
@@ -136,15 +160,41 @@ impl ChunkBroker {
                 return self.send_action(a, tick, out);
             }
         }
-        if let Some((pe, pt, _)) = &self.pending {
-            tracing::warn!(episode = pe, step = pt, "tick {t} arrived while step {pt} still waits for a chunk");
+        if let Some(p) = &self.pending {
+            tracing::warn!(episode = p.episode, step = p.step, "tick {t} arrived while step {} still waits for a chunk", p.step);
         }
+        let now = Instant::now();
+        self.pending = Some(Pending { episode: e, step: t, tick: tick.clone(), asked: now });
+        self.ask(now, out)
+    }
+
+    /// Sends `plan_request` for the pending tick at `now`.
+    fn ask(&mut self, now: Instant, out: &mut Outputs) -> anyhow::Result<()> {
+        let Some(p) = self.pending.as_mut() else { return Ok(()) };
         let mut meta = MetadataParameters::new();
-        carry_ids(tick, &mut meta);
+        carry_ids(&p.tick, &mut meta);
         out.text("plan_request", &["plan"], &meta)?;
+        p.asked = now;
         self.plans.requests += 1;
-        self.pending = Some((e, t, tick.clone()));
         Ok(())
+    }
+
+    /// The timer's check at `now`: a request open longer than `REASK_MS` is sent again.
+    pub fn reask_overdue(&mut self, now: Instant, out: &mut Outputs) -> anyhow::Result<()> {
+        let (Some(limit), Some(p)) = (self.reask_after, self.pending.as_ref()) else { return Ok(()) };
+        let waited = now.saturating_duration_since(p.asked);
+        if waited < limit {
+            return Ok(());
+        }
+        tracing::warn!(
+            episode = p.episode,
+            step = p.step,
+            waited_ms = waited.as_millis() as u64,
+            "no chunk came for this plan request within REASK_MS; asking again"
+        );
+        self.plans.reasked += 1;
+        self.plans.timed_out += 1;
+        self.ask(now, out)
     }
 
     fn on_chunk(&mut self, t: &TensorMsg, params: &MetadataParameters, out: &mut Outputs) -> anyhow::Result<()> {
@@ -157,6 +207,13 @@ impl ChunkBroker {
             self.plans.dropped += 1;
             return Ok(());
         }
+        if self.chunks.back().is_some_and(|c| c.t0 >= t0) {
+            // Two answers to one request (the first came late, after a re-ask on the
+            // timer) or an answer older than the newest plan: the newest plan stands.
+            tracing::warn!(episode = e, step = t0, "chunk for a step already planned, or older than the newest chunk; dropped");
+            self.plans.stale += 1;
+            return Ok(());
+        }
         let mut actions = t.values::<f32>()?.into_owned();
         if let Some(n) = &self.norm {
             n.unnormalize(&mut actions);
@@ -165,20 +222,22 @@ impl ChunkBroker {
         while self.chunks.len() > self.k.div_ceil(self.replan.max(1)) + 1 {
             self.chunks.pop_front();
         }
-        if let Some((pe, pt, tick)) = self.pending.take() {
-            if pe == e && pt >= t0 {
-                if let Some(a) = self.action_for(pt) {
+        if let Some(p) = self.pending.take() {
+            if p.episode == e && p.step >= t0 {
+                if let Some(a) = self.action_for(p.step) {
                     self.plans.answered += 1;
-                    return self.send_action(a, &tick, out);
+                    return self.send_action(a, &p.tick, out);
                 }
             }
-            tracing::warn!(episode = pe, step = pt, chunk_step = t0, "chunk does not cover the waiting step; asking again");
-            let mut meta = MetadataParameters::new();
-            carry_ids(&tick, &mut meta);
-            out.text("plan_request", &["plan"], &meta)?;
-            self.plans.requests += 1;
+            tracing::warn!(
+                episode = p.episode,
+                step = p.step,
+                chunk_step = t0,
+                "chunk does not cover the waiting step; asking again"
+            );
             self.plans.reasked += 1;
-            self.pending = Some((pe, pt, tick));
+            self.pending = Some(p);
+            self.ask(Instant::now(), out)?;
         }
         Ok(())
     }
@@ -200,6 +259,10 @@ impl Operator for ChunkBroker {
                 PortSpec::tensor(DType::Float32, &[Dim::Sym("SD".into())]).describe("one observation = one control tick"),
             )
             .input("episode", PortSpec::text().optional().describe("sim episode events (reset clears the chunks)"))
+            .input(
+                "tick",
+                PortSpec::timer().optional().describe("dora/timer/millis/N: checks for plan requests open longer than REASK_MS"),
+            )
             .output("action", PortSpec::tensor(DType::Float32, &[d]))
             .output("plan_request", PortSpec::text().describe("ask the policy for a chunk at this episode/step"))
             .output("fault", PortSpec::text().describe("the policy is gone (its chunk input closed): hold the robot"))
@@ -215,6 +278,7 @@ impl Operator for ChunkBroker {
         if !(ensemble.is_finite() && ensemble >= 0.0) {
             bail!("env ENSEMBLE = {ensemble}: expected a number >= 0 (0 = off)");
         }
+        let reask: u64 = env_parse(env, "REASK_MS", 0, "milliseconds (0 = never ask again on a timer)")?;
         let low: f32 = env_parse(env, "ACTION_LOW", -1.0, "a number")?;
         let high: f32 = env_parse(env, "ACTION_HIGH", 1.0, "a number")?;
         if !(low.is_finite() && high.is_finite() && low < high) {
@@ -250,6 +314,7 @@ impl Operator for ChunkBroker {
             episode: None,
             chunks: VecDeque::new(),
             pending: None,
+            reask_after: (reask > 0).then(|| Duration::from_millis(reask)),
             last_safe: vec![0.0; d],
             sent: 0,
             held: 0,
@@ -269,6 +334,7 @@ impl Operator for ChunkBroker {
                 self.on_tick(e, t, p, out)
             }
             ("action_chunk", Payload::Tensor(t)) => self.on_chunk(t, p, out),
+            ("tick", _) => self.reask_overdue(Instant::now(), out),
             ("episode", Payload::Text(_)) => {
                 if get_str(p, "episode", "event")? == Some("end_of_run") {
                     self.done = true;
@@ -310,7 +376,9 @@ impl Operator for ChunkBroker {
             chunks = p.chunks,
             answered = p.answered,
             reasked = p.reasked,
+            timed_out = p.timed_out,
             dropped = p.dropped,
+            stale = p.stale,
             open,
             actions_sent = self.sent,
             held = self.held,

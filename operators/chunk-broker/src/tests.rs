@@ -1,7 +1,9 @@
 use super::*;
 use arrow::array::{ArrayRef, Float32Array};
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 use unimpa_msg::node::Outgoing;
+use unimpa_msg::Outputs;
 use unimpa_msg::{Dispatcher, Parameter};
 
 fn ids(e: i64, t: i64) -> MetadataParameters {
@@ -83,11 +85,11 @@ fn executes_chunks_and_replans_every_n_steps() {
     assert!(feed(&mut d, "action_chunk", chunk(0, 4, 6, 70.0)).is_empty());
     assert_eq!(d.op.sent, 4);
     // Three requests, two answered by their chunk, the third still open; one stale chunk dropped.
-    assert_eq!(d.op.plans, PlanCounts { requests: 3, chunks: 3, answered: 2, reasked: 0, dropped: 1 });
+    assert_eq!(d.op.plans, PlanCounts { requests: 3, chunks: 3, answered: 2, reasked: 0, dropped: 1, ..Default::default() });
     // A chunk that does not cover the waiting step (planned for step 5 while step 0 waits) is re-asked.
     let out = feed(&mut d, "action_chunk", chunk(1, 5, 6, 1.0));
     assert_eq!(out[0].0, "plan_request");
-    assert_eq!(d.op.plans, PlanCounts { requests: 4, chunks: 4, answered: 2, reasked: 1, dropped: 1 });
+    assert_eq!(d.op.plans, PlanCounts { requests: 4, chunks: 4, answered: 2, reasked: 1, dropped: 1, ..Default::default() });
 }
 
 #[test]
@@ -151,4 +153,68 @@ fn config_errors_name_the_variable() {
     assert_eq!(e(&[("NORM", "zscore")]), "env NORM = \"zscore\": expected mean_std, quantile or identity");
     assert!(e(&[("NORM", "quantile")]).starts_with("env STATS:"));
     assert_eq!(e(&[("ENSEMBLE", "fast")]), "env ENSEMBLE = \"fast\": expected a number >= 0 (0 = off)");
+}
+
+/// The outputs of one timer check at `now`: (port, step of the request).
+fn check_at(d: &mut Dispatcher<ChunkBroker>, now: Instant) -> Vec<(String, Option<Parameter>)> {
+    let mut o = Outputs::new(&d.schema, &d.bindings);
+    d.op.reask_overdue(now, &mut o).unwrap();
+    o.take()
+        .into_iter()
+        .map(|(port, m)| match m {
+            Outgoing::Array(p, _) | Outgoing::Raw(p, _) => (port, p.get("step").cloned()),
+        })
+        .collect()
+}
+
+#[test]
+fn a_plan_request_left_open_is_asked_again_on_the_timer_and_a_late_duplicate_is_dropped() {
+    let vars = [("CHUNK", "6"), ("ACTION_DIM", "2"), ("REPLAN_STEPS", "3"), ("ACTION_HIGH", "100"), ("ACTION_LOW", "-100")];
+    let mut d = Dispatcher::<ChunkBroker>::new(&env(Box::leak(
+        vars.iter().copied().chain([("REASK_MS", "1000")]).collect::<Vec<_>>().into_boxed_slice(),
+    )))
+    .unwrap();
+    let asked = Instant::now();
+    assert_eq!(feed(&mut d, "state", tick(0, 0))[0].0, "plan_request");
+    // Within REASK_MS: nothing; past it: the same step is asked for again, once per expiry.
+    assert!(check_at(&mut d, asked).is_empty());
+    let later = Instant::now() + Duration::from_millis(1500);
+    assert_eq!(check_at(&mut d, later), vec![("plan_request".to_string(), Some(Parameter::Integer(0)))]);
+    assert!(check_at(&mut d, later).is_empty(), "the re-ask restarts the clock");
+    assert_eq!(d.op.plans, PlanCounts { requests: 2, chunks: 0, answered: 0, reasked: 1, timed_out: 1, dropped: 0, stale: 0 });
+    // The first answer is executed; the second answer to the same step is dropped, so the
+    // next ticks still read the first chunk (11, 12), not the duplicate (100, 101).
+    assert_eq!(feed(&mut d, "action_chunk", chunk(0, 0, 6, 10.0))[0].1, vec![10.0, -10.0]);
+    assert!(feed(&mut d, "action_chunk", chunk(0, 0, 6, 99.0)).is_empty());
+    assert_eq!(feed(&mut d, "state", tick(0, 1))[0].1, vec![11.0, -11.0]);
+    assert_eq!(feed(&mut d, "state", tick(0, 2))[0].1, vec![12.0, -12.0]);
+    // Nothing open, nothing to ask for.
+    assert!(check_at(&mut d, later + Duration::from_secs(10)).is_empty());
+    assert_eq!(d.op.plans, PlanCounts { requests: 2, chunks: 2, answered: 1, reasked: 1, timed_out: 1, dropped: 0, stale: 1 });
+    // An answer older than the newest chunk is stale too.
+    assert_eq!(feed(&mut d, "state", tick(0, 3))[0].0, "plan_request");
+    assert_eq!(feed(&mut d, "action_chunk", chunk(0, 3, 6, 30.0))[0].1, vec![30.0, -30.0]);
+    assert!(feed(&mut d, "action_chunk", chunk(0, 0, 6, 99.0)).is_empty());
+    assert_eq!(d.op.plans.stale, 2);
+
+    // Without REASK_MS the timer never asks again.
+    let mut d = Dispatcher::<ChunkBroker>::new(&env(Box::leak(vars.to_vec().into_boxed_slice()))).unwrap();
+    feed(&mut d, "state", tick(0, 0));
+    assert!(check_at(&mut d, Instant::now() + Duration::from_secs(3600)).is_empty());
+}
+
+#[test]
+fn the_tick_port_runs_the_timer_check() {
+    let mut d =
+        Dispatcher::<ChunkBroker>::new(&env(&[("CHUNK", "6"), ("ACTION_DIM", "2"), ("REPLAN_STEPS", "3"), ("REASK_MS", "1")]))
+            .unwrap();
+    feed(&mut d, "state", tick(0, 4));
+    std::thread::sleep(Duration::from_millis(5));
+    // A dora timer tick: empty payload, no metadata.
+    let out = feed(&mut d, "tick", (Arc::new(arrow::array::NullArray::new(0)), MetadataParameters::new()));
+    assert_eq!(out.len(), 1);
+    assert_eq!((out[0].0.as_str(), out[0].2.get("step")), ("plan_request", Some(&Parameter::Integer(4))));
+    assert_eq!((d.op.plans.reasked, d.op.plans.timed_out), (1, 1));
+    let e = Dispatcher::<ChunkBroker>::new(&env(&[("REASK_MS", "soon")])).err().unwrap().to_string();
+    assert_eq!(e, "env REASK_MS = \"soon\": expected milliseconds (0 = never ask again on a timer)");
 }
