@@ -244,3 +244,46 @@ fn shipped_dart_checkpoint_loads_and_matches_the_documented_command() {
     // Trained on the DART dataset: 496 episodes (reach kept 96 of 100), 34,950 frames.
     assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
 }
+
+/// The preallocated sampler (`denoise_plan`, what the flow-denoiser node runs) gives the
+/// candle-op sampler's chunks bit for bit on the two shipped main-job checkpoints, the UniMPA
+/// one with its World Expert's K/V in the cache: the closed loop is the same step for step.
+#[test]
+fn shipped_policies_sample_the_same_chunks_through_the_preallocated_plan() {
+    use candle_core::{Device, Tensor};
+    use unimpa_model::denoise_plan::DenoisePlan;
+    use unimpa_model::tokenizer::WordHashTokenizer;
+    use unimpa_model::{Observation, Rng};
+    for name in ["unimpa-mw100-dart", "small-mw100-dart"] {
+        let run = load_run(&root().join("checkpoints").join(name), &Device::Cpu).unwrap();
+        let (cfg, p) = (&run.cfg.model, &run.policy);
+        let mut rng = Rng::new(7);
+        let s = cfg.vision.image_size;
+        let px: Vec<f32> = rng.normals(cfg.views * 3 * s * s).iter().map(|v| v.clamp(-1.0, 1.0)).collect();
+        let t = WordHashTokenizer::new(cfg.text_vocab(), cfg.max_text_tokens).encode("reach the goal");
+        let obs = Observation {
+            images: Tensor::from_vec(px, (1, cfg.views, 3, s, s), &Device::Cpu).unwrap(),
+            text: t.ids,
+            text_valid: t.valid,
+            state: Tensor::from_vec(rng.normals(cfg.state_dim), (1, cfg.state_dim), &Device::Cpu).unwrap(),
+            prior: None,
+            privileged: None,
+        };
+        let cache = p.plan_cache(&obs).unwrap();
+        assert!(DenoisePlan::new(p, &cache, &obs.state, None, 1).unwrap().is_some(), "{name}: the plan path applies");
+        for seed in 0..3 {
+            let noise =
+                Tensor::from_vec(rng.normals(cfg.chunk * cfg.action_dim), (1, cfg.chunk, cfg.action_dim), &Device::Cpu).unwrap();
+            let a = p.sample(&cache, &obs.state, &noise).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let b = p
+                .sample_with_prior_ops(&cache, &obs.state, None, &noise)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
+            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "{name}, noise {seed}: {a:?} vs {b:?}");
+            assert!(a.iter().all(|v| v.is_finite()));
+        }
+    }
+}

@@ -5,6 +5,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use std::path::Path;
 use std::time::Instant;
+use unimpa_model::denoise_plan::DenoisePlan;
 use unimpa_model::run::TrainConfig;
 use unimpa_model::tokenizer::WordHashTokenizer;
 use unimpa_model::{Observation, Policy, PolicyConfig, Rng};
@@ -152,6 +153,8 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
     let prefix = median_ms(|| p.prefix_cache(&obs).map(drop).map_err(Into::into), reps)?;
     let cache = p.prefix_cache(&obs)?;
     let step = median_ms(|| p.velocity(&cache, &obs.state, &noise, &rho).map(drop).map_err(Into::into), reps)?;
+    // The sampler the denoiser runs (the preallocated plan, `denoise_plan`) and the same
+    // integration as candle ops, both from a fresh prefix as a plan is.
     let cached = median_ms(
         || {
             let c = p.prefix_cache(&obs)?;
@@ -160,6 +163,32 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
         },
         reps,
     )?;
+    let cached_ops = median_ms(
+        || {
+            let c = p.prefix_cache(&obs)?;
+            drop(p.sample_with_prior_ops(&c, &obs.state, None, &noise)?);
+            Ok(())
+        },
+        reps,
+    )?;
+    let plan_setup = median_ms(
+        || {
+            drop(DenoisePlan::new(&p, &cache, &obs.state, None, 1)?);
+            Ok(())
+        },
+        reps,
+    )?;
+    let plan_steps = match DenoisePlan::new(&p, &cache, &obs.state, None, 1)? {
+        Some(mut plan) => median_ms(|| plan.sample(&noise).map(drop).map_err(Into::into), reps)?,
+        None => f64::NAN,
+    };
+    let plan_vs_ops = p
+        .sample(&cache, &obs.state, &noise)?
+        .sub(&p.sample_with_prior_ops(&cache, &obs.state, None, &noise)?)?
+        .abs()?
+        .flatten_all()?
+        .max(0)?
+        .to_scalar::<f32>()?;
     let n = cfg.denoise_steps;
     let (naive, naive_note, d) = if slow {
         (one * n as f64, "(estimated: n x one forward)", f32::NAN)
@@ -188,12 +217,17 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
     println!("|----------------------------------------------|----------:|------:|");
     println!("| one uncached forward (prefix + action block) | {one:>9.2} |  1.00 |");
     println!("| prefix only (vlm-prefix)                     | {prefix:>9.2} | {:>5.2} |", prefix / one);
-    println!("| one cached action-block step                 | {step:>9.2} | {:>5.2} |", step / one);
-    println!("| cached sampling: prefix + {n:>2} cached steps    | {cached:>9.2} | {:>5.2} |", cached / one);
+    println!("| one cached action-block step, candle ops     | {step:>9.2} | {:>5.2} |", step / one);
+    println!("| cached sampling, candle ops: prefix + {n:>2} steps | {cached_ops:>9.2} | {:>5.2} |", cached_ops / one);
+    println!("| preallocated plan: its setup                 | {plan_setup:>9.2} | {:>5.2} |", plan_setup / one);
+    println!("| preallocated plan: its {n:>2} steps              | {plan_steps:>9.2} | {:>5.2} |", plan_steps / one);
+    println!("| cached sampling, preallocated plan (deployed) | {cached:>9.2} | {:>5.2} |", cached / one);
     println!("| naive sampling: {n:>2} full forwards              | {naive:>9.2} | {:>5.2} | {naive_note}", naive / one);
     println!(
-        "cached / one forward = {:.2}x (goal <= 1.5x); naive / cached = {:.2}x faster (goal >= 5x); max |cached - naive| = {d:.2e}",
+        "cached / one forward = {:.2}x (goal <= 1.5x; candle ops {:.2}x); naive / cached = {:.2}x faster (goal >= 5x); \
+         max |cached - naive| = {d:.2e}; max |plan - candle ops| = {plan_vs_ops:.2e}",
         cached / one,
+        cached_ops / one,
         naive / cached
     );
     Ok(())

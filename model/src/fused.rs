@@ -81,12 +81,12 @@ fn fusable(ts: &[&Tensor]) -> bool {
 /// keeps NaN; the absolute error is ~1e-7 (near 0 relative accuracy is lost, but GELU only uses
 /// `1 + tanh` and `1 - tanh^2`, where it is absolute error that counts).
 #[inline]
-fn tanh_via_exp(u: f32) -> f32 {
+pub(crate) fn tanh_via_exp(u: f32) -> f32 {
     1.0 - 2.0 / ((2.0 * u).exp() + 1.0)
 }
 
 #[inline]
-fn gelu_and_grad(x: f32) -> (f32, f32) {
+pub(crate) fn gelu_and_grad(x: f32) -> (f32, f32) {
     let x2 = x * x;
     let t = tanh_via_exp(GELU_C * x * (1.0 + GELU_A * x2));
     let y = 0.5 * x * (1.0 + t);
@@ -95,7 +95,7 @@ fn gelu_and_grad(x: f32) -> (f32, f32) {
 }
 
 #[inline]
-fn rms_scale(row: &[f32], eps: f32) -> f32 {
+pub(crate) fn rms_scale(row: &[f32], eps: f32) -> f32 {
     let ms = row.iter().map(|v| v * v).sum::<f32>() / row.len() as f32;
     1.0 / (ms + eps).sqrt()
 }
@@ -488,7 +488,7 @@ const EXP_FLOOR: f32 = -87.0;
 
 /// `row = softmax(row)` in place (max-subtracted).
 #[inline]
-fn softmax_in_place(row: &mut [f32]) {
+pub(crate) fn softmax_in_place(row: &mut [f32]) {
     let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0f32;
     for y in row.iter_mut() {
@@ -693,7 +693,7 @@ pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 /// (row stride, column stride) so a transposed operand is read in place. Checks that every index
 /// the strides reach lies inside the slices before handing the pointers to gemm.
 #[allow(clippy::too_many_arguments)]
-fn matmul_into(
+pub(crate) fn matmul_into(
     (m, n, k): (usize, usize, usize),
     dst: &mut [f32],
     lhs: (&[f32], usize, usize),
@@ -705,7 +705,7 @@ fn matmul_into(
 
 /// [`matmul_into`], adding to what `dst` holds when `accumulate` (`dst += alpha lhs rhs`). Uses
 /// candle's matmul thread count (1 unless `RAYON_NUM_THREADS` says otherwise).
-fn gemm_into(
+pub(crate) fn gemm_into(
     (m, n, k): (usize, usize, usize),
     dst: &mut [f32],
     lhs: (&[f32], usize, usize),

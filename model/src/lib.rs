@@ -29,6 +29,7 @@
 pub mod augment;
 pub mod bank;
 pub mod config;
+pub mod denoise_plan;
 pub mod fused;
 pub mod jepa;
 pub mod mamba;

@@ -18,26 +18,26 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 /// Large negative logit for masked keys: `exp` underflows to exactly 0.
-const MASKED: f32 = -1e30;
+pub(crate) const MASKED: f32 = -1e30;
 
 /// Gemma decoder layer of one stream. The last layer of a stream whose
 /// outputs are never read (the backbone: only its K/V matter) keeps only
 /// what produces K/V, so no weight sits in the graph without a gradient.
 #[derive(Debug, Clone)]
-struct StreamLayer {
-    input_layernorm: Norm,
-    q_proj: Option<Linear>,
-    k_proj: Linear,
-    v_proj: Linear,
-    post: Option<(Linear, Norm, GeGlu)>,
+pub(crate) struct StreamLayer {
+    pub(crate) input_layernorm: Norm,
+    pub(crate) q_proj: Option<Linear>,
+    pub(crate) k_proj: Linear,
+    pub(crate) v_proj: Linear,
+    pub(crate) post: Option<(Linear, Norm, GeGlu)>,
 }
 
 /// One expert's weights (`model.layers.{i}.*`, `model.norm`).
 #[derive(Debug, Clone)]
 pub struct Stream {
     pub cfg: GemmaConfig,
-    layers: Vec<StreamLayer>,
-    norm: Option<Norm>,
+    pub(crate) layers: Vec<StreamLayer>,
+    pub(crate) norm: Option<Norm>,
 }
 
 impl Stream {
@@ -147,11 +147,11 @@ pub struct StreamsOut {
 #[derive(Debug, Clone)]
 pub struct MultiStream {
     pub streams: Vec<Stream>,
-    rope: Rope,
-    num_heads: usize,
-    num_kv_heads: usize,
-    head_dim: usize,
-    depth: usize,
+    pub(crate) rope: Rope,
+    pub(crate) num_heads: usize,
+    pub(crate) num_kv_heads: usize,
+    pub(crate) head_dim: usize,
+    pub(crate) depth: usize,
 }
 
 impl MultiStream {

@@ -49,8 +49,8 @@ pub fn rms_normalize(x: &Tensor, eps: f64) -> Result<Tensor> {
 /// Gemma's RMSNorm: the weight is stored zero-centred and applied as `(1 + w)`.
 #[derive(Debug, Clone)]
 pub struct RmsNorm {
-    weight: Tensor,
-    eps: f64,
+    pub(crate) weight: Tensor,
+    pub(crate) eps: f64,
 }
 
 impl RmsNorm {
@@ -70,9 +70,9 @@ impl Module for RmsNorm {
 /// `gate`: `y = norm(x) * (1 + scale) + shift`, and the block adds `gate * f(y)`.
 #[derive(Debug, Clone)]
 pub struct AdaRmsNorm {
-    dense: Linear,
-    dim: usize,
-    eps: f64,
+    pub(crate) dense: Linear,
+    pub(crate) dim: usize,
+    pub(crate) eps: f64,
 }
 
 impl AdaRmsNorm {
@@ -159,9 +159,9 @@ pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
 /// Gemma's gated MLP: `down(gelu(gate(x)) * up(x))` (GeGLU).
 #[derive(Debug, Clone)]
 pub struct GeGlu {
-    gate_proj: Linear,
-    up_proj: Linear,
-    down_proj: Linear,
+    pub(crate) gate_proj: Linear,
+    pub(crate) up_proj: Linear,
+    pub(crate) down_proj: Linear,
 }
 
 impl GeGlu {

@@ -58,7 +58,7 @@ impl Observation {
 }
 
 #[derive(Debug, Clone)]
-enum TimeMlp {
+pub(crate) enum TimeMlp {
     Ada { mlp_in: Linear, mlp_out: Linear },
     Concat { mlp_in: Linear, mlp_out: Linear },
 }
@@ -70,12 +70,12 @@ pub struct Policy {
     projector: Linear,
     embed_tokens: Embedding,
     pub transformer: MultiStream,
-    action_in_proj: Linear,
-    action_out_proj: Linear,
-    time: TimeMlp,
-    state_proj: Option<Linear>,
+    pub(crate) action_in_proj: Linear,
+    pub(crate) action_out_proj: Linear,
+    pub(crate) time: TimeMlp,
+    pub(crate) state_proj: Option<Linear>,
     /// `prior_condition`: P_a [B, K, D] -> the action tokens' width, added to them.
-    prior_in_proj: Option<Linear>,
+    pub(crate) prior_in_proj: Option<Linear>,
     /// `privileged_dim > 0`: every image token of every view -> simulator-only state (training only).
     privileged_head: Option<Linear>,
     /// `privileged_token`: the head's estimate -> one backbone prefix token.
@@ -467,7 +467,24 @@ impl Policy {
 
     /// [`sample`](Self::sample) with the action prior P_a [B, K, D] as a
     /// condition at every step (`prior_condition`; the source stays `noise`).
+    /// Runs the preallocated path ([`DenoisePlan`](crate::denoise_plan::DenoisePlan)) where it
+    /// applies (fused kernels on, CPU f32, adaRMS time): the same chunk as
+    /// [`sample_with_prior_ops`](Self::sample_with_prior_ops), bit for bit.
     pub fn sample_with_prior(&self, cache: &KvCache, state: &Tensor, prior: Option<&Tensor>, noise: &Tensor) -> Result<Tensor> {
+        match crate::denoise_plan::DenoisePlan::new(self, cache, state, prior, noise.dim(0)?)? {
+            Some(mut plan) => plan.sample(noise),
+            None => self.sample_with_prior_ops(cache, state, prior, noise),
+        }
+    }
+
+    /// The same integration as candle ops: every step through [`velocity_with_prior`](Self::velocity_with_prior).
+    pub fn sample_with_prior_ops(
+        &self,
+        cache: &KvCache,
+        state: &Tensor,
+        prior: Option<&Tensor>,
+        noise: &Tensor,
+    ) -> Result<Tensor> {
         self.euler(noise, |x, rho| self.velocity_with_prior(cache, state, prior, x, rho))
     }
 

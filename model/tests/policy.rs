@@ -783,3 +783,43 @@ fn privileged_token_reads_given_values_in_place_of_the_estimate() {
     let c = unimpa_model::run::TrainConfig::from_yaml_str(&ok, "ok").unwrap();
     assert_eq!(c.data.privileged.unwrap().teacher_noise, Some(0.3));
 }
+
+/// The preallocated sampler (issue L item 2, `denoise_plan`) gives the candle-op sampler's
+/// chunk bit for bit: every adaRMS variant (multi-query and multi-head attention, state token or
+/// state in the prefix, the hMLP stem), the World Expert's cache, the prior as a condition, a
+/// batch of 3; a plan reused on other noise still does; the pi0-style time MLP (time
+/// concatenated to the actions) keeps the candle path.
+#[test]
+fn preallocated_sampler_equals_the_candle_op_sampler_bit_for_bit() {
+    use unimpa_model::denoise_plan::DenoisePlan;
+    let mut cfgs = variants();
+    let mut world = PolicyConfig::preset("unimpa-tiny").unwrap();
+    cfgs.push(world.clone());
+    world.prior_condition = true;
+    cfgs.push(world);
+    let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    for cfg in cfgs {
+        let (_vm, p) = build(&cfg, 51);
+        let o = obs(&cfg, 3, 52);
+        let shape = (3, cfg.chunk, cfg.action_dim);
+        let prior = cfg.prior_condition.then(|| randn(shape, 53));
+        let cache = p.plan_cache(&o).unwrap();
+        let noise = randn(shape, 54);
+        let plan = DenoisePlan::new(&p, &cache, &o.state, prior.as_ref(), 3).unwrap();
+        assert_eq!(plan.is_some(), cfg.time_conditioning == TimeConditioning::AdaRms, "{:?}", cfg.time_conditioning);
+        let a = p.sample_with_prior(&cache, &o.state, prior.as_ref(), &noise).unwrap();
+        let b = p.sample_with_prior_ops(&cache, &o.state, prior.as_ref(), &noise).unwrap();
+        assert_eq!(a.dims(), &[3, cfg.chunk, cfg.action_dim]);
+        assert!(bits(&a) == bits(&b), "{:?}/{:?}: max diff {}", cfg.preset, cfg.state_encoding, max_abs_diff(&a, &b));
+        assert!(max_abs_diff(&a, &noise) > 1e-3, "the chunk moved from the noise");
+        if let Some(mut plan) = plan {
+            for seed in [55, 56] {
+                let n2 = randn(shape, seed);
+                let want = p.sample_with_prior_ops(&cache, &o.state, prior.as_ref(), &n2).unwrap();
+                assert!(bits(&plan.sample(&n2).unwrap()) == bits(&want), "a reused plan differs (noise seed {seed})");
+            }
+            let e = plan.sample(&randn((2, cfg.chunk, cfg.action_dim), 57)).unwrap_err().to_string();
+            assert!(e.contains("expected [3, "), "{e}");
+        }
+    }
+}
