@@ -1,17 +1,19 @@
 //! The cached sampler's preallocated path (issue L item 2): the Euler steps of one plan
 //! (Eq. flow_sampling) run over buffers laid out once per plan, not as candle ops.
 //!
-//! At the CPU sizes an action-expert step is ~10 tokens through 4 layers of width 64: a few
-//! million multiply-adds, but ~150 candle ops, each allocating its output and checking its
-//! layouts, which made one step cost a sixth of a whole forward. Everything that does not change
-//! between the steps of one plan is done once in [`DenoisePlan::new`]: the expert's weights are
-//! read out of their tensors, the cache's K/V copied into per-layer key/value buffers with room
+//! At the CPU sizes an action-expert step is ~11 tokens through 4 layers of width 64: a few
+//! million multiply-adds, as ~150 candle ops, each allocating its output and checking its
+//! layouts. Everything that does not change between the steps of one plan is done once in
+//! [`DenoisePlan::new`]: the expert's weights are read in place (their storage held for reading
+//! while the plan lives), the cache's K/V copied into per-layer key/value buffers with room
 //! for the action tokens, and the attention mask, the RoPE tables, the state token, the prior's
 //! projection and every step's time condition (and from it each adaptive norm's scale, shift and
 //! gate) computed. A step then runs the same kernels the fused candle ops run (`gemm` with the
 //! same shapes and strides, the same softmax, GELU and norm loops, in the same order), writing
 //! into buffers it reuses, so its chunk equals [`Policy::sample_with_prior_ops`]'s bit for bit
-//! (tested in `model/tests/policy.rs`).
+//! (tested in `model/tests/policy.rs`). Measured (docs/benchmarks.md, "Benchmark: cached
+//! denoising"): the 10 steps run 1.3-1.9x faster than as candle ops; what remains is the
+//! products themselves.
 //!
 //! Used by [`Policy::sample_with_prior`] when the fused kernels are on (CPU, f32) and the policy
 //! conditions time through adaptive norms (pi0.5; every preset); otherwise the candle-op path.
