@@ -22,7 +22,7 @@ use crate::fused::{gelu_and_grad, gemm_into, matmul_into, rms_scale, softmax_in_
 use crate::multistream::{KvCache, MASKED};
 use crate::nn::{Linear, Norm};
 use crate::policy::{Policy, TimeMlp, ACTION_EXPERT};
-use candle_core::{bail, CpuStorage, Device, Module, Result, Storage, Tensor};
+use candle_core::{bail, Context, CpuStorage, Device, Module, Result, Storage, Tensor};
 
 /// A weight read in place: the tensor's storage held for reading while the plan lives (no copy;
 /// a training step that updates the weights waits for the plan to end).
@@ -168,7 +168,6 @@ struct LayerPlan<'a> {
 }
 
 /// Reused per-step buffers.
-#[derive(Default)]
 struct Scratch {
     x: Vec<f32>,
     y: Vec<f32>,
@@ -236,7 +235,6 @@ pub struct DenoisePlan<'a> {
     s: usize,
     scale: f32,
     steps: usize,
-    dt: f64,
     layers: Vec<LayerPlan<'a>>,
     final_norm: NormPlan,
     action_in: Lin<'a>,
@@ -263,7 +261,9 @@ impl<'a> DenoisePlan<'a> {
         prior: Option<&Tensor>,
         batch: usize,
     ) -> Result<Option<Self>> {
-        let TimeMlp::Ada { mlp_in, mlp_out } = &policy.time else { return Ok(None) };
+        if !matches!(policy.time, TimeMlp::Ada { .. }) {
+            return Ok(None);
+        }
         let cfg = &policy.cfg;
         let ms = &policy.transformer;
         let stream = &ms.streams[ACTION_EXPERT];
@@ -309,28 +309,17 @@ impl<'a> DenoisePlan<'a> {
         let conds = (0..n)
             .map(|i| {
                 let rho = Tensor::full((1.0 - i as f64 * dt) as f32, b, &dev)?;
-                let temb = crate::nn::sincos_time_embedding(&rho, w, 4e-3, 4.0)?;
-                mlp_out.forward(&mlp_in.forward(&temb)?.silu()?)?.silu()?.flatten_all()?.to_vec1::<f32>()
+                let cond = policy.time_condition(&rho)?.context("adaRMS time condition")?;
+                cond.flatten_all()?.to_vec1::<f32>()
             })
             .collect::<Result<Vec<_>>>()?;
         let state_tok = match &policy.state_proj {
             Some(sp) => Some(sp.forward(state)?.flatten_all()?.to_vec1::<f32>()?),
             None => None,
         };
-        let prior_add = match (&policy.prior_in_proj, prior) {
-            (Some(proj), Some(p)) => {
-                if p.dims() != [b, k, d] {
-                    bail!("action prior: shape {:?}, expected the chunk's {:?}", p.dims(), [b, k, d]);
-                }
-                Some(proj.forward(p)?.flatten_all()?.to_vec1::<f32>()?)
-            }
-            (Some(_), None) => bail!("this policy reads the action prior as a condition (model.prior_condition): no prior given"),
-            (None, Some(_)) => {
-                bail!(
-                    "an action prior was given as a condition, but this policy has no prior input (model.prior_condition is off)"
-                )
-            }
-            (None, None) => None,
+        let prior_add = match policy.prior_projection(prior, &[b, k, d])? {
+            Some(pa) => Some(pa.flatten_all()?.to_vec1::<f32>()?),
+            None => None,
         };
         let t = k + usize::from(state_tok.is_some());
         let (s_cache, s) = (cache.len(), cache.len() + t);
@@ -414,7 +403,6 @@ impl<'a> DenoisePlan<'a> {
             s,
             scale: (1.0 / (dh as f64).sqrt()) as f32,
             steps: n,
-            dt,
             layers,
             final_norm,
             action_in: Lin::new(&policy.action_in_proj)?,
@@ -511,7 +499,7 @@ impl<'a> DenoisePlan<'a> {
             bail!("denoise plan: noise {:?}, expected {:?}", noise.dims(), [b, k, d]);
         }
         let mut x = noise.flatten_all()?.to_vec1::<f32>()?;
-        let dt = self.dt as f32;
+        let dt = (1.0 / self.steps as f64) as f32;
         for i in 0..self.steps {
             self.velocity(&x, i)?;
             // candle's `x - v * dt`: the product is an affine map `v * dt + 0`.

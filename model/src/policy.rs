@@ -362,28 +362,13 @@ impl Policy {
         let wa = c.action_expert.width;
         let (b, k, _) = x.dims3()?;
         let mut act = self.action_in_proj.forward(x)?;
-        match (&self.prior_in_proj, prior) {
-            (Some(proj), Some(p)) => {
-                if p.dims() != x.dims() {
-                    candle_core::bail!("action prior: shape {:?}, expected the chunk's {:?}", p.dims(), x.dims());
-                }
-                act = (act + proj.forward(p)?)?;
-            }
-            (Some(_), None) => {
-                candle_core::bail!("this policy reads the action prior as a condition (model.prior_condition): no prior given")
-            }
-            (None, Some(_)) => candle_core::bail!(
-                "an action prior was given as a condition, but this policy has no prior input (model.prior_condition is off)"
-            ),
-            (None, None) => {}
+        if let Some(pa) = self.prior_projection(prior, x.dims())? {
+            act = (act + pa)?;
         }
-        let temb = sincos_time_embedding(rho, wa, 4e-3, 4.0)?;
         let (mut tokens, cond) = match &self.time {
-            TimeMlp::Ada { mlp_in, mlp_out } => {
-                let cnd = mlp_out.forward(&mlp_in.forward(&temb)?.silu()?)?.silu()?;
-                (act, Some(cnd))
-            }
+            TimeMlp::Ada { .. } => (act, self.time_condition(rho)?),
             TimeMlp::Concat { mlp_in, mlp_out } => {
+                let temb = sincos_time_embedding(rho, wa, 4e-3, 4.0)?;
                 let t = temb.unsqueeze(1)?.broadcast_as((b, k, wa))?;
                 (mlp_out.forward(&mlp_in.forward(&Tensor::cat(&[&act, &t], 2)?)?.silu()?)?, None)
             }
@@ -394,6 +379,34 @@ impl Policy {
         }
         let t = tokens.dim(1)?;
         Ok(StreamTokens { stream: ACTION_EXPERT, x: tokens, blocks: vec![self.action_block(); t], valid: None, cond })
+    }
+
+    /// `prior_in_proj(P_a)` `[B, K, W_a]`, added to the action tokens: required by, and only
+    /// accepted by, a policy with `prior_condition`; `chunk` is the noisy chunk's shape.
+    pub(crate) fn prior_projection(&self, prior: Option<&Tensor>, chunk: &[usize]) -> Result<Option<Tensor>> {
+        match (&self.prior_in_proj, prior) {
+            (Some(proj), Some(p)) => {
+                if p.dims() != chunk {
+                    candle_core::bail!("action prior: shape {:?}, expected the chunk's {:?}", p.dims(), chunk);
+                }
+                Ok(Some(proj.forward(p)?))
+            }
+            (Some(_), None) => {
+                candle_core::bail!("this policy reads the action prior as a condition (model.prior_condition): no prior given")
+            }
+            (None, Some(_)) => candle_core::bail!(
+                "an action prior was given as a condition, but this policy has no prior input (model.prior_condition is off)"
+            ),
+            (None, None) => Ok(None),
+        }
+    }
+
+    /// The adaptive norms' condition `[B, W_a]` at flow time `rho` `[B]` (pi0.5: sin-cos
+    /// embedding -> time MLP -> swish); None for the pi0 time MLP, which concatenates instead.
+    pub(crate) fn time_condition(&self, rho: &Tensor) -> Result<Option<Tensor>> {
+        let TimeMlp::Ada { mlp_in, mlp_out } = &self.time else { return Ok(None) };
+        let temb = sincos_time_embedding(rho, self.cfg.action_expert.width, 4e-3, 4.0)?;
+        Ok(Some(mlp_out.forward(&mlp_in.forward(&temb)?.silu()?)?.silu()?))
     }
 
     fn head(&self, hidden: Option<&Tensor>) -> Result<Tensor> {
