@@ -15,9 +15,6 @@
 #             `small` into runs/small (~55 min on 2 cores), then evaluate that run
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
-# shellcheck disable=SC1091
-. .venv/bin/activate
 U=./target/debug/unimpa
 GRAPH=graphs/deploy/metaworld.yml
 NAME=unimpa
@@ -28,6 +25,11 @@ if [ "${BASELINE:-0}" = 1 ] || [ "${TRAIN:-0}" = 1 ]; then
   DEFAULT_CKPT=checkpoints/small-mw100-dart
 fi
 CKPT="${CKPT:-$DEFAULT_CKPT}"
+# Building only what the graph runs (the CLI and its nodes) is what makes a cold start short;
+# TRAIN=1 records and trains too, so it builds everything.
+if [ "${TRAIN:-0}" = 1 ]; then bash scripts/setup.sh; else bash scripts/setup.sh --demo "$GRAPH"; fi
+# shellcheck disable=SC1091
+. .venv/bin/activate
 if [ "${TRAIN:-0}" = 1 ]; then
   if [ ! -e data/demo/meta/info.json ]; then
     $U data generate --episodes-per-task 10 --image-size 128 --out data/demo

@@ -2,8 +2,21 @@
 # Installs what unimpa needs on a fresh Debian machine: EGL/OSMesa for MuJoCo's
 # offscreen rendering, a Python venv with the dora CLI + Meta-World, and the
 # Rust workspace build. Safe to rerun (each step is skipped when done).
+#
+#   bash scripts/setup.sh               everything the tests need (CI runs this)
+#   bash scripts/setup.sh --demo GRAPH  only what running GRAPH needs (scripts/demo.sh):
+#                                       the CLI without the iceoryx2 bridge and the
+#                                       graph's own nodes; no robot-side venv
+#
+# The cargo build runs in the background while the Python environments install
+# and prints a progress line every 50 crates.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+DEMO_GRAPH=""
+if [ "${1:-}" = "--demo" ]; then
+  DEMO_GRAPH="${2:?usage: setup.sh --demo GRAPH}"
+  [ -f "$DEMO_GRAPH" ] || { echo "setup.sh: graph file $DEMO_GRAPH does not exist" >&2; exit 2; }
+fi
 T0=$SECONDS
 STEP_T=$SECONDS
 # Prints how long the step that just finished took.
@@ -20,6 +33,41 @@ if [ ${#missing[@]} -gt 0 ]; then
   took apt
 fi
 
+# Build outputs may live in a cache outside the clone (CI keeps it between runs):
+# `target` is then a symlink to it, so graph paths like ../../target/debug/x still work.
+if [ -n "${UNIMPA_TARGET_CACHE:-}" ] && [ ! -e target ]; then
+  mkdir -p "$UNIMPA_TARGET_CACHE"
+  ln -s "$UNIMPA_TARGET_CACHE" target
+fi
+
+if [ -n "$DEMO_GRAPH" ]; then
+  # The CLI (without the iceoryx2 bridge, which only a robot process needs) and the nodes
+  # GRAPH starts (`path: ../../target/debug/NAME`).
+  read -r -a nodes <<<"$(grep -o 'target/debug/[A-Za-z0-9_-]*' "$DEMO_GRAPH" | sed 's|target/debug/||' | sort -u | tr '\n' ' ')"
+  BUILD=(cargo build -p unimpa --no-default-features)
+  for n in "${nodes[@]}"; do BUILD+=(-p "$n"); done
+  echo "== ${BUILD[*]} (in the background; a cold build is ~12 min on 2 cores)"
+else
+  BUILD=(cargo build --workspace)
+  echo "== cargo build --workspace (in the background; a cold build is ~15 min on 2 cores)"
+fi
+BUILD_T0=$SECONDS
+# Cargo's own lines, less one `Compiling` line per crate: a count every 50 crates instead.
+(
+  "${BUILD[@]}" --color never 2>&1 | awk -v t0="$(date +%s)" '
+    /^ *(Compiling|Fresh|Checking|Downloading|Downloaded|Locking|Adding|Updating|Blocking) / {
+      if ($1 == "Compiling" && ++n % 50 == 0) {
+        "date +%s" | getline now; close("date +%s")
+        printf "   cargo: %d crates compiled (%d s)\n", n, now - t0; fflush()
+      }
+      next
+    }
+    { print; fflush() }
+    END { printf "   cargo: %d crates compiled in all\n", n }'
+) &
+CARGO_PID=$!
+trap 'pkill -P "$CARGO_PID" 2>/dev/null; kill "$CARGO_PID" 2>/dev/null || true' EXIT
+
 if [ ! -x .venv/bin/python ]; then
   echo "== python venv (.venv)"
   python3 -m venv .venv
@@ -34,7 +82,7 @@ fi
 # A second environment plays a robot that knows nothing of dora (tests of the
 # openpi and iceoryx2 paths): the real openpi-client, which pins numpy < 2, the iceoryx2
 # Python bindings, plus Meta-World.
-if ! .venv-robot/bin/python -c "import openpi_client, iceoryx2, metaworld, mujoco" 2>/dev/null; then
+if [ -z "$DEMO_GRAPH" ] && ! .venv-robot/bin/python -c "import openpi_client, iceoryx2, metaworld, mujoco" 2>/dev/null; then
   echo "== robot-side venv (.venv-robot): pip install -r nodes/robot-requirements.txt"
   python3 -m venv .venv-robot
   .venv-robot/bin/pip install -q --upgrade pip
@@ -42,14 +90,12 @@ if ! .venv-robot/bin/python -c "import openpi_client, iceoryx2, metaworld, mujoc
   took "robot venv"
 fi
 
-# Build outputs may live in a cache outside the clone (CI keeps it between runs):
-# `target` is then a symlink to it, so graph paths like ../../target/debug/x still work.
-if [ -n "${UNIMPA_TARGET_CACHE:-}" ] && [ ! -e target ]; then
-  mkdir -p "$UNIMPA_TARGET_CACHE"
-  ln -s "$UNIMPA_TARGET_CACHE" target
+if ! wait "$CARGO_PID"; then
+  trap - EXIT
+  echo "setup.sh: ${BUILD[*]} failed (its errors are above)" >&2
+  exit 1
 fi
-
-echo "== cargo build --workspace (a cold build compiles ~740 crates: about 24 min on 2 cores)"
-cargo build --workspace --quiet
-took "cargo build"
+trap - EXIT
+STEP_T=$BUILD_T0
+took "cargo build (beside the Python installs)"
 echo "setup done in $((SECONDS - T0)) s: activate the environment with  . .venv/bin/activate"

@@ -21,6 +21,7 @@ pub fn schemas() -> Vec<NodeSchema> {
         memory_writer::MemoryWriterNode::schema(),
         safety_envelope::SafetyNode::schema(),
         observation_sync::ObservationSync::schema(),
+        #[cfg(feature = "iceoryx2")]
         iceoryx2_bridge::Iceoryx2Bridge::schema(),
     ]
 }
