@@ -40,7 +40,12 @@ if [ -n "${UNIMPA_TARGET_CACHE:-}" ] && [ ! -e target ]; then
   ln -s "$UNIMPA_TARGET_CACHE" target
 fi
 
-if [ -n "$DEMO_GRAPH" ]; then
+if [ -n "$DEMO_GRAPH" ] && [ -e target/debug/iceoryx2-bridge ]; then
+  # The workspace was built before (the tests' setup): keep building all of it, so the CLI is
+  # not rebuilt without the bridge and then with it again.
+  DEMO_GRAPH_BUILT=1
+fi
+if [ -n "$DEMO_GRAPH" ] && [ -z "${DEMO_GRAPH_BUILT:-}" ]; then
   # The CLI (without the iceoryx2 bridge, which only a robot process needs) and the nodes
   # GRAPH starts (`path: ../../target/debug/NAME`).
   read -r -a nodes <<<"$(grep -o 'target/debug/[A-Za-z0-9_-]*' "$DEMO_GRAPH" | sed 's|target/debug/||' | sort -u | tr '\n' ' ')"
@@ -52,18 +57,21 @@ else
   echo "== cargo build --workspace (in the background; a cold build is ~15 min on 2 cores)"
 fi
 BUILD_T0=$SECONDS
-# Cargo's own lines, less one `Compiling` line per crate: a count every 50 crates instead.
+# Cargo's own lines, less one `Compiling` line per crate: a count every 50 crates instead
+# (a bash loop, not awk: mawk reads a pipe in blocks and would print the counts late).
 (
-  "${BUILD[@]}" --color never 2>&1 | awk -v t0="$(date +%s)" '
-    /^ *(Compiling|Fresh|Checking|Downloading|Downloaded|Locking|Adding|Updating|Blocking) / {
-      if ($1 == "Compiling" && ++n % 50 == 0) {
-        "date +%s" | getline now; close("date +%s")
-        printf "   cargo: %d crates compiled (%d s)\n", n, now - t0; fflush()
-      }
-      next
-    }
-    { print; fflush() }
-    END { printf "   cargo: %d crates compiled in all\n", n }'
+  shopt -s lastpipe
+  n=0
+  "${BUILD[@]}" --color never 2>&1 | while IFS= read -r line; do
+    if [[ $line =~ ^\ *(Compiling|Fresh|Checking|Downloading|Downloaded|Locking|Adding|Updating|Blocking)\  ]]; then
+      if [ "${BASH_REMATCH[1]}" = Compiling ] && [ $((++n % 50)) -eq 0 ]; then
+        echo "   cargo: $n crates compiled ($((SECONDS - BUILD_T0)) s)"
+      fi
+    else
+      echo "$line"
+    fi
+  done
+  echo "   cargo: $n crates compiled in all"
 ) &
 CARGO_PID=$!
 trap 'pkill -P "$CARGO_PID" 2>/dev/null; kill "$CARGO_PID" 2>/dev/null || true' EXIT

@@ -97,6 +97,14 @@ fn read_rows(path: &Path) -> Vec<serde_json::Value> {
     std::fs::read_to_string(path).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect()
 }
 
+/// One finished episode as a progress line: `episode 3/50 reach: success in 63 steps (41 s)`.
+fn episode_line(row: &serde_json::Value, n: usize, total: usize, elapsed: Duration) -> String {
+    let task = row.get("task").and_then(|t| t.as_str()).unwrap_or("?");
+    let ok = row.get("success").and_then(|s| s.as_bool()) == Some(true);
+    let steps = row.get("steps").and_then(|s| s.as_u64()).map(|s| format!(" in {s} steps")).unwrap_or_default();
+    format!("episode {n}/{total} {task}: {}{steps} ({:.0} s)", if ok { "success" } else { "failure" }, elapsed.as_secs_f64())
+}
+
 /// Writes the graph `unimpa eval` runs (paths absolute, the checkpoint's
 /// shapes, the run's tasks/episodes/seed, `--set` overrides) to
 /// `work/eval.yml`; returns its path and the canonical checkpoint.
@@ -187,14 +195,24 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     );
     let t0 = Instant::now();
     let mut child = dora::spawn_run(&gpath, &work, &log)?;
+    // Without a terminal (a log file, CI, a pipe) indicatif draws nothing: one line per
+    // finished episode instead, so the first result shows as soon as it exists.
+    let mut printed = 0;
     let status = loop {
-        if let Some(s) = child.try_wait()? {
-            break s;
-        }
+        let done = child.try_wait()?;
         let rows = read_rows(&results);
         let ok = rows.iter().filter(|r| r.get("success").and_then(|s| s.as_bool()) == Some(true)).count();
         bar.set_position(rows.len() as u64);
         bar.set_message(format!("{ok} succeeded"));
+        if bar.is_hidden() {
+            for r in rows.iter().skip(printed) {
+                printed += 1;
+                eprintln!("{}", episode_line(r, printed, total, t0.elapsed()));
+            }
+        }
+        if let Some(s) = done {
+            break s;
+        }
         std::thread::sleep(Duration::from_millis(250));
     };
     bar.finish_and_clear();
