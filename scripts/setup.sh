@@ -51,10 +51,10 @@ if [ -n "$DEMO_GRAPH" ] && [ -z "${DEMO_GRAPH_BUILT:-}" ]; then
   read -r -a nodes <<<"$(grep -o 'target/debug/[A-Za-z0-9_-]*' "$DEMO_GRAPH" | sed 's|target/debug/||' | sort -u | tr '\n' ' ')"
   BUILD=(cargo build -p unimpa --no-default-features)
   for n in "${nodes[@]}"; do BUILD+=(-p "$n"); done
-  echo "== ${BUILD[*]} (in the background; a cold build is ~12 min on 2 cores)"
+  echo "== ${BUILD[*]} (in the background; a cold build is ~11 min on 2 cores)"
 else
   BUILD=(cargo build --workspace)
-  echo "== cargo build --workspace (in the background; a cold build is ~15 min on 2 cores)"
+  echo "== cargo build --workspace (in the background; a cold build is ~20 min on 2 cores)"
 fi
 BUILD_T0=$SECONDS
 # Cargo's own lines, less one `Compiling` line per crate: a count every 50 crates instead
