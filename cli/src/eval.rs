@@ -381,6 +381,16 @@ mod tests {
     use super::*;
 
     #[test]
+    fn episode_line_reads_the_sims_results_row() {
+        let row = serde_json::json!({"task": "reach", "success": true, "steps": 63, "seed": 7});
+        assert_eq!(episode_line(&row, 3, 50, Duration::from_millis(40_600)), "episode 3/50 reach: success in 63 steps (41 s)");
+        // A failed episode, and a row without the optional fields, still make a line.
+        let row = serde_json::json!({"task": "push", "success": false, "steps": 200});
+        assert_eq!(episode_line(&row, 1, 5, Duration::ZERO), "episode 1/5 push: failure in 200 steps (0 s)");
+        assert_eq!(episode_line(&serde_json::json!({}), 2, 2, Duration::ZERO), "episode 2/2 ?: failure (0 s)");
+    }
+
+    #[test]
     fn wilson_interval_matches_known_values() {
         // Reference values of the Wilson score interval at z = 1.96.
         let close = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).abs() < 5e-4 && (a[1] - b[1]).abs() < 5e-4;
