@@ -40,12 +40,9 @@ if [ -n "${UNIMPA_TARGET_CACHE:-}" ] && [ ! -e target ]; then
   ln -s "$UNIMPA_TARGET_CACHE" target
 fi
 
-if [ -n "$DEMO_GRAPH" ] && [ -e target/debug/iceoryx2-bridge ]; then
-  # The workspace was built before (the tests' setup): keep building all of it, so the CLI is
-  # not rebuilt without the bridge and then with it again.
-  DEMO_GRAPH_BUILT=1
-fi
-if [ -n "$DEMO_GRAPH" ] && [ -z "${DEMO_GRAPH_BUILT:-}" ]; then
+# Once the workspace has been built (the tests' setup), keep building all of it, so the CLI
+# is not rebuilt without the bridge and then with it again.
+if [ -n "$DEMO_GRAPH" ] && [ ! -e target/debug/iceoryx2-bridge ]; then
   # The CLI (without the iceoryx2 bridge, which only a robot process needs) and the nodes
   # GRAPH starts (`path: ../../target/debug/NAME`).
   read -r -a nodes <<<"$(grep -o 'target/debug/[A-Za-z0-9_-]*' "$DEMO_GRAPH" | sed 's|target/debug/||' | sort -u | tr '\n' ' ')"
