@@ -55,6 +55,7 @@ nodes:
       CHECKPOINT: ../../checkpoints/small
       CHUNK: 10
       NOISE_SEED: 0
+      NOISE_SCALE: 1       # sampling temperature of the flow source (0 = deterministic)
 
   - id: broker
     path: ../../target/debug/chunk-broker

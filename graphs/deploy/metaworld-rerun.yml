@@ -92,6 +92,7 @@ nodes:
       CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
       CHUNK: 10
       NOISE_SEED: 0
+      NOISE_SCALE: 1       # sampling temperature of the flow source (0 = deterministic)
       WORLD: input
       PRIOR: bias
       LAMBDA_P: 1.0

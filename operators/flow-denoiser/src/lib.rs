@@ -8,7 +8,9 @@
 //! cache (only the action tokens are recomputed). The noise is drawn from a
 //! generator seeded by (`NOISE_SEED`, episode, step), so a replayed episode
 //! gives the same chunks whatever the message timing. The chunk is sent
-//! normalised; the chunk broker un-normalises and clips it.
+//! normalised; the chunk broker un-normalises and clips it. `NOISE_SCALE`
+//! (default 1) multiplies the Gaussian source before integration: a sampling
+//! temperature, 0 integrating the flow from its source mean (deterministic).
 //!
 //! Prototype-biased flow (paper Eq. prototype_source_distribution): with
 //! `PRIOR=bias` the node pairs each prefix with the `action-prior`'s `prior`
@@ -61,6 +63,8 @@ const MAX_PLANS: usize = 8;
 pub struct FlowDenoiser {
     run: LoadedRun,
     seed: u64,
+    /// `NOISE_SCALE`: the source is `noise_scale * eps` (1 = as trained).
+    noise_scale: f32,
     pub chunks: usize,
     /// Chunks that used a prior (a prototype-biased source or, with
     /// `PRIOR=condition`, the prior as the action expert's condition).
@@ -91,6 +95,7 @@ impl FlowDenoiser {
         Ok(Self {
             run,
             seed,
+            noise_scale: 1.0,
             chunks: 0,
             biased: 0,
             world_from_input: 0,
@@ -185,6 +190,9 @@ impl FlowDenoiser {
         let m = &self.run.cfg.model;
         let mut rng = Rng::derive(self.seed, episode as u64, step as u64);
         let mut x1 = rng.normals(m.chunk * m.action_dim);
+        if self.noise_scale != 1.0 {
+            x1.iter_mut().for_each(|x| *x *= self.noise_scale);
+        }
         if let (Some(p), Some(l)) = (prior, self.lambda_p) {
             x1.iter_mut().zip(p).for_each(|(x, p)| *x += l * p);
         }
@@ -311,6 +319,11 @@ impl Operator for FlowDenoiser {
         let ckpt = env_path(env, "CHECKPOINT", "a run directory from `unimpa train` (config.yml + checkpoint/)")?;
         let seed: u64 = env_parse(env, "NOISE_SEED", 0, "a non-negative integer")?;
         let mut me = Self::new(&ckpt, seed)?;
+        let scale: f32 = env_parse(env, "NOISE_SCALE", 1.0, "a number in [0, 4]")?;
+        if !(scale.is_finite() && (0.0..=4.0).contains(&scale)) {
+            bail!("env NOISE_SCALE = {scale}: expected a number in [0, 4] (1 = the trained source, 0 = deterministic)");
+        }
+        me.noise_scale = scale;
         match env("PRIOR").unwrap_or_default().as_str() {
             "" | "off" => {}
             "bias" => {
@@ -499,6 +512,32 @@ mod tests {
         let (good, p3) = prefix_bytes(&disp.op, [0.0; 4]);
         assert_eq!(disp.handle("prefix", Arc::new(UInt8Array::from(good)), &p3).len(), 1);
         assert_eq!(disp.op.chunks, 1);
+    }
+
+    /// `NOISE_SCALE` scales the source: 0 makes the chunk independent of the per-step noise,
+    /// 1 is the default, a scale of 0.5 lands between, and a value out of range is refused.
+    #[test]
+    fn noise_scale_is_a_sampling_temperature() {
+        let (d, disp) = setup();
+        let (buf, p) = prefix_bytes(&disp.op, [0.1, 0.2, -0.3, 0.0]);
+        let b = Bundle::decode("prefix", Arc::new(UInt8Array::from(buf)), &p).unwrap();
+        let chunk = |scale: &str, e: i64, t: i64| {
+            let disp = Dispatcher::<FlowDenoiser>::new(&env_with(d.path(), "NOISE_SCALE", scale)).unwrap();
+            disp.op.denoise(&b, e, t).unwrap()
+        };
+        let default = disp.op.denoise(&b, 2, 7).unwrap();
+        assert_eq!(chunk("1", 2, 7), default);
+        let (z1, z2) = (chunk("0", 2, 7), chunk("0", 5, 11));
+        assert_eq!(z1, z2, "with NOISE_SCALE=0 the step's noise must not matter");
+        assert_ne!(z1, default);
+        // Another step's noise moves the default chunk, and half the scale moves it less.
+        let dist = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f32>().sqrt();
+        let (full, half) = (dist(&default, &z1), dist(&chunk("0.5", 2, 7), &z1));
+        assert!(full > 0.0 && half > 0.0 && half < full, "distance to the deterministic chunk: half {half}, full {full}");
+        for bad in ["-0.1", "5", "NaN", "x"] {
+            let err = Dispatcher::<FlowDenoiser>::new(&env_with(d.path(), "NOISE_SCALE", bad)).err().unwrap().to_string();
+            assert!(err.contains("NOISE_SCALE"), "{err}");
+        }
     }
 
     fn setup_prior() -> (tempfile::TempDir, Dispatcher<FlowDenoiser>) {
