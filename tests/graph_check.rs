@@ -104,3 +104,39 @@ fn eval_with_a_missing_checkpoint_names_what_a_run_directory_is() {
         assert!(err.contains("not a trained run") && err.contains("checkpoints/small"), "{err}");
     }
 }
+
+/// A newcomer's mistakes (issue K item 5), each answered by one line naming the fix: running
+/// outside the venv (no `dora` on PATH), and running a graph whose nodes were never built.
+#[test]
+fn eval_outside_the_venv_or_before_the_build_names_the_fix() {
+    let ckpt = root().join("checkpoints/small-mw100-dart");
+    let path = tempfile::tempdir().unwrap();
+    // `unimpa eval` with only `path` on PATH; its stderr, after checking that it failed.
+    let eval_err = |graph: &Path| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_unimpa"))
+            .args(["eval", "--episodes", "1", "--checkpoint"])
+            .arg(&ckpt)
+            .arg("--graph")
+            .arg(graph)
+            .env("PATH", path.path())
+            .env("RUST_BACKTRACE", "0")
+            .current_dir(root())
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8_lossy(&out.stderr).to_string()
+    };
+    let graph = root().join("graphs/deploy/metaworld-baseline.yml");
+    let err = eval_err(&graph);
+    assert!(err.contains("the dora CLI was not found on PATH") && err.contains(". .venv/bin/activate"), "{err}");
+
+    // The same graph in a checkout without target/: its node paths do not resolve (checked
+    // before dora starts; a stand-in `dora` on PATH keeps the test off the real one).
+    std::fs::write(path.path().join("dora"), "#!/bin/sh\nexit 1\n").unwrap();
+    let clone = tempfile::tempdir().unwrap();
+    let deploy = clone.path().join("graphs/deploy");
+    std::fs::create_dir_all(&deploy).unwrap();
+    std::fs::copy(&graph, deploy.join("metaworld-baseline.yml")).unwrap();
+    let err = eval_err(&deploy.join("metaworld-baseline.yml"));
+    assert!(err.contains("not found") && err.contains("cargo build --workspace"), "{err}");
+}

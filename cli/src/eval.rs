@@ -185,6 +185,11 @@ pub fn eval(a: &EvalArgs) -> anyhow::Result<serde_json::Value> {
     let work = std::env::temp_dir().join(format!("unimpa-eval-{}", std::process::id()));
     let results = work.join("results.jsonl");
     let (gpath, ckpt) = derive_eval_graph(a, &work, &results)?;
+    // Outside the venv: say so, and leave no work directory behind.
+    if let Err(e) = dora::dora_exe() {
+        let _ = std::fs::remove_dir_all(&work);
+        return Err(e);
+    }
     let total = a.tasks.split(',').filter(|t| !t.trim().is_empty()).count() * a.episodes;
     let log = work.join("dora.log");
     tracing::info!(graph = %gpath.display(), log = %log.display(), checkpoint = ?ckpt, "starting closed-loop evaluation");

@@ -460,3 +460,50 @@ def test_action_noise_is_seeded_held_and_spares_the_gripper():
         ms.SimConfig.from_env(dict(BASE_ENV, ACTION_NOISE_TASKS="drawer-open"))
     noisy.close()
     clean.close()
+
+
+# -- a newcomer's machine without GL (issue K item 5) -------------------------
+
+_GL_CHILD = """
+import json, sys
+sys.path.insert(0, {here!r})
+import metaworld_sim as ms
+broken = set(sys.argv[1].split(","))
+ms._probe_gl = lambda backend: f"{{backend}} is missing" if backend in broken else None
+try:
+    print(json.dumps({{"backend": ms.configure_gl(ms.SimConfig.from_env({{}}))}}))
+except RuntimeError as exc:
+    print(json.dumps({{"error": str(exc)}}))
+"""
+
+
+@pytest.mark.parametrize(
+    "broken, expect",
+    [
+        ("", {"backend": "egl"}),
+        ("egl", {"backend": "osmesa"}),
+        ("egl,osmesa", None),
+    ],
+)
+def test_gl_backend_falls_back_and_names_the_packages(broken, expect):
+    """No EGL -> OSMesa; neither -> one error naming the apt packages and RENDER=0."""
+    import os
+    import subprocess
+
+    here = str(Path(__file__).resolve().parent)
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run(
+        [sys.executable, "-c", _GL_CHILD.format(here=here), broken],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
+    got = json.loads(out.stdout.strip().splitlines()[-1])
+    if expect is not None:
+        assert got == expect
+    else:
+        msg = got["error"]
+        assert "EGL failed (egl is missing)" in msg and "OSMesa failed (osmesa is missing)" in msg
+        assert "libegl1" in msg and "libosmesa6" in msg and "RENDER=0" in msg
