@@ -14,12 +14,13 @@
 # the plain source and ignores PRIOR: bias); the full stage-2 run (L_lat, L_pix, prior) is
 # checkpoints/unimpa-small-pix.
 # Differs from metaworld-baseline.yml only by the world-expert, action-prior and memory-writer
-# nodes and the denoiser's WORLD/PRIOR/LAMBDA_P.
+# nodes, the denoiser's WORLD/PRIOR/LAMBDA_P and the sim's memory input (video panel).
 nodes:
   - id: sim
     path: ../../nodes/metaworld-sim/metaworld_sim.py
     inputs:
       action: safety/action
+      memory: action-prior/prior   # the best match's episode/frame, for the video's memory panel
     outputs: [image_corner4, image_gripper, state, obs_full, instruction, episode]
     env:
       TASKS: reach,push,pick-place,drawer-open,button-press-topdown
@@ -35,6 +36,7 @@ nodes:
       PERTURB_SEED: 0
       VIDEO_DIR: ""       # one GIF per episode (unimpa eval --video DIR)
       VIDEO_STRIDE: 1      # keep every k-th step in the video
+      MEMORY_FRAMES: ""   # the dataset the BANK was built from: the video shows each retrieved frame
 
   - id: vlm-prefix
     path: ../../target/debug/vlm-prefix

@@ -35,6 +35,7 @@ import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from perturb import PerturbConfig, PerturbError, Perturber, number_var  # noqa: E402
+from memory_frames import MemoryFrames, MemoryFramesError  # noqa: E402
 from video import EpisodeVideo  # noqa: E402
 
 LOG = logging.getLogger("metaworld-sim")
@@ -164,6 +165,9 @@ class SimConfig:
     # VIDEO_DIR: one GIF per episode (video.py); off when empty. VIDEO_STRIDE: keep every k-th step.
     video_dir: str = ""
     video_stride: int = 1
+    # MEMORY_FRAMES: the LeRobot dataset the memory bank was built from; with VIDEO_DIR the
+    # video gets a third panel, the frame of the action prior's best match (input `memory`).
+    memory_frames: str = ""
     mujoco_gl: str = "egl"
     # (i, n): this process runs the global episodes e with e % n == i (parallel
     # dataset generation; seeds and tasks stay those of the whole run).
@@ -185,7 +189,7 @@ class SimConfig:
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "SimConfig":
         """Parse and validate TASKS, EPISODES_PER_TASK, SEED, MAX_STEPS,
-        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS, VIDEO_DIR, VIDEO_STRIDE, MUJOCO_GL,
+        IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS, VIDEO_DIR, VIDEO_STRIDE, MEMORY_FRAMES, MUJOCO_GL,
         SHARD, PERTURB / PERTURB_STRENGTH / PERTURB_SEED and ACTION_NOISE / ACTION_NOISE_HOLD."""
         env = os.environ if env is None else env
         raw_tasks = env.get("TASKS", "").strip() or DEFAULT_TASKS
@@ -237,6 +241,12 @@ class SimConfig:
         video_dir = env.get("VIDEO_DIR", "").strip()
         if video_dir and not render:
             raise ConfigError(f"VIDEO_DIR={video_dir!r}: videos need RENDER=1 (the camera images)")
+        memory_frames = env.get("MEMORY_FRAMES", "").strip()
+        if memory_frames and not (Path(memory_frames) / "meta" / "info.json").is_file():
+            raise ConfigError(
+                f"MEMORY_FRAMES={memory_frames!r}: expected the LeRobot dataset directory the memory bank was "
+                "built from (it has no meta/info.json), or empty"
+            )
         try:
             perturb = PerturbConfig.from_env(env)
             action_noise = number_var(env, "ACTION_NOISE", 0.0, float, 0.0, 2.0, "a number in [0, 2]")
@@ -256,6 +266,7 @@ class SimConfig:
             timings=env.get("TIMINGS", "").strip(),
             video_dir=video_dir,
             video_stride=_int_var(env, "VIDEO_STRIDE", 1, 1, MAX_PATH_LENGTH),
+            memory_frames=memory_frames,
             mujoco_gl=gl,
             action_noise=action_noise,
             action_noise_hold=_int_var(env, "ACTION_NOISE_HOLD", 10, 1, MAX_PATH_LENGTH),
@@ -614,6 +625,14 @@ class SimNode:
         self._stale_logged: set[Any] = set()
         self._episode_start = 0.0
         self._video: EpisodeVideo | None = None
+        # The memory panel of the video: the dataset's frames, and the latest match shown.
+        self._memory_frames: MemoryFrames | None = None
+        self._memory: tuple[np.ndarray | None, str] | None = None
+        if self.config.video_dir and self.config.memory_frames:
+            try:
+                self._memory_frames = MemoryFrames(self.config.memory_frames)
+            except (MemoryFramesError, OSError) as exc:
+                _log(f"error: {exc}; the videos have no memory panel")
         if self.config.results:
             path = Path(self.config.results)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -659,13 +678,20 @@ class SimNode:
 
     def _add_video_frame(self, obs: Mapping[str, np.ndarray], last: bool = False) -> None:
         if self._video is not None:
-            self._video.add(int(self.sim.t), [obs[port] for port in CAMERAS if port in obs], last=last)
+            self._video.add(int(self.sim.t), [obs[port] for port in CAMERAS if port in obs], last=last, memory=self._memory)
 
     def _reset(self, episode: int) -> None:
         self.sim.reset(episode)
         self._episode_start = time.perf_counter()
         if self.config.video_dir:
-            self._video = EpisodeVideo(Path(self.config.video_dir), int(episode), self.sim.task, self.config.video_stride)
+            self._video = EpisodeVideo(
+                Path(self.config.video_dir),
+                int(episode),
+                self.sim.task,
+                self.config.video_stride,
+                memory_panel=self._memory_frames is not None,
+            )
+            self._memory = None
         self._event("reset", seed=int(self.sim.seed))
         self.send("instruction", pa.array([self.sim.instruction()]), self._meta())
         self._emit_observation()
@@ -723,9 +749,12 @@ class SimNode:
         """Handle one input message; bad messages are reported and dropped."""
         if self.finished:
             return
+        if port == "memory":
+            self._on_memory(metadata)
+            return
         if port not in ("action", "action_chunk"):
             _log(
-                f"input '{port}': unknown port (expected action or action_chunk), dropped"
+                f"input '{port}': unknown port (expected action, action_chunk or memory), dropped"
             )
             return
         episode = metadata.get("episode")
@@ -753,6 +782,24 @@ class SimNode:
                 self._finish_episode()
                 return
         self._emit_observation()
+
+    def _on_memory(self, metadata: Mapping[str, Any]) -> None:
+        """The action prior's answer for a plan: its best match becomes the video's memory
+        panel from this step on (only its metadata is read)."""
+        if self._memory_frames is None or self._video is None:
+            return
+        if metadata.get("episode") not in (None, self.sim.episode):
+            return
+        e, t, sim = (metadata.get(k) for k in ("match_episode", "match_t", "similarity"))
+        if not (isinstance(e, int) and isinstance(t, int)):
+            if "error" not in metadata:
+                _log(f"error: input 'memory': expected integer match_episode/match_t metadata, got {e!r}/{t!r}; dropped")
+            return
+        label = f"memory ep{e} t{t}" + (f" {sim:.3f}" if isinstance(sim, (int, float)) else "")
+        frame = self._memory_frames.frame(e, t)
+        if frame is None:
+            label += " (not in MEMORY_FRAMES)"
+        self._memory = (frame, label)
 
     def close(self) -> None:
         """Close the results file and the simulator."""

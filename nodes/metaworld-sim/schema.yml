@@ -6,6 +6,9 @@ params:                      # symbolic dimensions bound from the node's env in 
 inputs:
   action: {dtype: float32, shape: [4], required: false}
   action_chunk: {dtype: float32, shape: [K, 4], required: false}
+  # the action prior's answers: only their match_episode/match_t metadata is read, for the
+  # video's memory panel (VIDEO_DIR + MEMORY_FRAMES)
+  memory: {dtype: float32, shape: [K, 4], required: false}
 required_one_of: [[action, action_chunk]]
 outputs:
   image_corner4: {dtype: uint8, shape: [S, S, 3], encoding: rgb8}

@@ -507,3 +507,68 @@ def test_gl_backend_falls_back_and_names_the_packages(broken, expect):
         msg = got["error"]
         assert "EGL failed (egl is missing)" in msg and "OSMesa failed (osmesa is missing)" in msg
         assert "libegl1" in msg and "libosmesa6" in msg and "RENDER=0" in msg
+
+
+def _tiny_dataset(root: Path, size: int) -> dict[tuple[int, int], tuple[int, int, int]]:
+    """A LeRobot-shaped dataset of 2 episodes x 3 frames whose corner4 images are flat
+    colours; returns (episode, frame) -> colour."""
+    import io
+
+    import pyarrow.parquet as pq
+    from PIL import Image
+
+    colours, cells, eps, ts = {}, [], [], []
+    for e in range(2):
+        for t in range(3):
+            c = (40 + 100 * e, 30 + 60 * t, 200 - 50 * t)
+            buf = io.BytesIO()
+            Image.new("RGB", (size, size), c).save(buf, format="PNG")
+            colours[(e, t)] = c
+            cells.append({"bytes": buf.getvalue(), "path": None})
+            eps.append(e)
+            ts.append(t)
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"features": {"observation.images.corner4": {"dtype": "image"}}}))
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    table = pa.table({"observation.images.corner4": cells, "episode_index": eps, "frame_index": ts})
+    pq.write_table(table, root / "data" / "chunk-000" / "file-000.parquet", row_group_size=3)
+    return colours
+
+
+def test_video_memory_panel_shows_the_retrieved_dataset_frame(tmp_path, capsys):
+    """MEMORY_FRAMES + VIDEO_DIR: a third panel holds the dataset frame of the action prior's
+    latest best match (black before the first one and for a match the dataset lacks)."""
+    from PIL import Image
+
+    import video
+
+    colours = _tiny_dataset(tmp_path / "ds", 32)
+    env = dict(BASE_ENV, MAX_STEPS="4", EPISODES_PER_TASK="1", TASKS="reach", IMAGE_SIZE="32")
+    cfg = ms.SimConfig.from_env(dict(env, VIDEO_DIR=str(tmp_path / "v"), MEMORY_FRAMES=str(tmp_path / "ds")))
+    node = ms.SimNode(ms.MetaWorldSim(cfg), lambda *a: None)
+    node.start()
+    act = pa.array([0.5, -0.5, 0.2, 0.0], pa.float32())
+    prior = pa.array(np.zeros(40, np.float32))
+    node.on_input("action", act, {"episode": 0})  # step 1: no match yet
+    node.on_input("memory", prior, {"episode": 0, "step": 1, "match_episode": 1, "match_t": 2, "similarity": 0.93})
+    node.on_input("action", act, {"episode": 0})  # step 2: episode 1 frame 2
+    node.on_input("memory", prior, {"episode": 0, "step": 2, "match_episode": 1, "match_t": 7})  # not in the dataset
+    node.on_input("action", act, {"episode": 0})  # step 3: black again
+    node.on_input("memory", prior, {"episode": 0, "step": 3, "match_episode": "x"})  # malformed: dropped
+    node.on_input("action", act, {"episode": 0})  # step 4 (the last): still black
+    node.close()
+    assert "expected integer match_episode/match_t" in capsys.readouterr().err
+    with Image.open(tmp_path / "v" / "ep0000-reach-failure.gif") as gif:
+        assert gif.n_frames == 4 + 1
+        assert gif.size == (3 * 32, 32 + video.BAR)
+        panels = []
+        for k in range(5):
+            gif.seek(k)
+            # Below the label, inside the third panel.
+            panels.append(np.asarray(gif.convert("RGB"))[video.BAR + 14 :, 64:].reshape(-1, 3).mean(0))
+    want = np.array(colours[(1, 2)], float)
+    assert np.all(panels[0] < 3) and np.all(panels[1] < 3), "no match before the first plan's answer"
+    assert np.abs(panels[2] - want).max() < 12, f"{panels[2]} vs {want}"
+    assert all(np.all(p < 3) for p in panels[3:]), "a match the dataset lacks shows black"
+    with pytest.raises(ms.ConfigError, match="MEMORY_FRAMES.*meta/info.json"):
+        ms.SimConfig.from_env(dict(env, VIDEO_DIR=str(tmp_path), MEMORY_FRAMES=str(tmp_path / "nowhere")))

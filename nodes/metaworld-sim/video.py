@@ -7,6 +7,10 @@ step and, on the last frame, the outcome. Frame k is the observation at step k
 episode of T steps has T + 1 frames; with ``VIDEO_STRIDE`` k only the steps that
 are multiples of k, and the last, are kept (frame k plays k steps). Written with Pillow (already a dependency
 of the node); GIF is palette-based, so colours are quantised per frame.
+
+With ``memory_panel`` (the sim's ``MEMORY_FRAMES``) a third panel, the size of the first
+view, shows the dataset frame of the memory's latest best match with its bank episode,
+frame and similarity written on it (black until the first plan's match arrives).
 """
 
 from __future__ import annotations
@@ -28,21 +32,35 @@ def episode_file(directory: Path, episode: int, task: str, success: bool) -> Pat
 class EpisodeVideo:
     """Frames of one episode, written by ``finish``."""
 
-    def __init__(self, directory: Path, episode: int, task: str, stride: int = 1):
+    def __init__(self, directory: Path, episode: int, task: str, stride: int = 1, memory_panel: bool = False):
         self.stride = max(1, stride)
+        self.memory_panel = memory_panel
+        # Per kept frame: (x of the memory panel, its label), with the panel on.
+        self.labels: list[tuple[int, str]] = []
         self.directory = directory
         self.episode = episode
         self.task = task
         self.frames: list[np.ndarray] = []
         self.steps: list[int] = []
 
-    def add(self, step: int, views: list[np.ndarray], last: bool = False) -> None:
-        """One observation: the camera images (HxWx3 uint8), placed left to right.
+    def add(
+        self,
+        step: int,
+        views: list[np.ndarray],
+        last: bool = False,
+        memory: tuple[np.ndarray | None, str] | None = None,
+    ) -> None:
+        """One observation: the camera images (HxWx3 uint8), placed left to right, then
+        (with the memory panel on) ``memory``'s frame and label.
         Kept when ``step`` is a multiple of the stride, or it is the ``last``."""
         if step % self.stride and not last:
             return
         if last and self.steps and self.steps[-1] == step:
             return
+        if self.memory_panel:
+            image, label = memory if memory is not None else (None, "memory: no match yet")
+            self.labels.append((sum(v.shape[1] for v in views), label))
+            views = [*views, _fit(image, views[0].shape[:2])]
         h = max(v.shape[0] for v in views)
         row = np.zeros((h, sum(v.shape[1] for v in views), 3), np.uint8)
         x = 0
@@ -70,10 +88,25 @@ class EpisodeVideo:
             if i == last:
                 text += " SUCCESS" if success else " FAILURE"
                 colour = (90, 220, 90) if success else (240, 90, 90)
-            ImageDraw.Draw(canvas).text((3, 2), text, fill=colour)
+            draw = ImageDraw.Draw(canvas)
+            draw.text((3, 2), text, fill=colour)
+            if self.memory_panel:
+                x, label = self.labels[i]
+                draw.text((x + 2, BAR + 2), label, fill=(250, 220, 80))
             images.append(canvas)
         path = episode_file(self.directory, self.episode, self.task, success)
         tmp = path.with_suffix(".partial")
         images[0].save(tmp, format="GIF", save_all=True, append_images=images[1:], duration=FRAME_MS * self.stride, loop=0)
         tmp.replace(path)
         return path
+
+
+def _fit(image: np.ndarray | None, hw: tuple[int, int]) -> np.ndarray:
+    """``image`` resized to ``hw`` (black when None)."""
+    if image is None:
+        return np.zeros((*hw, 3), np.uint8)
+    if image.shape[:2] == hw:
+        return image
+    from PIL import Image
+
+    return np.asarray(Image.fromarray(image).resize((hw[1], hw[0])))

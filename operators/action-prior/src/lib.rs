@@ -20,7 +20,8 @@
 //!   (normalised like the policy's) straight to the chunk broker.
 //!
 //! Every answer carries the request's episode/step and the retrieval's best
-//! similarity (`similarity`) and entry (`entry`) as metadata.
+//! similarity (`similarity`) and entry (`entry`) as metadata, and where that
+//! entry came from (`match_episode`, `match_t`: bank episode and frame).
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
@@ -358,6 +359,14 @@ impl Operator for ActionPriorNode {
                 meta.insert("variant".into(), Parameter::String(self.prior.variant.name().into()));
                 meta.insert("similarity".into(), Parameter::Float(f64::from(pr.similarity)));
                 meta.insert("entry".into(), Parameter::Integer(pr.entry as i64));
+                // Where the best match came from: the bank episode (a dataset's episode_index
+                // plus the bank's offset) and its frame, for the rollout video's memory panel.
+                if let Some(en) = self.prior.bank.entries.get(pr.entry) {
+                    if self.prior.variant != Variant::None && !meta.contains_key("error") {
+                        meta.insert("match_episode".into(), Parameter::Integer(en.episode as i64));
+                        meta.insert("match_t".into(), Parameter::Integer(i64::from(en.t)));
+                    }
+                }
                 let port = if self.prior.variant == Variant::NnCopy { "action_chunk" } else { "prior" };
                 out.tensor(port, &TensorMsg::from_vec(&[c.chunk, c.action_dim], pr.values)?, &meta)?;
                 self.answered += 1;

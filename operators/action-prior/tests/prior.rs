@@ -147,6 +147,11 @@ fn node_answers_plans_and_drops_malformed_messages() {
     let Some(Parameter::Float(sim)) = meta.get("similarity") else { panic!("no similarity metadata") };
     assert_eq!(d.op.similarity.len(), 1);
     assert!((f64::from(d.op.similarity.summary().unwrap().0) - sim).abs() < 1e-6);
+    // The best entry's origin: its bank episode and frame.
+    let Some(Parameter::Integer(entry)) = meta.get("entry") else { panic!("no entry metadata") };
+    let e = &d.op.prior.bank.entries[*entry as usize];
+    assert_eq!(meta.get("match_episode"), Some(&Parameter::Integer(e.episode as i64)));
+    assert_eq!(meta.get("match_t"), Some(&Parameter::Integer(i64::from(e.t))));
 
     let mut nn = Dispatcher::<ActionPriorNode>::new(&env_for(&s, "nn-copy")).unwrap();
     let out = nn.handle("plan_request", plan(), &ids(3, 0));
