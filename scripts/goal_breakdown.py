@@ -4,10 +4,12 @@
 policy is needed) and splits each task's episodes into thirds by the goal's
 height (z) and by its distance from the hand at reset.
 
-  python3 scripts/goal_breakdown.py EVAL.json [--task reach] [--out TABLE.md]
+  python3 scripts/goal_breakdown.py EVAL.json [--task reach] [--data DATASET] [--out TABLE.md]
 
 Prints one table per task: the third, its goal range, episodes, success and the
-median distance the failures ended at (the sim's `final_distance`).
+median distance the failures ended at (the sim's `final_distance`). With --data (the
+training dataset) a third split: the goal's distance to the nearest goal among that
+task's demonstrations (how well the demonstrations cover it).
 """
 
 from __future__ import annotations
@@ -53,12 +55,44 @@ def thirds(rows: list[dict], key) -> list[list[dict]]:
     return [rows[i * n // 3 : (i + 1) * n // 3] for i in range(3)]
 
 
-def table(task: str, rows: list[dict], obs: dict[int, list[float]]) -> str:
+def demo_goals(data: Path) -> dict[str, list[list[float]]]:
+    """task -> the goal (observation.environment_state[36:39]) at frame 0 of each demonstration."""
+    import metaworld_sim as ms
+    import pyarrow.parquet as pq
+
+    try:
+        tasks = pq.read_table(data / "meta" / "tasks.parquet").to_pydict()
+    except OSError as exc:
+        raise SystemExit(f"--data {data}: no readable meta/tasks.parquet ({exc})")
+    by_text = {text: name for name, text in ms.INSTRUCTIONS.items()}
+    texts = tasks.get("__index_level_0__") or tasks.get("task") or []
+    names = {int(i): by_text.get(t, t) for i, t in zip(tasks["task_index"], texts)}
+    files = sorted((data / "data").glob("*/*.parquet"))
+    if not files:
+        raise SystemExit(f"--data {data}: no parquet files under data/ (a LeRobot dataset from `unimpa data generate`)")
+    goals: dict[str, list[list[float]]] = {}
+    for f in files:
+        cols = pq.read_table(f, columns=["observation.environment_state", "frame_index", "task_index"]).to_pydict()
+        for state, frame, task in zip(cols["observation.environment_state"], cols["frame_index"], cols["task_index"]):
+            if frame == 0:
+                goals.setdefault(names.get(int(task), str(task)), []).append([float(x) for x in state[36:39]])
+    return goals
+
+
+def dist(a, b) -> float:
+    return sum((x - y) ** 2 for x, y in zip(a, b)) ** 0.5
+
+
+def table(task: str, rows: list[dict], obs: dict[int, list[float]], demos: list[list[float]] | None = None) -> str:
     goal_z = lambda r: obs[r["episode"]][38]
-    reach = lambda r: sum((a - b) ** 2 for a, b in zip(obs[r["episode"]][36:39], obs[r["episode"]][0:3])) ** 0.5
+    reach = lambda r: dist(obs[r["episode"]][36:39], obs[r["episode"]][0:3])
+    cover = lambda r: min(dist(obs[r["episode"]][36:39], g) for g in demos)
     lines = [f"### {task} ({len(rows)} episodes)", "",
              "| split | goal range | episodes | success | failures end at (median) |", "|---|---|---:|---:|---:|"]
-    for name, key, unit in (("goal height z", goal_z, "m"), ("goal distance from the hand", reach, "m")):
+    splits = [("goal height z", goal_z, "m"), ("goal distance from the hand", reach, "m")]
+    if demos:
+        splits.append(("goal distance to the nearest demonstration's goal", cover, "m"))
+    for name, key, unit in splits:
         values = [key(r) for r in rows]
         if max(values) - min(values) < 1e-3:  # e.g. push's goal is always on the table
             continue
@@ -79,6 +113,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("result", type=Path)
     ap.add_argument("--task", action="append", help="only these tasks (repeatable)")
+    ap.add_argument("--data", type=Path, help="the training dataset: adds the demonstrations' coverage split")
     ap.add_argument("--out", type=Path)
     a = ap.parse_args()
     try:
@@ -87,8 +122,9 @@ def main() -> int:
     except (OSError, ValueError, KeyError) as exc:
         raise SystemExit(f"{a.result}: not an `unimpa eval --json` result ({exc})")
     obs = initial_states(result)
+    goals = demo_goals(a.data) if a.data else {}
     tasks = sorted({r["task"] for r in rows})
-    text = "".join(table(t, [r for r in rows if r["task"] == t], obs) + "\n"
+    text = "".join(table(t, [r for r in rows if r["task"] == t], obs, goals.get(t)) + "\n"
                    for t in tasks if not a.task or t in a.task)
     print(text, end="")
     if a.out:
