@@ -796,9 +796,14 @@ class SimNode:
                 _log(f"error: input 'memory': expected integer match_episode/match_t metadata, got {e!r}/{t!r}; dropped")
             return
         label = f"memory ep{e} t{t}" + (f" {sim:.3f}" if isinstance(sim, (int, float)) else "")
-        frame = self._memory_frames.frame(e, t)
-        if frame is None:
-            label += " (not in MEMORY_FRAMES)"
+        try:
+            frame = self._memory_frames.frame(e, t)
+        except Exception as exc:  # a damaged dataset file must not stop the episode
+            _log(f"error: MEMORY_FRAMES: cannot read episode {e} frame {t} ({type(exc).__name__}: {exc}); panel left black")
+            frame, label = None, label + " (unreadable)"
+        else:
+            if frame is None:
+                label += " (not in MEMORY_FRAMES)"
         self._memory = (frame, label)
 
     def close(self) -> None:

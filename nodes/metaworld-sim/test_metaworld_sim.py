@@ -524,7 +524,8 @@ def _tiny_dataset(root: Path, size: int) -> dict[tuple[int, int], tuple[int, int
             buf = io.BytesIO()
             Image.new("RGB", (size, size), c).save(buf, format="PNG")
             colours[(e, t)] = c
-            cells.append({"bytes": buf.getvalue(), "path": None})
+            # Episode 0's frame 2 is damaged (not an image).
+            cells.append({"bytes": b"not a png" if (e, t) == (0, 2) else buf.getvalue(), "path": None})
             eps.append(e)
             ts.append(t)
     (root / "meta").mkdir(parents=True)
@@ -555,9 +556,11 @@ def test_video_memory_panel_shows_the_retrieved_dataset_frame(tmp_path, capsys):
     node.on_input("memory", prior, {"episode": 0, "step": 2, "match_episode": 1, "match_t": 7})  # not in the dataset
     node.on_input("action", act, {"episode": 0})  # step 3: black again
     node.on_input("memory", prior, {"episode": 0, "step": 3, "match_episode": "x"})  # malformed: dropped
+    node.on_input("memory", prior, {"episode": 0, "step": 3, "match_episode": 0, "match_t": 2})  # damaged frame
     node.on_input("action", act, {"episode": 0})  # step 4 (the last): still black
     node.close()
-    assert "expected integer match_episode/match_t" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "expected integer match_episode/match_t" in err and "cannot read episode 0 frame 2" in err, err
     with Image.open(tmp_path / "v" / "ep0000-reach-failure.gif") as gif:
         assert gif.n_frames == 4 + 1
         assert gif.size == (3 * 32, 32 + video.BAR)
