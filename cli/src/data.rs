@@ -237,6 +237,32 @@ pub fn merge_shards(shards: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `unimpa data merge A B ... --out C`: every episode of A, then of B, ... as one dataset
+/// (e.g. more demonstrations of one task, generated with another seed, added to a dataset).
+/// Writes `merged_from.json` beside it: each source and the episodes it became.
+pub fn merge(inputs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
+    if out.exists() {
+        bail!("--out {}: exists; merge writes a new dataset (remove it or choose another path)", out.display());
+    }
+    let datasets = inputs.iter().map(|d| LeRobotDataset::open(d)).collect::<Result<Vec<_>, _>>()?;
+    let mut order = Vec::new();
+    let mut sources = Vec::new();
+    for (dir, ds) in inputs.iter().zip(&datasets) {
+        let first = order.len();
+        order.extend((0..ds.episodes.len()).map(|pos| (ds, pos)));
+        sources.push(serde_json::json!({
+            "dataset": dir.display().to_string(),
+            "episodes": ds.episodes.len(),
+            "frames": ds.num_frames(),
+            "episode_index": [first, order.len()],
+        }));
+    }
+    let info = unimpa_datasets::merge::write_episodes(out, &order, None)?;
+    std::fs::write(out.join("merged_from.json"), serde_json::to_string_pretty(&serde_json::json!({ "sources": sources }))?)?;
+    println!("{}: {} episodes, {} frames from {} datasets", out.display(), info.total_episodes, info.total_frames, inputs.len());
+    Ok(())
+}
+
 /// The scripted experts' success per task at generation (which episodes were dropped).
 fn print_generation(log: &Path) {
     let text = std::fs::read_to_string(log).unwrap_or_default();

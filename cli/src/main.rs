@@ -544,6 +544,15 @@ enum DataCmd {
         #[arg(long)]
         json: bool,
     },
+    /// Write the episodes of several datasets (same features, fps and robot) as one new
+    /// dataset, in the order given; images are copied as their PNG bytes.
+    Merge {
+        /// The datasets, in order (at least two).
+        #[arg(required = true, num_args = 2..)]
+        inputs: Vec<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -716,6 +725,7 @@ fn main() -> anyhow::Result<()> {
             let a = unimpa::bench_step::BenchStepArgs { graph, checkpoint, task, episodes, max_steps, json, set };
             unimpa::bench_step::bench_step(&a)
         }
+        Cmd::Data { cmd: DataCmd::Merge { inputs, out } } => data::merge(&inputs, &out),
         Cmd::Data { cmd: DataCmd::Info { dir, json } } => {
             let ds = unimpa_datasets::LeRobotDataset::open(&dir)?;
             if json {
