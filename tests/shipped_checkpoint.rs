@@ -204,6 +204,20 @@ fn shipped_unimpa_dart_checkpoint_loads_and_matches_the_documented_command() {
     assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
 }
 
+/// The committed `checkpoints/unimpa-mw100-dart-jitter`: `unimpa-mw100-dart`'s recipe with
+/// colour jitter in the loader (issue M item 3, the command in docs/robustness.md).
+#[test]
+fn shipped_unimpa_jitter_checkpoint_loads_and_matches_the_documented_command() {
+    let own = [
+        "stage2.bank=data/mw100-dart/features/bank-memory-small.umb",
+        "data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}",
+    ];
+    let (dir, cfg) = shipped_head_run("unimpa-mw100-dart-jitter", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE);
+    assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
+    assert!(cfg.data.augment.color.is_some(), "trained with colour jitter");
+    assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
+}
+
 /// The number of training frames a run's stats.json counted.
 fn trained_frames(dir: &std::path::Path) -> Option<f64> {
     let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("stats.json")).ok()?).ok()?;
