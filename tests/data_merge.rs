@@ -61,3 +61,55 @@ fn merge_appends_every_episode_frame_for_frame() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("features, fps or robot type differ"), "{err}");
 }
+
+/// The sources' V-JEPA feature caches come along: the merge's cache opens without
+/// encoding anything and holds every source frame's features. With one source
+/// uncached, the carried episodes are linked but no `meta.json` is written, and
+/// `vjepa cache` on the merge encodes only the rest (the carried files untouched).
+#[test]
+fn merge_carries_the_feature_caches_over() {
+    use vjepa_encoder::cache::{build, cache_dir, model_id, FeatureCache};
+    use vjepa_encoder::FrozenEncoder;
+    let fixture = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/vjepa2/tiny_a_seed1");
+    let d = tempfile::tempdir().unwrap();
+    let (a, b) = (d.path().join("a"), d.path().join("b"));
+    moving_square(&a, 2, 5, 24).unwrap();
+    moving_square(&b, 3, 4, 24).unwrap();
+    let (da, db) = (LeRobotDataset::open(&a).unwrap(), LeRobotDataset::open(&b).unwrap());
+    let enc = FrozenEncoder::load(&fixture, None, 4).unwrap();
+    let views: Vec<String> = da.image_features().iter().map(|s| s.to_string()).collect();
+    let (ca, cb) = (build(&da, &enc, &fixture, &views, 2).unwrap(), build(&db, &enc, &fixture, &views, 2).unwrap());
+    let (fa, fb) = (FeatureCache::open(&ca).unwrap(), FeatureCache::open(&cb).unwrap());
+
+    let c = d.path().join("c");
+    let out = merge(&[&a, &b], &c);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stdout).contains("5 of 5 episodes carried over"));
+    let id = model_id(&fixture, enc.config(), 4).unwrap();
+    let fc = FeatureCache::open(&cache_dir(&c, &id)).unwrap();
+    assert_eq!((fc.meta.frames, fc.meta.episodes), (22, 5));
+    for i in 0..22 {
+        let want = if i < 10 { fa.frame(i) } else { fb.frame(i - 10) };
+        assert_eq!(fc.frame(i), want, "frame {i}");
+    }
+
+    // B without its cache: A's episodes come along, the rest is encoded on the merge.
+    std::fs::remove_dir_all(a.join("features")).unwrap();
+    let c2 = d.path().join("c2");
+    let out = merge(&[&b, &a], &c2);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("3 of 5 episodes carried over"));
+    let dir = cache_dir(&c2, &id);
+    let e = FeatureCache::open(&dir).err().unwrap().to_string();
+    assert!(e.contains("meta.json"), "{e}");
+    let first = dir.join("episode_000000.safetensors");
+    let t0 = std::fs::metadata(&first).unwrap().modified().unwrap();
+    let dc2 = LeRobotDataset::open(&c2).unwrap();
+    build(&dc2, &enc, &fixture, &views, 2).unwrap();
+    assert_eq!(std::fs::metadata(&first).unwrap().modified().unwrap(), t0, "a carried episode was encoded again");
+    let f2 = FeatureCache::open(&dir).unwrap();
+    for i in 0..22 {
+        let j = if i < 12 { i + 10 } else { i - 12 };
+        let diff = f2.frame(i).unwrap().iter().zip(fc.frame(j).unwrap()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(diff < 1e-5, "frame {i}: {diff}");
+    }
+}

@@ -260,6 +260,10 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     let info = unimpa_datasets::merge::write_episodes(out, &order, None)?;
     std::fs::write(out.join("merged_from.json"), serde_json::to_string_pretty(&serde_json::json!({ "sources": sources }))?)?;
     println!("{}: {} episodes, {} frames from {} datasets", out.display(), info.total_episodes, info.total_frames, inputs.len());
+    let merged = LeRobotDataset::open(out)?;
+    for (id, n) in vjepa_encoder::cache::merge_caches(&datasets.iter().collect::<Vec<_>>(), &merged)? {
+        println!("  V-JEPA feature cache vjepa-{id}: {n} of {} episodes carried over", merged.episodes.len());
+    }
     Ok(())
 }
 

@@ -206,6 +206,104 @@ pub fn build(ds: &LeRobotDataset, enc: &FrozenEncoder, model: &Path, views: &[St
     Ok(dir)
 }
 
+/// The caches of merged datasets, carried over to the merge so it is not encoded again:
+/// `sources` are the merged datasets in merge order (episode `k` of the merge is the
+/// `k`-th episode counting through them), `out` the merge. Every verified episode of
+/// every `vjepa-*` cache of a source is linked (or copied) under its new index and
+/// offset; `meta.json` is written only when every source had that cache, else
+/// `unimpa vjepa cache` on the merge encodes just the missing episodes. A damaged
+/// source episode is left out (logged), not carried. Returns (model id, episodes carried).
+pub fn merge_caches(sources: &[&LeRobotDataset], out: &LeRobotDataset) -> anyhow::Result<Vec<(String, usize)>> {
+    let mut ids = std::collections::BTreeSet::new();
+    for ds in sources {
+        let Ok(rd) = std::fs::read_dir(ds.root.join("features")) else { continue };
+        for e in rd.flatten() {
+            let name = e.file_name().to_string_lossy().to_string();
+            if let Some(id) = name.strip_prefix("vjepa-") {
+                if e.path().join("meta.json").exists() {
+                    ids.insert(id.to_string());
+                }
+            }
+        }
+    }
+    let mut carried = Vec::new();
+    for id in ids {
+        let mut base: Option<CacheMeta> = None;
+        let mut complete = true;
+        let mut lines = Vec::new();
+        let dst = cache_dir(&out.root, &id);
+        let mut k0 = 0;
+        for ds in sources {
+            let src = cache_dir(&ds.root, &id);
+            let n = ds.episodes.len();
+            let meta = std::fs::read_to_string(src.join("meta.json"))
+                .ok()
+                .and_then(|t| serde_json::from_str::<CacheMeta>(&t).ok())
+                .filter(|m| m.frames == ds.num_frames());
+            let Some(meta) = meta else {
+                complete = false;
+                k0 += n;
+                continue;
+            };
+            if let Some(b) = &base {
+                if (&b.views, b.tokens, b.dim) != (&meta.views, meta.tokens, meta.dim) {
+                    tracing::warn!(cache = %src.display(), "other views or sizes than the first source's cache: not carried");
+                    complete = false;
+                    k0 += n;
+                    continue;
+                }
+            }
+            let per_frame = meta.views.len() * meta.tokens * meta.dim;
+            let index: HashMap<usize, IndexLine> = read_index(&src)?.into_iter().map(|l| (l.episode, l)).collect();
+            for (pos, e) in ds.episodes.iter().enumerate() {
+                let m = &out.episodes[k0 + pos];
+                let ok = index.get(&e.episode_index).filter(|l| l.from == e.from && l.frames == e.to - e.from);
+                let Some(line) = ok.filter(|l| match read_episode(&src, l, per_frame) {
+                    Ok(_) => true,
+                    Err(err) => {
+                        tracing::warn!("not carried: {err:#}");
+                        false
+                    }
+                }) else {
+                    complete = false;
+                    continue;
+                };
+                if m.to - m.from != line.frames {
+                    bail!("merge episode {}: {} frames, its source's cache has {}", k0 + pos, m.to - m.from, line.frames);
+                }
+                std::fs::create_dir_all(&dst).with_context(|| format!("creating {}", dst.display()))?;
+                let file = format!("episode_{:06}.safetensors", m.episode_index);
+                let to = dst.join(&file);
+                // The cache writes each file once (temp file, then rename), so a hard link is safe.
+                if std::fs::hard_link(src.join(&line.file), &to).is_err() {
+                    std::fs::copy(src.join(&line.file), &to).with_context(|| format!("copying to {}", to.display()))?;
+                }
+                lines.push(IndexLine {
+                    episode: m.episode_index,
+                    from: m.from,
+                    frames: line.frames,
+                    file,
+                    checksum: line.checksum.clone(),
+                });
+            }
+            base.get_or_insert(meta);
+            k0 += n;
+        }
+        if lines.is_empty() {
+            continue;
+        }
+        let text: String = lines.iter().map(|l| serde_json::to_string(l).map(|s| s + "\n")).collect::<Result<_, _>>()?;
+        std::fs::write(dst.join("index.jsonl"), text)?;
+        if let (true, Some(mut meta)) = (complete, base) {
+            meta.frames = out.num_frames();
+            meta.episodes = out.episodes.len();
+            std::fs::write(dst.join("meta.json"), serde_json::to_string_pretty(&meta)?)?;
+        }
+        carried.push((id, lines.len()));
+    }
+    Ok(carried)
+}
+
 /// A loaded, verified cache: features of every frame of the dataset.
 pub struct FeatureCache {
     pub meta: CacheMeta,
