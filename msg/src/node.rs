@@ -208,6 +208,8 @@ pub struct Dispatcher<Op: Operator> {
     pub bindings: Bindings,
     pub counters: Counters,
     reject_log: Option<std::fs::File>,
+    /// Time the last `handle_with` spent decoding its message (the hop trace's `decode`).
+    pub last_decode: std::time::Duration,
 }
 
 impl<Op: Operator> Dispatcher<Op> {
@@ -226,7 +228,7 @@ impl<Op: Operator> Dispatcher<Op> {
             ),
             _ => None,
         };
-        Ok(Self { op, schema, bindings, counters: Counters::default(), reject_log })
+        Ok(Self { op, schema, bindings, counters: Counters::default(), reject_log, last_decode: std::time::Duration::ZERO })
     }
 
     /// Decodes a message for `port` according to the schema.
@@ -269,7 +271,10 @@ impl<Op: Operator> Dispatcher<Op> {
         sink: Option<&'a mut (dyn RawSink + 'a)>,
     ) -> Vec<(String, Outgoing)> {
         tracing::trace!(port, episode = ?params.get("episode"), step = ?params.get("step"), len = array.len(), "input");
-        let payload = match self.decode(port, array, params) {
+        let t0 = std::time::Instant::now();
+        let decoded = self.decode(port, array, params);
+        self.last_decode = t0.elapsed();
+        let payload = match decoded {
             Ok(p) => p,
             Err(e) => {
                 self.reject(port, &e);
@@ -388,6 +393,75 @@ fn send(node: &mut DoraNode, outs: Vec<(String, Outgoing)>) {
     }
 }
 
+/// The per-hop trace (`UNIMPA_HOP_TRACE=DIR`): every input of this node as one JSON line in
+/// `DIR/<node id>.jsonl`, with where its time went:
+/// `transit_us` from the sender's send (the dora metadata timestamp, the sender's clock
+/// on this machine) to the moment this node got the event (daemon, shared memory, and any
+/// queueing behind this node's earlier work), `wait_us` how long this node sat idle in
+/// `recv` before it (when it is larger than `transit_us`, the whole transit was the link's),
+/// `decode_us` the typed decode, `op_us` the operator's handler, `send_us` dora's
+/// `send_output` of what it answered (`outputs` messages). `scripts/hop_breakdown.py`
+/// tabulates a run's files.
+pub struct HopTrace {
+    file: std::io::BufWriter<std::fs::File>,
+}
+
+impl HopTrace {
+    /// The trace of `node` when `UNIMPA_HOP_TRACE` names a directory, else `None`.
+    pub fn from_env(env: &dyn Fn(&str) -> Option<String>, node: &str) -> anyhow::Result<Option<Self>> {
+        let Some(dir) = env("UNIMPA_HOP_TRACE").filter(|d| !d.is_empty()) else { return Ok(None) };
+        std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("UNIMPA_HOP_TRACE={dir}: {e}"))?;
+        let path = std::path::Path::new(&dir).join(format!("{node}.jsonl"));
+        let f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&path)
+            .map_err(|e| anyhow::anyhow!("UNIMPA_HOP_TRACE: {}: {e}", path.display()))?;
+        Ok(Some(Self { file: std::io::BufWriter::new(f) }))
+    }
+
+    /// One input's line. `sent` and `got` are wall-clock instants (unix time).
+    #[allow(clippy::too_many_arguments)]
+    pub fn record(
+        &mut self,
+        port: &str,
+        params: &MetadataParameters,
+        sent: std::time::SystemTime,
+        got: std::time::SystemTime,
+        wait: std::time::Duration,
+        decode: std::time::Duration,
+        op: std::time::Duration,
+        send: std::time::Duration,
+        outputs: usize,
+    ) {
+        let us = |d: std::time::Duration| d.as_secs_f64() * 1e6;
+        let int = |k: &str| match params.get(k) {
+            Some(dora_node_api::Parameter::Integer(i)) => Some(*i),
+            _ => None,
+        };
+        // A sender clock ahead of ours reads as a negative transit, kept as measured.
+        let transit = match got.duration_since(sent) {
+            Ok(d) => us(d),
+            Err(e) => -us(e.duration()),
+        };
+        let t = got.duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
+        let opt = |v: Option<i64>| v.map_or_else(|| "null".to_string(), |i| i.to_string());
+        // The port is a dora DataId (no quotes or backslashes), so it is written as is.
+        let line = format!(
+            "{{\"t\":{t:.6},\"port\":\"{port}\",\"episode\":{},\"step\":{},\"transit_us\":{transit:.1},\"wait_us\":{:.1},\"decode_us\":{:.1},\"op_us\":{:.1},\"send_us\":{:.1},\"outputs\":{outputs}}}",
+            opt(int("episode")),
+            opt(int("step")),
+            us(wait),
+            us(decode),
+            us(op),
+            us(send),
+        );
+        if let Err(e) = writeln!(self.file, "{line}") {
+            tracing::warn!("hop trace: {e}");
+        }
+    }
+}
+
 /// How long a node stays up after its last event before dropping its dora node.
 pub const EXIT_LINGER: std::time::Duration = std::time::Duration::from_millis(300);
 
@@ -406,12 +480,26 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
     let _guard = span.enter();
     let outs = disp.lifecycle(Stage::Start);
     send(&mut node, outs);
+    let mut trace = HopTrace::from_env(&env, &node.id().to_string())?;
     let mut last_event = std::time::Instant::now();
-    while let Some(event) = events.recv() {
+    loop {
+        let waiting = std::time::Instant::now();
+        let Some(event) = events.recv() else { break };
+        let wait = waiting.elapsed();
         match event {
             Event::Input { id, metadata, data } => {
+                let got = std::time::SystemTime::now();
+                let t0 = std::time::Instant::now();
                 let outs = disp.handle_with(id.as_str(), data.into_inner(), &metadata.parameters, Some(&mut node));
+                let handled = t0.elapsed();
+                let n = outs.len();
+                let t1 = std::time::Instant::now();
                 send(&mut node, outs);
+                if let Some(tr) = trace.as_mut() {
+                    let sent = metadata.timestamp().get_time().to_system_time();
+                    let op = handled.saturating_sub(disp.last_decode);
+                    tr.record(id.as_str(), &metadata.parameters, sent, got, wait, disp.last_decode, op, t1.elapsed(), n);
+                }
             }
             Event::InputClosed { id } => {
                 let outs = disp.lifecycle(Stage::Closed(id.as_str()));
@@ -439,6 +527,11 @@ pub fn run<Op: Operator>() -> anyhow::Result<()> {
     // the producer alive until the consumer answers (the closed loop and
     // tests/graphs/vjepa-faults.yml do).
     std::thread::sleep(EXIT_LINGER.saturating_sub(last_event.elapsed()));
+    if let Some(mut tr) = trace {
+        if let Err(e) = tr.file.flush() {
+            tracing::warn!("hop trace: {e}");
+        }
+    }
     let c = &disp.counters;
     tracing::info!(accepted = ?c.accepted, rejected = ?c.rejected, failed = ?c.failed, "node finished");
     Ok(())
@@ -463,6 +556,38 @@ mod tests {
             self.0.push((port.into(), params, buf));
             Ok(())
         }
+    }
+
+    #[test]
+    fn hop_trace_writes_one_parseable_line_per_input_with_its_timings() {
+        use std::time::{Duration, SystemTime};
+        let dir = std::env::temp_dir().join(format!("unimpa-hop-trace-{}", std::process::id()));
+        let d = dir.display().to_string();
+        let env = move |k: &str| (k == "UNIMPA_HOP_TRACE").then(|| d.clone());
+        assert!(HopTrace::from_env(&|_| None, "x").unwrap().is_none());
+        let mut tr = HopTrace::from_env(&env, "vlm-prefix").unwrap().unwrap();
+        let sent = SystemTime::UNIX_EPOCH + Duration::from_secs(1_800_000_000);
+        let mut p = MetadataParameters::new();
+        p.insert("episode".into(), dora_node_api::Parameter::Integer(3));
+        p.insert("step".into(), dora_node_api::Parameter::Integer(17));
+        let ms = Duration::from_millis;
+        tr.record("plan_request", &p, sent, sent + Duration::from_micros(1250), ms(4), ms(1), ms(30), ms(2), 1);
+        // A sender's clock 0.5 ms ahead reads as a negative transit, as measured.
+        tr.record("tick", &MetadataParameters::new(), sent + Duration::from_micros(500), sent, ms(0), ms(0), ms(0), ms(0), 0);
+        tr.file.flush().unwrap();
+        drop(tr);
+        let text = std::fs::read_to_string(dir.join("vlm-prefix.jsonl")).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
+        let lines: Vec<serde_yaml::Value> = text.lines().map(|l| serde_yaml::from_str(l).unwrap()).collect();
+        assert_eq!(lines.len(), 2);
+        let f = |i: usize, k: &str| lines[i][k].as_f64().unwrap();
+        assert_eq!(lines[0]["port"].as_str(), Some("plan_request"));
+        assert_eq!((lines[0]["episode"].as_i64(), lines[0]["step"].as_i64()), (Some(3), Some(17)));
+        assert_eq!((f(0, "transit_us"), f(0, "wait_us"), f(0, "decode_us")), (1250.0, 4000.0, 1000.0));
+        assert_eq!((f(0, "op_us"), f(0, "send_us"), f(0, "outputs")), (30000.0, 2000.0, 1.0));
+        assert!((f(0, "t") - 1_800_000_000.00125).abs() < 1e-6);
+        assert_eq!(f(1, "transit_us"), -500.0);
+        assert!(lines[1]["step"].is_null());
     }
 
     #[test]
