@@ -211,6 +211,37 @@ fn data_generate_command_records_and_refuses_to_overwrite() {
     let second = run();
     assert!(!second.status.success());
     assert!(String::from_utf8_lossy(&second.stderr).contains("a dataset already exists there"));
+
+    // Domain randomisation of the background: the same episode (same states and actions,
+    // the expert reads the state) over a recoloured table and floor.
+    let dr = work.path().join("dr");
+    let gen_dr = |kinds: &str, out: &Path| {
+        Command::new(env!("CARGO_BIN_EXE_unimpa"))
+            .args(["data", "generate", "--tasks", "reach", "--episodes-per-task", "1", "--image-size", "32"])
+            .args(["--max-steps", "100", "--randomize", kinds, "--out"])
+            .arg(out)
+            .env("RUST_BACKTRACE", "0")
+            .output()
+            .unwrap()
+    };
+    let o = gen_dr("background", &dr);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let dd = LeRobotDataset::open(&dr).unwrap();
+    assert_eq!(dd.num_frames(), ds.num_frames());
+    for f in ["observation.state", "action"] {
+        assert_eq!(dd.column(f).unwrap(), ds.column(f).unwrap(), "{f} changed under background randomisation");
+    }
+    let (clean, tinted) =
+        (ds.image("observation.images.corner4", 0).unwrap(), dd.image("observation.images.corner4", 0).unwrap());
+    let changed = clean.2.iter().zip(&tinted.2).filter(|(a, b)| a.abs_diff(**b) > 8).count();
+    assert!(changed * 4 > clean.2.len(), "only {changed} of {} bytes of the first frame changed", clean.2.len());
+    let o = gen_dr("language", &work.path().join("lang"));
+    assert!(!o.status.success());
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("--randomize language: refused"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
 }
 
 /// Parallel generation: two workers, each recording every other episode, merged in

@@ -45,6 +45,39 @@ pub struct GenerateArgs {
     /// The tasks that get --action-noise (comma list; empty: every task).
     #[arg(long, default_value = "")]
     pub action_noise_tasks: String,
+    /// Domain randomisation of the recorded scene: perturbation kinds of the sim
+    /// (camera, lighting, background, noise, robot; comma list), a fresh draw every
+    /// episode. The experts read the state, so they act as on the clean scene.
+    #[arg(long, default_value = "")]
+    pub randomize: String,
+    #[arg(long, default_value_t = 1.0)]
+    pub randomize_strength: f64,
+    /// PERTURB_SEED of the draws (the robustness evaluations use 0).
+    #[arg(long, default_value_t = 1000)]
+    pub randomize_seed: u64,
+}
+
+/// The sim's perturbation kinds that may randomise training data. `language` is not
+/// one: its paraphrases are the held-out instructions of the robustness evaluation.
+pub const RANDOMIZE_KINDS: [&str; 5] = ["camera", "lighting", "background", "noise", "robot"];
+
+fn randomize_kinds(a: &GenerateArgs) -> anyhow::Result<String> {
+    let kinds: Vec<&str> = a.randomize.split(',').map(str::trim).filter(|k| !k.is_empty()).collect();
+    for k in &kinds {
+        if *k == "language" {
+            bail!("--randomize language: refused; its paraphrases are the robustness evaluation's held-out instructions, training on them would leak the test");
+        }
+        if !RANDOMIZE_KINDS.contains(k) {
+            bail!("--randomize {k}: expected a comma list of {}", RANDOMIZE_KINDS.join(", "));
+        }
+    }
+    if !(a.randomize_strength > 0.0 && a.randomize_strength <= 2.0) {
+        bail!("--randomize-strength {}: expected a number in (0, 2]", a.randomize_strength);
+    }
+    if a.randomize_seed == 0 && !kinds.is_empty() {
+        bail!("--randomize-seed 0: that is the robustness evaluations' PERTURB_SEED; choose another");
+    }
+    Ok(kinds.join(","))
 }
 
 /// Locates the repository's `graphs/` next to the binary's source tree, for
@@ -72,6 +105,7 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
             a.action_noise_hold
         );
     }
+    let randomize = randomize_kinds(a)?;
     let total = tasks.len() * a.episodes_per_task;
     if a.workers == 0 || a.workers > total {
         bail!("--workers {}: expected 1 to {total} (the number of episodes)", a.workers);
@@ -108,6 +142,9 @@ pub fn generate(a: &GenerateArgs) -> anyhow::Result<()> {
             ("ACTION_NOISE".into(), a.action_noise.to_string()),
             ("ACTION_NOISE_HOLD".into(), a.action_noise_hold.to_string()),
             ("ACTION_NOISE_TASKS".into(), a.action_noise_tasks.clone()),
+            ("PERTURB".into(), randomize.clone()),
+            ("PERTURB_STRENGTH".into(), a.randomize_strength.to_string()),
+            ("PERTURB_SEED".into(), a.randomize_seed.to_string()),
             ("OUT".into(), out.to_string_lossy().to_string()),
             ("RESULTS".into(), out.join("sim_episodes.jsonl").to_string_lossy().to_string()),
         ];

@@ -21,6 +21,9 @@ nodes:
       ACTION_NOISE: 0      # std of noise on the executed x/y/z action (DART-style; the recorder keeps the clean one)
       ACTION_NOISE_HOLD: 10 # steps each noise draw is held
       ACTION_NOISE_TASKS: "" # the tasks that get it (empty: all)
+      PERTURB: ""          # domain randomisation of the scene (unimpa data generate --randomize)
+      PERTURB_STRENGTH: 1
+      PERTURB_SEED: 1000   # not 0, the robustness evaluations' seed
       MAX_STEPS: 200
       IMAGE_SIZE: 128
       RESULTS: ""
