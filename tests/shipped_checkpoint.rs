@@ -193,7 +193,7 @@ fn shipped_unimpa_privileged_checkpoint_loads_and_matches_the_documented_command
     assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
 }
 
-/// The committed `checkpoints/unimpa-mw100-dart` (the main job's default): the same UniMPA
+/// The committed `checkpoints/unimpa-mw100-dart` (the main job's default before reach-300): the same UniMPA
 /// recipe trained on `data/mw100-dart` (DART-style reach demonstrations) by
 /// `scripts/train_seeds.sh` (which sets train.seed), with that dataset's stage-1 bank.
 #[test]
@@ -216,6 +216,25 @@ fn shipped_unimpa_jitter_checkpoint_loads_and_matches_the_documented_command() {
     assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
     assert!(cfg.data.augment.color.is_some(), "trained with colour jitter");
     assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
+}
+
+/// The committed `checkpoints/unimpa-mw-reach300-dart` (the main job's default): `unimpa-mw100-dart`'s recipe on
+/// `data/mw-reach300-dart` (`data/mw100-dart` merged with 187 more DART reach
+/// demonstrations recorded with seed 4, docs/data.md), with that dataset's stage-1 bank.
+#[test]
+fn shipped_unimpa_reach300_checkpoint_loads_and_matches_the_documented_command() {
+    let own = ["train.seed=0", "stage2.bank=data/mw-reach300-dart/features/bank-memory-small.umb"];
+    let (dir, cfg) = shipped_head_run("unimpa-mw-reach300-dart", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE);
+    assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
+    assert_eq!(trained_frames(&dir), Some(49221.0), "not the 49,221 frames of data/mw-reach300-dart");
+}
+
+/// The committed `checkpoints/small-mw-reach300-dart` (`BASELINE=1` of the demo): the baseline's recipe of
+/// `small-mw100-dart` on the same merged data.
+#[test]
+fn shipped_baseline_reach300_checkpoint_loads_and_matches_the_documented_command() {
+    let (dir, _) = shipped_head_run("small-mw-reach300-dart", "small-recipe.yml", &["train.seed=0"], &BASELINE_HEAD_RECIPE);
+    assert_eq!(trained_frames(&dir), Some(49221.0), "not the 49,221 frames of data/mw-reach300-dart");
 }
 
 /// The number of training frames a run's stats.json counted.
@@ -268,7 +287,7 @@ fn shipped_policies_sample_the_same_chunks_through_the_preallocated_plan() {
     use unimpa_model::denoise_plan::DenoisePlan;
     use unimpa_model::tokenizer::WordHashTokenizer;
     use unimpa_model::{Observation, Rng};
-    for name in ["unimpa-mw100-dart", "small-mw100-dart"] {
+    for name in ["unimpa-mw-reach300-dart", "small-mw-reach300-dart"] {
         let run = load_run(&root().join("checkpoints").join(name), &Device::Cpu).unwrap();
         let (cfg, p) = (&run.cfg.model, &run.policy);
         let mut rng = Rng::new(7);
