@@ -4,13 +4,13 @@
 # before rebuilding); the new build is target/debug. Prints wall time, steps and success per run.
 #   mkdir /tmp/old-bin && cp target/debug/{vlm-prefix,flow-denoiser,chunk-broker,safety-envelope,world-expert,action-prior,memory-writer} /tmp/old-bin/
 #   (change and rebuild)  OLD_BIN=/tmp/old-bin scripts/ab_loop.sh
-# GRAPH (metaworld.yml), CHECKPOINT (checkpoints/unimpa-mw100-dart), EPISODES (6 per task),
+# GRAPH (metaworld.yml), CHECKPOINT (checkpoints/unimpa-mw-reach300-dart), EPISODES (6 per task),
 # SEED (2), OUT (runs/ab-loop).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 : "${OLD_BIN:?set OLD_BIN to the directory of the old node binaries}"
 GRAPH="${GRAPH:-graphs/deploy/metaworld.yml}"
-CHECKPOINT="${CHECKPOINT:-checkpoints/unimpa-mw100-dart}"
+CHECKPOINT="${CHECKPOINT:-checkpoints/unimpa-mw-reach300-dart}"
 EPISODES="${EPISODES:-6}" SEED="${SEED:-2}" OUT="${OUT:-runs/ab-loop}"
 mkdir -p "$OUT"
 old="$(dirname "$GRAPH")/.ab-old-$(basename "$GRAPH")"

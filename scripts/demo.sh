@@ -5,12 +5,12 @@
 # flow-denoiser <- action-prior -> chunk-broker -> safety-envelope -> sim)
 # and print the success table per task (also written as JSON).
 #
-#   CKPT      run directory to evaluate (default: the shipped checkpoints/unimpa-mw100-dart, UniMPA's
-#             model trained on 100 demonstrations per task (DART-style reach demonstrations) with
-#             the privileged head; the full stage-2 run is checkpoints/unimpa-small-pix)
+#   CKPT      run directory to evaluate (default: the shipped checkpoints/unimpa-mw-reach300-dart,
+#             UniMPA's model trained on 100 demonstrations per task and 283 DART-style reach
+#             demonstrations, with the privileged head; the full stage-2 run is checkpoints/unimpa-small-pix)
 #   EPISODES  episodes per task (default 10), SEED (default 1: held-out starts)
 #   BASELINE=1  the pi0.5-style baseline instead (graphs/deploy/metaworld-baseline.yml,
-#             checkpoints/small-mw100-dart, the same data and head)
+#             checkpoints/small-mw-reach300-dart, the same data and head)
 #   TRAIN=1   (baseline) first record the demonstrations (data/demo) and train
 #             `small` into runs/small (~55 min on 2 cores), then evaluate that run
 set -euo pipefail
@@ -18,11 +18,11 @@ cd "$(dirname "$0")/.."
 U=./target/debug/unimpa
 GRAPH=graphs/deploy/metaworld.yml
 NAME=unimpa
-DEFAULT_CKPT=checkpoints/unimpa-mw100-dart
+DEFAULT_CKPT=checkpoints/unimpa-mw-reach300-dart
 if [ "${BASELINE:-0}" = 1 ] || [ "${TRAIN:-0}" = 1 ]; then
   GRAPH=graphs/deploy/metaworld-baseline.yml
   NAME=baseline
-  DEFAULT_CKPT=checkpoints/small-mw100-dart
+  DEFAULT_CKPT=checkpoints/small-mw-reach300-dart
 fi
 CKPT="${CKPT:-$DEFAULT_CKPT}"
 # Building only what the graph runs (the CLI and its nodes) is what makes a cold start short;

@@ -3,7 +3,7 @@
 # instruction, every executed action (series_action/0..3), every action chunk the flow denoiser
 # plans (series_chunk/0..39: K=10 steps x 4) and each plan request (text_plan: when the broker
 # re-plans), on the timelines `step` and `episode`. Differs from metaworld.yml only by that node.
-#   unimpa eval --graph graphs/deploy/metaworld-rerun.yml --checkpoint checkpoints/unimpa-mw100-dart --episodes 1
+#   unimpa eval --graph graphs/deploy/metaworld-rerun.yml --checkpoint checkpoints/unimpa-mw-reach300-dart --episodes 1
 # RRD empty opens the viewer (needs a display); RRD=FILE writes a recording that `rerun FILE`
 # opens later (what CI does: tests/python/test_rerun_view.py reads it back with the rerun SDK).
 # Not dora-hub's `dora-rerun` node: its newest PyPI release (0.5.0) speaks dora-node-api 0.5 and
@@ -40,7 +40,7 @@ nodes:
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
       IMAGE_SIZE: 128
 
   - id: world-expert
@@ -50,7 +50,7 @@ nodes:
     outputs: [world]
     shared_memory_pool_size: 32MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
 
   - id: action-prior
     path: ../../target/debug/action-prior
@@ -89,7 +89,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
       CHUNK: 10
       NOISE_SEED: 0
       NOISE_SCALE: 1       # sampling temperature of the flow source (0 = deterministic)
@@ -111,7 +111,7 @@ nodes:
       REASK_MS: 3000       # ask again for a chunk that has not come in 3 s (a lost message)
       ENSEMBLE: 0          # ACT temporal ensembling weight m (0 = off: execute the newest chunk)
       NORM: mean_std
-      STATS: ../../checkpoints/unimpa-mw100-dart/stats.json
+      STATS: ../../checkpoints/unimpa-mw-reach300-dart/stats.json
 
   # The last stage before the robot: limits, holds on non-finite input, clamp events
   # (operators/safety-envelope). The sim waits for every action, so no watchdog here;

@@ -47,7 +47,7 @@ nodes:
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
       IMAGE_SIZE: 128
 
   - id: world-expert
@@ -58,7 +58,7 @@ nodes:
     outputs: [world]
     shared_memory_pool_size: 32MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
 
   - id: action-prior
     deploy: {machine: policy}
@@ -100,7 +100,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
       CHUNK: 10
       NOISE_SEED: 0
       NOISE_SCALE: 1       # sampling temperature of the flow source (0 = deterministic)
@@ -122,7 +122,7 @@ nodes:
       REPLAN_STEPS: 5
       REASK_MS: 3000       # ask again for a chunk that has not come in 3 s (a lost message)
       NORM: mean_std
-      STATS: ../../checkpoints/unimpa-mw100-dart/stats.json
+      STATS: ../../checkpoints/unimpa-mw-reach300-dart/stats.json
 
   # The last stage before the robot: limits, holds on non-finite input, clamp events
   # (operators/safety-envelope). The sim waits for every action, so no watchdog here;

@@ -9,8 +9,8 @@
 #   bank ...`, docs/memory-bank.md): --set GROW=1 --set BANK=<a copy of it>. The default BANK is the
 #   shipped deployment bank (`unimpa memory deploy-bank`: the same entries without the visual side).
 #   unimpa eval --graph graphs/deploy/metaworld.yml --checkpoint runs/unimpa-small --episodes 10
-# The default CHECKPOINT is checkpoints/unimpa-mw100-dart (UniMPA's model trained with the action loss and
-# the privileged head on data/mw100-dart, 86.0% on seed 1; trained without a prior, so the denoiser keeps
+# The default CHECKPOINT is checkpoints/unimpa-mw-reach300-dart (UniMPA's model trained with the action loss and
+# the privileged head on data/mw-reach300-dart, 91.2% on seed 1; trained without a prior, so the denoiser keeps
 # the plain source and ignores PRIOR: bias); the full stage-2 run (L_lat, L_pix, prior) is
 # checkpoints/unimpa-small-pix.
 # Differs from metaworld-baseline.yml only by the world-expert, action-prior and memory-writer
@@ -49,7 +49,7 @@ nodes:
     outputs: [prefix]
     shared_memory_pool_size: 128MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
       IMAGE_SIZE: 128
 
   - id: world-expert
@@ -59,7 +59,7 @@ nodes:
     outputs: [world]
     shared_memory_pool_size: 32MB
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
 
   - id: action-prior
     path: ../../target/debug/action-prior
@@ -98,7 +98,7 @@ nodes:
       prior: {source: action-prior/prior, queue_size: 16, queue_policy: backpressure}
     outputs: [action_chunk]
     env:
-      CHECKPOINT: ../../checkpoints/unimpa-mw100-dart
+      CHECKPOINT: ../../checkpoints/unimpa-mw-reach300-dart
       CHUNK: 10
       NOISE_SEED: 0
       NOISE_SCALE: 1       # sampling temperature of the flow source (0 = deterministic)
@@ -120,7 +120,7 @@ nodes:
       REASK_MS: 3000       # ask again for a chunk that has not come in 3 s (a lost message)
       ENSEMBLE: 0          # ACT temporal ensembling weight m (0 = off: execute the newest chunk)
       NORM: mean_std
-      STATS: ../../checkpoints/unimpa-mw100-dart/stats.json
+      STATS: ../../checkpoints/unimpa-mw-reach300-dart/stats.json
 
   # The last stage before the robot: limits, holds on non-finite input, clamp events
   # (operators/safety-envelope). The sim waits for every action, so no watchdog here;
