@@ -170,13 +170,25 @@ const UNIMPA_HEAD_RECIPE: [&str; 6] = [
 /// then `recipe`: the documented config, its last step 15000 with the 6-value head, the weight
 /// average for inference, and a head and loss that learned. Returns the run's directory and config.
 fn shipped_head_run(name: &str, config: &str, own: &[&str], recipe: &[&str]) -> (std::path::PathBuf, TrainConfig) {
+    shipped_head_run_falling(name, config, own, recipe, (50.0, 0.01))
+}
+
+/// [`shipped_head_run`] whose loss must fall `bounds.0` times (not 50) and whose head's RMSE
+/// must end under `bounds.1` m (not 1 cm).
+fn shipped_head_run_falling(
+    name: &str,
+    config: &str,
+    own: &[&str],
+    recipe: &[&str],
+    bounds: (f64, f64),
+) -> (std::path::PathBuf, TrainConfig) {
     let dir = root().join("checkpoints").join(name);
     let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
     let sets: Vec<&str> = own.iter().chain(recipe).copied().collect();
     assert_eq!(run.cfg, documented_config(config, &sets), "checkpoints/{name} was not trained with the documented command");
     assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
-    privileged_run_learned(&dir, 15000);
+    privileged_run_learned(&dir, 15000, bounds);
     (dir, run.cfg)
 }
 
@@ -237,6 +249,37 @@ fn shipped_baseline_reach300_checkpoint_loads_and_matches_the_documented_command
     assert_eq!(trained_frames(&dir), Some(49221.0), "not the 49,221 frames of data/mw-reach300-dart");
 }
 
+/// The committed `checkpoints/unimpa-mw-reach300-dr` (issue M, docs/robustness.md): `unimpa-mw-reach300-dart`'s
+/// recipe with colour jitter in the loader, on `data/mw-reach300-dr` (that data merged with 245
+/// domain-randomised demonstrations recorded with seed 5, docs/data.md), with that dataset's bank.
+#[test]
+fn shipped_unimpa_randomised_checkpoint_loads_and_matches_the_documented_command() {
+    let own = [
+        "stage2.bank=data/mw-reach300-dr/features/bank-memory-small.umb",
+        "data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}",
+    ];
+    // Jittered, randomised frames (moved cameras among them) keep the loss and the head's error
+    // higher: loss 3.40 -> 0.113 (30x, not the clean runs' 50x), RMSE 8.8 -> 1.3 cm (not < 1 cm).
+    let (dir, cfg) =
+        shipped_head_run_falling("unimpa-mw-reach300-dr", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE, (25.0, 0.015));
+    assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
+    assert!(cfg.data.augment.color.is_some(), "trained with colour jitter");
+    assert_eq!(trained_frames(&dir), Some(66081.0), "not the 66,081 frames of data/mw-reach300-dr");
+}
+
+/// The committed `checkpoints/small-mw-reach300-dr`: the baseline's recipe of `small-mw-reach300-dart`
+/// with the same colour jitter, on the same randomised data.
+#[test]
+fn shipped_baseline_randomised_checkpoint_loads_and_matches_the_documented_command() {
+    let own = ["data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}"];
+    // Loss 3.37 -> 0.116 (29x), RMSE 8.8 -> 1.3 cm, for the reason above.
+    let (dir, cfg) =
+        shipped_head_run_falling("small-mw-reach300-dr", "small-recipe.yml", &own, &BASELINE_HEAD_RECIPE, (25.0, 0.015));
+    assert!(cfg.model.world.is_none(), "the baseline has no World Expert");
+    assert!(cfg.data.augment.color.is_some(), "trained with colour jitter");
+    assert_eq!(trained_frames(&dir), Some(66081.0), "not the 66,081 frames of data/mw-reach300-dr");
+}
+
 /// The number of training frames a run's stats.json counted.
 fn trained_frames(dir: &std::path::Path) -> Option<f64> {
     let stats: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("stats.json")).ok()?).ok()?;
@@ -250,16 +293,16 @@ fn documented_config(file: &str, sets: &[&str]) -> TrainConfig {
     TrainConfig::from_yaml_with_overrides(&text, file, &sets).unwrap()
 }
 
-/// A shipped privileged-head run: its metrics end at `steps`, the loss fell 50x, the head's
-/// RMSE fell from over 5 cm to under 1 cm, and each weights file is under 20 MB.
-fn privileged_run_learned(dir: &std::path::Path, steps: usize) {
+/// A shipped privileged-head run: its metrics end at `steps`, the loss fell `min_fall` times, the
+/// head's RMSE fell from over 5 cm to under `max_rmse` m, and each weights file is under 20 MB.
+fn privileged_run_learned(dir: &std::path::Path, steps: usize, (min_fall, max_rmse): (f64, f64)) {
     let lines: Vec<policy_trainer::Metrics> =
         std::fs::read_to_string(dir.join(files::METRICS)).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     let (first, last) = (&lines[0], lines.last().unwrap());
     assert_eq!(last.step, steps);
-    assert!(last.loss < first.loss / 50.0, "loss {} -> {}", first.loss, last.loss);
+    assert!(last.loss < first.loss / min_fall, "loss {} -> {}", first.loss, last.loss);
     let (r0, r1) = (first.priv_rmse.unwrap(), last.priv_rmse.unwrap());
-    assert!(r0 > 0.05 && r1 < 0.01, "privileged RMSE {r0} m -> {r1} m");
+    assert!(r0 > 0.05 && r1 < max_rmse, "privileged RMSE {r0} m -> {r1} m");
     for f in [files::MODEL, files::EMA] {
         let size = std::fs::metadata(dir.join(f)).unwrap().len();
         assert!(size < 20 * 1024 * 1024, "{f}: {size} bytes");
