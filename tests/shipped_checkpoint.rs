@@ -166,6 +166,9 @@ const UNIMPA_HEAD_RECIPE: [&str; 6] = [
     "data.privileged.dims=[4,5,6,36,37,38]",
 ];
 
+/// The colour jitter of the documented robustness runs (docs/robustness.md, issue M item 3).
+const COLOR_JITTER: &str = "data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}";
+
 /// A shipped privileged-head run of `config` trained with `own` (the run's own overrides) and
 /// then `recipe`: the documented config, its last step 15000 with the 6-value head, the weight
 /// average for inference, and a head and loss that learned. Returns the run's directory and config.
@@ -220,10 +223,7 @@ fn shipped_unimpa_dart_checkpoint_loads_and_matches_the_documented_command() {
 /// colour jitter in the loader (issue M item 3, the command in docs/robustness.md).
 #[test]
 fn shipped_unimpa_jitter_checkpoint_loads_and_matches_the_documented_command() {
-    let own = [
-        "stage2.bank=data/mw100-dart/features/bank-memory-small.umb",
-        "data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}",
-    ];
+    let own = ["stage2.bank=data/mw100-dart/features/bank-memory-small.umb", COLOR_JITTER];
     let (dir, cfg) = shipped_head_run("unimpa-mw100-dart-jitter", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE);
     assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
     assert!(cfg.data.augment.color.is_some(), "trained with colour jitter");
@@ -254,10 +254,7 @@ fn shipped_baseline_reach300_checkpoint_loads_and_matches_the_documented_command
 /// domain-randomised demonstrations recorded with seed 5, docs/data.md), with that dataset's bank.
 #[test]
 fn shipped_unimpa_randomised_checkpoint_loads_and_matches_the_documented_command() {
-    let own = [
-        "stage2.bank=data/mw-reach300-dr/features/bank-memory-small.umb",
-        "data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}",
-    ];
+    let own = ["stage2.bank=data/mw-reach300-dr/features/bank-memory-small.umb", COLOR_JITTER];
     // Jittered, randomised frames (moved cameras among them) keep the loss and the head's error
     // higher: loss 3.40 -> 0.113 (30x, not the clean runs' 50x), RMSE 8.8 -> 1.3 cm (not < 1 cm).
     let (dir, cfg) =
@@ -271,7 +268,7 @@ fn shipped_unimpa_randomised_checkpoint_loads_and_matches_the_documented_command
 /// with the same colour jitter, on the same randomised data.
 #[test]
 fn shipped_baseline_randomised_checkpoint_loads_and_matches_the_documented_command() {
-    let own = ["data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}"];
+    let own = [COLOR_JITTER];
     // Loss 3.37 -> 0.116 (29x), RMSE 8.8 -> 1.3 cm, for the reason above.
     let (dir, cfg) =
         shipped_head_run_falling("small-mw-reach300-dr", "small-recipe.yml", &own, &BASELINE_HEAD_RECIPE, (25.0, 0.015));
