@@ -14,12 +14,22 @@
 //!   hue rotated by up to `h` turns in YIQ space, then Gaussian pixel noise of
 //!   up to `noise` (of 255), applied in that order after the shift.
 //!
+//! - **Instruction augmentation** (for the `language` perturbation of issue
+//!   M): per sample, with probability `p` the dataset's instruction is
+//!   replaced by one of its training paraphrases (a YAML file mapping each
+//!   instruction to alternatives), then each word is dropped with
+//!   probability `word_dropout` (one word always kept). The small presets
+//!   hash words into ids ([`crate::tokenizer`]), so a paraphrase is a
+//!   different id sequence that shares its content words ("puck", "drawer").
+//!
 //! Draws come from [`Rng`] streams derived from (training seed, batch
 //! number), so a run, its resume and the training graph see the same
 //! augmented batches.
 
 use crate::Rng;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
 
 /// What augmentation a training run applies (key `data.augment`); all off by default.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -32,6 +42,98 @@ pub struct AugmentConfig {
     /// Colour jitter and pixel noise; off when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub color: Option<ColorJitter>,
+    /// Instruction paraphrases and word dropout; off when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub language: Option<LanguageAugment>,
+}
+
+/// Instruction augmentation (key `data.augment.language`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LanguageAugment {
+    /// YAML file: `instruction: [paraphrase, ...]` for the dataset's instructions
+    /// (e.g. `configs/train/paraphrases-mt5.yml`); none = word dropout only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub paraphrases: Option<PathBuf>,
+    /// Probability that a sample's instruction is replaced by one of its paraphrases.
+    #[serde(default = "LanguageAugment::default_p")]
+    pub p: f32,
+    /// Probability that each word is dropped (at least one word is kept).
+    #[serde(default)]
+    pub word_dropout: f32,
+}
+
+/// Training paraphrases, keyed by the dataset's instruction.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Paraphrases(pub BTreeMap<String, Vec<String>>);
+
+impl LanguageAugment {
+    fn default_p() -> f32 {
+        0.5
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        for (k, v, hi) in [("p", self.p, 1.0), ("word_dropout", self.word_dropout, 0.5)] {
+            if !(v.is_finite() && (0.0..=hi).contains(&v)) {
+                return Err(format!("key 'data.augment.language.{k}' = {v}: expected a number in [0, {hi}]"));
+            }
+        }
+        Ok(())
+    }
+
+    /// Reads the paraphrase file (empty table when none is configured).
+    pub fn load(&self) -> Result<Paraphrases, String> {
+        self.paraphrases.as_deref().map_or(Ok(Paraphrases::default()), Paraphrases::read)
+    }
+
+    /// One sample's training instruction. Draws the same number of values for
+    /// a given instruction whatever the outcome, so the stream stays aligned.
+    pub fn apply(&self, table: &Paraphrases, instruction: &str, rng: &mut Rng) -> String {
+        let (u, pick) = (rng.uniform(), rng.next_u64());
+        let text = match table.0.get(instruction.trim()) {
+            Some(alts) if !alts.is_empty() && u < f64::from(self.p) => alts[(pick % alts.len() as u64) as usize].as_str(),
+            _ => instruction,
+        };
+        let words: Vec<&str> = text.split_whitespace().collect();
+        let keep: Vec<bool> = words.iter().map(|_| rng.uniform() >= f64::from(self.word_dropout)).collect();
+        let forced = (rng.next_u64() % words.len().max(1) as u64) as usize;
+        let kept: Vec<&str> =
+            words.iter().zip(&keep).enumerate().filter(|(i, (_, &k))| k || *i == forced).map(|(_, (w, _))| *w).collect();
+        kept.join(" ")
+    }
+}
+
+impl Paraphrases {
+    /// Parses and checks a paraphrase file: a mapping from instruction to a
+    /// non-empty list of different, non-empty strings.
+    pub fn read(path: &Path) -> Result<Self, String> {
+        let where_ = format!("key 'data.augment.language.paraphrases': {}", path.display());
+        let text = std::fs::read_to_string(path).map_err(|e| format!("{where_}: cannot read ({e})"))?;
+        Self::parse(&text).map_err(|e| format!("{where_}: {e}"))
+    }
+
+    pub fn parse(text: &str) -> Result<Self, String> {
+        let map: BTreeMap<String, Vec<String>> = serde_yaml::from_str(text)
+            .map_err(|e| format!("expected a mapping from instruction to a list of paraphrases ({e})"))?;
+        for (ins, alts) in &map {
+            if alts.is_empty() {
+                return Err(format!("instruction '{ins}': expected at least one paraphrase"));
+            }
+            if let Some(a) = alts.iter().find(|a| a.trim().is_empty() || a.trim() == ins.trim()) {
+                return Err(format!("instruction '{ins}': paraphrase '{a}' is empty or the instruction itself"));
+            }
+        }
+        Ok(Self(map.into_iter().map(|(k, v)| (k.trim().to_string(), v)).collect()))
+    }
+
+    /// Augments a batch's instructions in place with the stream of batch
+    /// `batch` of the run seeded `seed`.
+    pub fn apply_batch(&self, aug: &LanguageAugment, instructions: &mut [String], seed: u64, batch: u64) {
+        let mut rng = Rng::derive(seed, batch, LANGUAGE_STREAM);
+        for ins in instructions {
+            *ins = aug.apply(self, ins, &mut rng);
+        }
+    }
 }
 
 /// Colour jitter amounts (key `data.augment.color`); each 0 = off.
@@ -123,7 +225,13 @@ pub fn jitter_rgb8(img: &mut [u8], d: &JitterDraw, rng: &mut Rng) {
 }
 
 impl AugmentConfig {
+    /// No augmentation of any kind (the key is then left out of a saved config).
     pub fn is_off(&self) -> bool {
+        self.images_off() && self.language.is_none()
+    }
+
+    /// No image augmentation.
+    pub fn images_off(&self) -> bool {
         self.shift == 0 && self.color.is_none()
     }
 
@@ -132,7 +240,7 @@ impl AugmentConfig {
     /// seeded `seed`. Returns the offsets `(dx, dy)` applied, sample-major.
     pub fn apply(&self, images: &mut [u8], size: usize, seed: u64, batch: u64) -> Vec<(isize, isize)> {
         let px = size * size * 3;
-        if self.is_off() || px == 0 {
+        if self.images_off() || px == 0 {
             return Vec::new();
         }
         let mut rng = Rng::derive(seed, batch, AUGMENT_STREAM);
@@ -164,6 +272,8 @@ impl AugmentConfig {
 pub const AUGMENT_STREAM: u64 = 3;
 /// The purpose index of the colour-jitter stream.
 pub const COLOR_STREAM: u64 = 4;
+/// The purpose index of the instruction-augmentation stream ("lang").
+pub const LANGUAGE_STREAM: u64 = 0x6c61_6e67;
 
 /// `out(y, x) = img(clamp(y + dy), clamp(x + dx))` for an `S x S` RGB8 image:
 /// the image padded by replicating its border and cropped at offset `(dx, dy)`
@@ -218,7 +328,7 @@ mod tests {
     #[test]
     fn batch_offsets_are_seeded_bounded_and_cover_the_range() {
         let (s, views, batch) = (8, 2, 64);
-        let cfg = AugmentConfig { shift: 3, color: None };
+        let cfg = AugmentConfig { shift: 3, color: None, language: None };
         let base: Vec<u8> = (0..batch * views).flat_map(|_| ramp(s)).collect();
         let mut a = base.clone();
         let oa = cfg.apply(&mut a, s, 7, 5);
@@ -297,10 +407,11 @@ mod tests {
     fn colour_jitter_in_a_batch_is_seeded_and_leaves_the_shifts_alone() {
         let s = 8;
         let base: Vec<u8> = (0..4).flat_map(|_| ramp(s)).collect();
-        let shift_only = AugmentConfig { shift: 2, color: None };
+        let shift_only = AugmentConfig { shift: 2, color: None, language: None };
         let jitter = AugmentConfig {
             shift: 2,
             color: Some(ColorJitter { brightness: 0.3, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 4.0 }),
+            language: None,
         };
         let (mut a, mut b, mut c) = (base.clone(), base.clone(), base.clone());
         let oa = shift_only.apply(&mut a, s, 9, 2);
@@ -310,5 +421,67 @@ mod tests {
         jitter.apply(&mut c, s, 9, 2);
         assert_eq!(b, c, "seeded");
         assert!(ColorJitter { hue: 0.7, ..Default::default() }.validate().unwrap_err().contains("data.augment.color.hue"));
+    }
+
+    const TABLE: &str = "push the puck to the goal:\n  - shove the puck toward the goal\n  - nudge the puck onto the target\n";
+
+    #[test]
+    fn instruction_augmentation_paraphrases_at_rate_p_drops_words_and_is_seeded() {
+        let table = Paraphrases::parse(TABLE).unwrap();
+        let ins = "push the puck to the goal";
+        let aug = LanguageAugment { paraphrases: None, p: 0.5, word_dropout: 0.0 };
+        let mut rng = Rng::derive(3, 0, LANGUAGE_STREAM);
+        let outs: Vec<String> = (0..4000).map(|_| aug.apply(&table, ins, &mut rng)).collect();
+        let count = |t: &str| outs.iter().filter(|o| o.as_str() == t).count() as f64 / outs.len() as f64;
+        // p = 0.5 split evenly over two paraphrases: 0.5 / 0.25 / 0.25, binomial sd ~0.008.
+        assert!((count(ins) - 0.5).abs() < 0.03, "kept {}", count(ins));
+        assert!((count("shove the puck toward the goal") - 0.25).abs() < 0.03);
+        assert!((count("nudge the puck onto the target") - 0.25).abs() < 0.03);
+        // An instruction the table does not list is never replaced; p = 0 never replaces.
+        let other = "pull the drawer open";
+        assert!((0..200).all(|_| aug.apply(&table, other, &mut rng) == other));
+        let never = LanguageAugment { p: 0.0, ..aug.clone() };
+        assert!((0..200).all(|_| never.apply(&table, ins, &mut rng) == ins));
+        // Word dropout 0.3 on 6 words: each word goes with probability 0.3 except one drawn to stay,
+        // so the kept fraction is 0.7 + 0.3 / 6 = 0.75; never all of them, order kept.
+        let drop = LanguageAugment { paraphrases: None, p: 0.0, word_dropout: 0.3 };
+        let words: usize = (0..2000)
+            .map(|_| {
+                let o = drop.apply(&table, ins, &mut rng);
+                let w: Vec<&str> = o.split(' ').collect();
+                assert!(!w.is_empty() && !o.is_empty());
+                let mut it = ins.split(' ');
+                assert!(w.iter().all(|x| it.any(|y| y == *x)), "'{o}' is not a subsequence of '{ins}'");
+                w.len()
+            })
+            .sum();
+        let kept = words as f64 / (2000.0 * 6.0);
+        assert!((kept - 0.75).abs() < 0.02, "kept {kept} of the words");
+        // Seeded per (seed, batch): the same batch twice is the same, another batch differs.
+        let full = LanguageAugment { paraphrases: None, p: 0.5, word_dropout: 0.2 };
+        let batch = |seed, n| {
+            let mut v = vec![ins.to_string(); 32];
+            table.apply_batch(&full, &mut v, seed, n);
+            v
+        };
+        assert_eq!(batch(1, 7), batch(1, 7));
+        assert_ne!(batch(1, 7), batch(1, 8));
+        assert_ne!(batch(1, 7), batch(2, 7));
+    }
+
+    #[test]
+    fn paraphrase_files_and_amounts_are_checked() {
+        assert!(Paraphrases::parse("a b: []").unwrap_err().contains("at least one paraphrase"));
+        assert!(Paraphrases::parse("a b: [a b]").unwrap_err().contains("the instruction itself"));
+        assert!(Paraphrases::parse("- a\n- b").unwrap_err().contains("expected a mapping"));
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.yml");
+        let aug = LanguageAugment { paraphrases: Some(path.clone()), p: 0.5, word_dropout: 0.1 };
+        let e = aug.load().unwrap_err();
+        assert!(e.contains("data.augment.language.paraphrases") && e.contains("p.yml"), "{e}");
+        std::fs::write(&path, TABLE).unwrap();
+        assert_eq!(aug.load().unwrap().0["push the puck to the goal"].len(), 2);
+        assert!(LanguageAugment { word_dropout: 0.9, ..aug.clone() }.validate().unwrap_err().contains("word_dropout"));
+        assert!(LanguageAugment { p: -0.1, ..aug }.validate().unwrap_err().contains("data.augment.language.p"));
     }
 }

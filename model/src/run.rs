@@ -23,7 +23,7 @@ pub struct DataConfig {
     /// bigger dataset); every episode when absent.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub episodes_per_task: Option<usize>,
-    /// Training-time image augmentation (random shift); off when absent.
+    /// Training-time augmentation (random shift, colour jitter, instructions); off when absent.
     #[serde(default, skip_serializing_if = "crate::augment::AugmentConfig::is_off")]
     pub augment: crate::augment::AugmentConfig,
     /// Privileged supervision: the model's privileged head learns to predict these
@@ -354,6 +354,9 @@ impl TrainConfig {
         }
         if let Some(c) = &self.data.augment.color {
             c.validate().map_err(anyhow::Error::msg)?;
+        }
+        if let Some(l) = &self.data.augment.language {
+            l.validate().map_err(anyhow::Error::msg)?;
         }
         let want = self.data.privileged.as_ref().map_or(0, |p| p.dims.len());
         if let Some(p) = &self.data.privileged {

@@ -222,6 +222,8 @@ pub struct BatchSource<'a> {
     sampler: BatchSampler<'a>,
     cache: FrameCache,
     augment: unimpa_model::augment::AugmentConfig,
+    /// Training paraphrases of `data.augment.language` (empty when off).
+    paraphrases: unimpa_model::augment::Paraphrases,
     seed: u64,
     /// Batches handed out so far.
     pub position: usize,
@@ -247,7 +249,26 @@ impl<'a> BatchSource<'a> {
             },
         )?;
         let cache = FrameCache::build(ds, &d.views, m.vision.image_size)?;
-        Ok(Self { ds, sampler, cache, augment: d.augment.clone(), seed: cfg.train.seed, position: 0 })
+        let paraphrases = match &d.augment.language {
+            Some(l) => {
+                let table = l.load().map_err(anyhow::Error::msg)?;
+                let missing: Vec<&String> = ds.tasks.iter().filter(|t| !table.0.contains_key(t.trim())).collect();
+                if l.paraphrases.is_some() && missing.len() == ds.tasks.len() {
+                    bail!(
+                        "key 'data.augment.language.paraphrases': {} lists none of the dataset's {} instructions (e.g. '{}')",
+                        l.paraphrases.as_deref().unwrap_or(std::path::Path::new("")).display(),
+                        ds.tasks.len(),
+                        ds.tasks.first().map_or("", |t| t.as_str())
+                    );
+                }
+                if l.paraphrases.is_some() && !missing.is_empty() {
+                    tracing::warn!(?missing, "data.augment.language: no paraphrases for these instructions (word dropout only)");
+                }
+                table
+            }
+            None => Default::default(),
+        };
+        Ok(Self { ds, sampler, cache, augment: d.augment.clone(), paraphrases, seed: cfg.train.seed, position: 0 })
     }
 
     /// The frames training visits (all of the dataset's unless `data.episodes_per_task` limits them).
@@ -293,6 +314,9 @@ impl<'a> BatchSource<'a> {
         }
         // Seeded by (seed, batch number): the command, its resume and the training graph agree.
         self.augment.apply(&mut b.images, self.cache.size, self.seed, self.position as u64);
+        if let Some(l) = &self.augment.language {
+            self.paraphrases.apply_batch(l, &mut b.instructions, self.seed, self.position as u64);
+        }
         self.position += 1;
         Ok(b)
     }

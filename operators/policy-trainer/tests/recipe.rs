@@ -1,7 +1,8 @@
 //! The training recipe's parts at tiny size: the exponential moving average of
 //! the weights (checked against the average computed by hand, saved, resumed
 //! bit-identically, and what inference loads), the random-shift augmentation
-//! (the batch holds each view shifted by its drawn offset), training on the
+//! (the batch holds each view shifted by its drawn offset), the instruction
+//! paraphrases (the batch's text, saved with the run), training on the
 //! first N episodes per task, and `--set` overrides of a config.
 
 use policy_trainer::{BatchSource, Trainer};
@@ -106,7 +107,7 @@ fn random_shift_moves_each_view_by_its_drawn_offset() {
     let ds = dataset(&tmp, 3);
     let plain = config("", "");
     let shifted = config(", augment: {shift: 3}", "");
-    assert_eq!(shifted.data.augment, AugmentConfig { shift: 3, color: None });
+    assert_eq!(shifted.data.augment, AugmentConfig { shift: 3, color: None, language: None });
     let mut a = BatchSource::new(&plain, &ds).unwrap();
     let mut b = BatchSource::new(&shifted, &ds).unwrap();
     let s = plain.model.vision.image_size;
@@ -129,6 +130,40 @@ fn random_shift_moves_each_view_by_its_drawn_offset() {
         }
     }
     assert!(any_moved, "no view was moved");
+}
+
+#[test]
+fn instruction_augmentation_paraphrases_the_batch_and_is_saved_with_the_run() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 3);
+    assert_eq!(ds.tasks, ["follow the square"]);
+    let table = tmp.path().join("paraphrases.yml");
+    std::fs::write(&table, "follow the square:\n  - chase the square\n  - track the moving square\n").unwrap();
+    let lang = |p: f32, file: &std::path::Path| {
+        config(&format!(", augment: {{language: {{paraphrases: '{}', p: {p}, word_dropout: 0.0}}}}", file.display()), "")
+    };
+    let plain = config("", "");
+    let mut a = BatchSource::new(&plain, &ds).unwrap();
+    let mut b = BatchSource::new(&lang(1.0, &table), &ds).unwrap();
+    let mut seen = std::collections::BTreeSet::new();
+    for _ in 0..6 {
+        let (ra, rb) = (a.next_batch().unwrap(), b.next_batch().unwrap());
+        assert_eq!((&ra.frames, &ra.images, &ra.actions), (&rb.frames, &rb.images, &rb.actions), "only the text changes");
+        assert!(ra.instructions.iter().all(|i| i == "follow the square"));
+        seen.extend(rb.instructions);
+    }
+    assert_eq!(seen.into_iter().collect::<Vec<_>>(), ["chase the square", "track the moving square"], "p = 1 always paraphrases");
+    // The run's config.yml keeps the key, so a resume and the checkpoint's record see the same recipe.
+    let run = tmp.path().join("run");
+    let cfg = lang(0.5, &table);
+    Trainer::new(cfg.clone(), &ds, &run).unwrap();
+    let saved: TrainConfig = serde_yaml::from_str(&std::fs::read_to_string(run.join(files::CONFIG)).unwrap()).unwrap();
+    assert_eq!(saved.data.augment, cfg.data.augment);
+    // A table that lists none of the dataset's instructions is a mistake: refused, naming key and file.
+    let other = tmp.path().join("other.yml");
+    std::fs::write(&other, "open the drawer:\n  - pull the drawer\n").unwrap();
+    let e = BatchSource::new(&lang(0.5, &other), &ds).err().unwrap().to_string();
+    assert!(e.contains("data.augment.language.paraphrases") && e.contains("other.yml") && e.contains("follow the square"), "{e}");
 }
 
 #[test]
