@@ -169,6 +169,9 @@ const UNIMPA_HEAD_RECIPE: [&str; 6] = [
 /// The colour jitter of the documented robustness runs (docs/robustness.md, issue M item 3).
 const COLOR_JITTER: &str = "data.augment.color={brightness: 0.4, contrast: 0.3, saturation: 0.3, hue: 0.05, noise: 8}";
 
+/// The instruction augmentation of the documented robustness runs (training paraphrases, word dropout).
+const LANGUAGE_AUG: &str = "data.augment.language={paraphrases: configs/train/paraphrases-mt5.yml, p: 0.5, word_dropout: 0.1}";
+
 /// A shipped privileged-head run of `config` trained with `own` (the run's own overrides) and
 /// then `recipe`: the documented config, its last step 15000 with the 6-value head, the weight
 /// average for inference, and a head and loss that learned. Returns the run's directory and config.
@@ -251,30 +254,37 @@ fn shipped_baseline_reach300_checkpoint_loads_and_matches_the_documented_command
 
 /// The committed `checkpoints/unimpa-mw-reach300-dr` (issue M, docs/robustness.md): `unimpa-mw-reach300-dart`'s
 /// recipe with colour jitter in the loader, on `data/mw-reach300-dr` (that data merged with 245
-/// domain-randomised demonstrations recorded with seed 5, docs/data.md), with that dataset's bank.
+/// domain-randomised demonstrations recorded with seed 5, docs/data.md), with that dataset's bank;
+/// and `unimpa-mw-reach300-drl`, the same with the instruction augmentation.
 #[test]
-fn shipped_unimpa_randomised_checkpoint_loads_and_matches_the_documented_command() {
-    let own = ["stage2.bank=data/mw-reach300-dr/features/bank-memory-small.umb", COLOR_JITTER];
-    // Jittered, randomised frames (moved cameras among them) keep the loss and the head's error
-    // higher: loss 3.40 -> 0.113 (30x, not the clean runs' 50x), RMSE 8.8 -> 1.3 cm (not < 1 cm).
-    let (dir, cfg) =
-        shipped_head_run_falling("unimpa-mw-reach300-dr", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE, (25.0, 0.015));
-    assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
-    assert!(cfg.data.augment.color.is_some(), "trained with colour jitter");
-    assert_eq!(trained_frames(&dir), Some(66081.0), "not the 66,081 frames of data/mw-reach300-dr");
+fn shipped_unimpa_randomised_checkpoints_load_and_match_the_documented_commands() {
+    for (name, language) in [("unimpa-mw-reach300-dr", None), ("unimpa-mw-reach300-drl", Some(LANGUAGE_AUG))] {
+        let mut own = vec!["stage2.bank=data/mw-reach300-dr/features/bank-memory-small.umb", COLOR_JITTER];
+        own.extend(language);
+        // Jittered, randomised frames (moved cameras among them) keep the loss and the head's error
+        // higher: loss 3.40 -> 0.113 (30x, not the clean runs' 50x), RMSE 8.8 -> 1.3 cm (not < 1 cm).
+        let (dir, cfg) = shipped_head_run_falling(name, "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE, (25.0, 0.015));
+        assert!(cfg.model.world.is_some(), "{name}: UniMPA's model has a World Expert");
+        assert!(cfg.data.augment.color.is_some(), "{name}: trained with colour jitter");
+        assert_eq!(cfg.data.augment.language.is_some(), language.is_some(), "{name}: instruction augmentation");
+        assert_eq!(trained_frames(&dir), Some(66081.0), "{name}: not the 66,081 frames of data/mw-reach300-dr");
+    }
 }
 
-/// The committed `checkpoints/small-mw-reach300-dr`: the baseline's recipe of `small-mw-reach300-dart`
-/// with the same colour jitter, on the same randomised data.
+/// The committed `checkpoints/small-mw-reach300-dr` and `-drl`: the baseline's recipe of
+/// `small-mw-reach300-dart` with the same colour jitter (and instruction augmentation), on the same randomised data.
 #[test]
-fn shipped_baseline_randomised_checkpoint_loads_and_matches_the_documented_command() {
-    let own = [COLOR_JITTER];
-    // Loss 3.37 -> 0.116 (29x), RMSE 8.8 -> 1.3 cm, for the reason above.
-    let (dir, cfg) =
-        shipped_head_run_falling("small-mw-reach300-dr", "small-recipe.yml", &own, &BASELINE_HEAD_RECIPE, (25.0, 0.015));
-    assert!(cfg.model.world.is_none(), "the baseline has no World Expert");
-    assert!(cfg.data.augment.color.is_some(), "trained with colour jitter");
-    assert_eq!(trained_frames(&dir), Some(66081.0), "not the 66,081 frames of data/mw-reach300-dr");
+fn shipped_baseline_randomised_checkpoints_load_and_match_the_documented_commands() {
+    for (name, language) in [("small-mw-reach300-dr", None), ("small-mw-reach300-drl", Some(LANGUAGE_AUG))] {
+        let mut own = vec![COLOR_JITTER];
+        own.extend(language);
+        // Loss 3.37 -> 0.116 (29x), RMSE 8.8 -> 1.3 cm, for the reason above.
+        let (dir, cfg) = shipped_head_run_falling(name, "small-recipe.yml", &own, &BASELINE_HEAD_RECIPE, (25.0, 0.015));
+        assert!(cfg.model.world.is_none(), "{name}: the baseline has no World Expert");
+        assert!(cfg.data.augment.color.is_some(), "{name}: trained with colour jitter");
+        assert_eq!(cfg.data.augment.language.is_some(), language.is_some(), "{name}: instruction augmentation");
+        assert_eq!(trained_frames(&dir), Some(66081.0), "{name}: not the 66,081 frames of data/mw-reach300-dr");
+    }
 }
 
 /// The number of training frames a run's stats.json counted.
