@@ -252,17 +252,22 @@ impl<'a> BatchSource<'a> {
         let paraphrases = match &d.augment.language {
             Some(l) => {
                 let table = l.load().map_err(anyhow::Error::msg)?;
-                let missing: Vec<&String> = ds.tasks.iter().filter(|t| !table.0.contains_key(t.trim())).collect();
-                if l.paraphrases.is_some() && missing.len() == ds.tasks.len() {
-                    bail!(
-                        "key 'data.augment.language.paraphrases': {} lists none of the dataset's {} instructions (e.g. '{}')",
-                        l.paraphrases.as_deref().unwrap_or(std::path::Path::new("")).display(),
-                        ds.tasks.len(),
-                        ds.tasks.first().map_or("", |t| t.as_str())
-                    );
-                }
-                if l.paraphrases.is_some() && !missing.is_empty() {
-                    tracing::warn!(?missing, "data.augment.language: no paraphrases for these instructions (word dropout only)");
+                if let Some(file) = &l.paraphrases {
+                    let missing: Vec<&String> = ds.tasks.iter().filter(|t| !table.0.contains_key(t.trim())).collect();
+                    if missing.len() == ds.tasks.len() {
+                        bail!(
+                            "key 'data.augment.language.paraphrases': {} lists none of the dataset's {} instructions (e.g. '{}')",
+                            file.display(),
+                            ds.tasks.len(),
+                            ds.tasks.first().map_or("", |t| t.as_str())
+                        );
+                    }
+                    if !missing.is_empty() {
+                        tracing::warn!(
+                            ?missing,
+                            "data.augment.language: no paraphrases for these instructions (word dropout only)"
+                        );
+                    }
                 }
                 table
             }
