@@ -1028,21 +1028,38 @@ impl Drop for KillOnDrop {
     }
 }
 
+/// This host's address on its default route (no packet is sent: a UDP `connect` only picks the
+/// route), loopback where there is none. dora 1.1 announces no zenoh endpoint of a daemon
+/// listening on loopback to the other daemon, so every output with a consumer under the other
+/// daemon is pinned to the daemon path (`build_daemon`: the routable address is the bind address
+/// filtered by `!is_loopback()`).
+fn routable_local_ip() -> String {
+    let probe = || -> std::io::Result<std::net::IpAddr> {
+        let s = std::net::UdpSocket::bind("0.0.0.0:0")?;
+        s.connect("198.51.100.1:9")?;
+        Ok(s.local_addr()?.ip())
+    };
+    match probe() {
+        Ok(ip) if !ip.is_loopback() && !ip.is_unspecified() => ip.to_string(),
+        _ => "127.0.0.1".to_string(),
+    }
+}
+
 /// The UniMPA deploy graph split over two machines (`deploy: {machine: ...}`):
-/// a coordinator and two daemons, `robot` and `policy`, on this machine over
-/// loopback; one episode runs with the sim and broker on one daemon and the
+/// a coordinator and two daemons, `robot` and `policy`, on this machine; one episode runs with the sim and broker on one daemon and the
 /// policy operators on the other.
 ///
 /// The daemons form their zenoh link explicitly (`--zenoh-listen` / `--zenoh-connect`,
-/// no multicast), as docs/robots.md tells a two-machine deployment to: with
-/// discovery left to multicast scouting, the sim's first cross-daemon send
-/// sometimes hung beside the other dora tests of this suite.
+/// no multicast), as docs/robots.md tells a two-machine deployment to, on this host's
+/// routable address: on loopback dora 1.1 pins every cross-daemon output to its daemon path.
 ///
-/// Still `#[ignore]`d: 10 of 10 runs alone and two full-suite runs passed, but the third
-/// full-suite run (CI, a loaded machine) hung the same way: the sim's outputs fell back to
-/// dora's daemon path (its startup route handshake has 500 ms) and the send blocked.
+/// It was `#[ignore]`d while a lost message could stall it: under load dora drops messages
+/// between daemons (the daemon path's zenoh publisher drops under congestion, and so can the
+/// direct path), and in the lockstep loop one lost observation stopped the episode (the
+/// vlm-prefix log named it: the step's `state` never came). The broker re-asks a plan
+/// (REASK_MS) and the sim re-sends an observation left without its action (RESEND_MS), so a
+/// lost message now costs seconds; 10 of 10 runs passed beside two training runs.
 #[test]
-#[ignore = "dora 1.1 daemon-path send to a consumer under another daemon can hang under load; run with --ignored"]
 fn the_deploy_graph_runs_split_over_two_daemons() {
     require_dora();
     let work = tempfile::tempdir().unwrap();
@@ -1080,9 +1097,10 @@ fn the_deploy_graph_runs_split_over_two_daemons() {
     // nothing. Left to scouting beside other dataflows on the same host (the rest of this
     // suite), the sim's first cross-daemon image sometimes never arrived.
     let zenoh = [free_port(), free_port()];
+    let ip = routable_local_ip();
     for (i, (id, log)) in [("robot", "robot.log"), ("policy", "policy.log")].into_iter().enumerate() {
         let listen = free_port().to_string();
-        let (own, other) = (format!("127.0.0.1:{}", zenoh[i]), format!("tcp/127.0.0.1:{}", zenoh[1 - i]));
+        let (own, other) = (format!("{ip}:{}", zenoh[i]), format!("tcp/{ip}:{}", zenoh[1 - i]));
         procs.0.push(spawn(
             &[
                 "daemon",
@@ -1116,6 +1134,9 @@ fn the_deploy_graph_runs_split_over_two_daemons() {
     };
     let log = std::fs::read_to_string(w.join("start.log")).unwrap_or_default();
     assert!(status.success(), "dora start: {status}\n{log}");
+    let resent = log.matches("sending its observation again").count();
+    let reasked = log.matches("asking again").count();
+    eprintln!("two daemons on {ip}: {resent} observation(s) sent again, {reasked} plan(s) asked again");
     for (node, daemon) in [("flow-denoiser", "policy"), ("vlm-prefix", "policy"), ("broker", "robot"), ("sim", "robot")] {
         assert!(log.contains(&format!("{node} on daemon `{daemon}`")), "{node} did not run on daemon {daemon}:\n{log}");
     }

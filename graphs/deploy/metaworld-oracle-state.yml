@@ -11,6 +11,7 @@ nodes:
     path: ../../nodes/metaworld-sim/metaworld_sim.py
     inputs:
       action: safety/action
+      tick: dora/timer/millis/500   # re-sends an observation left RESEND_MS without its action
     outputs: [image_corner4, image_gripper, state, obs_full, instruction, episode]
     env:
       TASKS: reach,push,pick-place,drawer-open,button-press-topdown
@@ -19,6 +20,7 @@ nodes:
       MAX_STEPS: 200
       IMAGE_SIZE: 128
       STOP_ON_SUCCESS: 1
+      RESEND_MS: 5000     # a lost observation costs 5 s, not the run (0: off)
       RESULTS: ""
       TIMINGS: ""         # per-step latency file (unimpa bench step)
       PERTURB: ""         # camera,lighting,background,noise,robot,language (unimpa eval --perturb)

@@ -185,12 +185,18 @@ class SimConfig:
     # scripted push, pick-place and drawer-open experts mostly fail under std 0.5 held 10
     # steps (3%, 33% and 43% kept in a partial run), reach keeps 96%.
     action_noise_tasks: tuple[str, ...] = ()
+    # RESEND_MS: with a `tick` input (a dora timer), an observation left without its action
+    # for this long is sent again, the same message (instruction included), so a message lost
+    # on the way to the policy (dora's inter-daemon and direct zenoh paths drop under load)
+    # costs a delay, not the run. 0 turns it off. An action whose `step` metadata is not the
+    # step the sim is at (the answer to a re-sent observation that was only late) is dropped.
+    resend_ms: int = 5000
 
     @classmethod
     def from_env(cls, env: Mapping[str, str] | None = None) -> "SimConfig":
         """Parse and validate TASKS, EPISODES_PER_TASK, SEED, MAX_STEPS,
         IMAGE_SIZE, STOP_ON_SUCCESS, RENDER, RESULTS, TIMINGS, VIDEO_DIR, VIDEO_STRIDE, MEMORY_FRAMES, MUJOCO_GL,
-        SHARD, PERTURB / PERTURB_STRENGTH / PERTURB_SEED and ACTION_NOISE / ACTION_NOISE_HOLD."""
+        SHARD, PERTURB / PERTURB_STRENGTH / PERTURB_SEED, ACTION_NOISE / ACTION_NOISE_HOLD and RESEND_MS."""
         env = os.environ if env is None else env
         raw_tasks = env.get("TASKS", "").strip() or DEFAULT_TASKS
         tasks = tuple(t.strip() for t in raw_tasks.split(","))
@@ -271,6 +277,7 @@ class SimConfig:
             action_noise=action_noise,
             action_noise_hold=_int_var(env, "ACTION_NOISE_HOLD", 10, 1, MAX_PATH_LENGTH),
             action_noise_tasks=noise_tasks,
+            resend_ms=_int_var(env, "RESEND_MS", 5000, 0, 3_600_000),
         )
 
     @property
@@ -642,6 +649,12 @@ class SimNode:
         # policy's latency as the robot sees it; `unimpa bench step`).
         self._timings_file = None
         self._obs_sent: tuple[int, int, float] | None = None
+        # The last observation's messages as sent (port, array, metadata), and when: what a
+        # `tick` past RESEND_MS sends again. None while no action is awaited.
+        self._last_sent: list[tuple[str, pa.Array, dict[str, Any]]] = []
+        self._awaiting_since: float | None = None
+        self.resent = 0
+        self.stale_actions = 0
         if self.config.timings:
             path = Path(self.config.timings)
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -662,11 +675,38 @@ class SimNode:
 
     def _emit_observation(self) -> None:
         obs = self.sim.observation()
+        sent = []
         for port, array in obs.items():
             meta = self._meta(**tensor_metadata(array))
             self.send(port, pa.array(array.ravel()), meta)
+            sent.append((port, pa.array(array.ravel()), meta))
         self._add_video_frame(obs)
         self._obs_sent = (int(self.sim.episode), int(self.sim.t), time.perf_counter())
+        self._last_sent = sent
+        self._awaiting_since = time.monotonic()
+
+    def on_tick(self, now: float | None = None) -> bool:
+        """The timer: re-send the awaited observation once RESEND_MS has passed without its
+        action (the same messages, not a new render: noise draws and the video stay as they
+        were). Returns whether it re-sent."""
+        if self.finished or self._awaiting_since is None or self.config.resend_ms <= 0:
+            return False
+        now = time.monotonic() if now is None else now
+        waited = now - self._awaiting_since
+        if waited * 1e3 < self.config.resend_ms:
+            return False
+        _log(
+            f"warning: no action came for episode {self.sim.episode} step {self.sim.t} "
+            f"in {waited * 1e3:.0f} ms (RESEND_MS={self.config.resend_ms}); sending its observation again"
+        )
+        # The instruction goes once per episode, at its reset: if that was the lost message,
+        # nothing of the episode can be planned, so it goes again too.
+        self.send("instruction", pa.array([self.sim.instruction()]), self._meta())
+        for port, array, meta in self._last_sent:
+            self.send(port, array, meta)
+        self._awaiting_since = now
+        self.resent += 1
+        return True
 
     def _record_latency(self) -> None:
         if self._timings_file is None or self._obs_sent is None:
@@ -752,9 +792,12 @@ class SimNode:
         if port == "memory":
             self._on_memory(metadata)
             return
+        if port == "tick":
+            self.on_tick()
+            return
         if port not in ("action", "action_chunk"):
             _log(
-                f"input '{port}': unknown port (expected action, action_chunk or memory), dropped"
+                f"input '{port}': unknown port (expected action, action_chunk, memory or tick), dropped"
             )
             return
         episode = metadata.get("episode")
@@ -768,11 +811,19 @@ class SimNode:
                     self.sim.episode,
                 )
             return
+        step = metadata.get("step")
+        if isinstance(step, int) and not isinstance(step, bool) and step != self.sim.t:
+            # The second answer to an observation sent twice (RESEND_MS), or one from
+            # before it: this step was executed already.
+            LOG.debug("ignoring '%s' for step %s (the sim is at step %d)", port, step, self.sim.t)
+            self.stale_actions += 1
+            return
         try:
             actions = parse_actions(port, value, metadata)
         except InputError as exc:
             _log(f"error: {exc}; message dropped")
             return
+        self._awaiting_since = None
         self._record_latency()
         for action in actions:
             result = self.sim.step(action)
@@ -850,7 +901,10 @@ def main() -> int:
         if not runner.finished:
             _log(f"stopped before the end of the run (in episode {sim.episode})")
         n_ok = sum(r["success"] for r in runner.results)
-        _log(f"finished {len(runner.results)} episodes, {n_ok} successes")
+        _log(
+            f"finished {len(runner.results)} episodes, {n_ok} successes "
+            f"({runner.resent} observations sent again, {runner.stale_actions} late actions dropped)"
+        )
     finally:
         runner.close()
     return 0

@@ -9,6 +9,8 @@ inputs:
   # the action prior's answers: only their match_episode/match_t metadata is read, for the
   # video's memory panel (VIDEO_DIR + MEMORY_FRAMES)
   memory: {dtype: float32, shape: [K, 4], required: false}
+  # dora/timer/millis/N: an observation left RESEND_MS without its action is sent again
+  tick: {dtype: utf8, shape: [], required: false, timer: true}
 required_one_of: [[action, action_chunk]]
 outputs:
   image_corner4: {dtype: uint8, shape: [S, S, 3], encoding: rgb8}

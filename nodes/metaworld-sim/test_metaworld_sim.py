@@ -255,6 +255,43 @@ def test_timings_record_one_latency_per_control_step(tmp_path):
     assert all(0.0 <= r["latency_ms"] < 60_000 for r in rows)
 
 
+def test_a_lost_observation_is_sent_again_and_a_late_duplicate_action_is_dropped():
+    """RESEND_MS: the tick re-sends the awaited observation (the same arrays and metadata,
+    the instruction with it) only once the action is overdue; an answer for a step already
+    executed is dropped, so a re-sent observation answered twice steps the sim once."""
+    env = dict(BASE_ENV, RENDER="0", MAX_STEPS="5", EPISODES_PER_TASK="1", TASKS="reach", RESEND_MS="3000")
+    send = Recorder()
+    node = ms.SimNode(ms.MetaWorldSim(ms.SimConfig.from_env(env)), send)
+    node.start()
+    first = send.take()
+    obs_ports = ["state", "obs_full"]  # RENDER=0: no camera images
+    assert [m[0] for m in first] == ["episode", "instruction"] + obs_ports
+    t0 = node._awaiting_since
+    assert not node.on_tick(t0 + 2.9) and send.take() == []          # not overdue yet
+    assert node.on_tick(t0 + 3.1)                                     # overdue: sent again
+    again = send.take()
+    assert [m[0] for m in again] == ["instruction"] + obs_ports
+    for (p1, v1, m1), (p2, v2, m2) in zip(first[1:], again):
+        assert p1 == p2 and v1.equals(v2) and m1 == m2
+    assert not node.on_tick(t0 + 3.2)                                 # the clock restarted
+    assert node.on_tick(t0 + 6.2) and node.resent == 2
+    send.take()
+    act = pa.array([0.1, 0.0, 0.0, 0.0], pa.float32())
+    node.on_input("action", act, {"episode": 0, "step": 0})           # the answer: one step
+    assert node.sim.t == 1 and [m[0] for m in send.take()] == obs_ports
+    node.on_input("action", act, {"episode": 0, "step": 0})           # its late duplicate
+    node.on_input("action", act, {"episode": 0, "step": 0})
+    assert node.sim.t == 1 and send.take() == [] and node.stale_actions == 2
+    node.on_input("action", act, {"episode": 0, "step": 1})
+    assert node.sim.t == 2
+    # Off: RESEND_MS=0 never re-sends.
+    off = ms.SimNode(ms.MetaWorldSim(ms.SimConfig.from_env(dict(env, RESEND_MS="0"))), Recorder())
+    off.start()
+    assert not off.on_tick(off._awaiting_since + 1e6)
+    node.close()
+    off.close()
+
+
 def test_video_has_one_frame_per_step_and_both_views(tmp_path):
     """VIDEO_DIR: an episode of T steps is a GIF of T + 1 frames (reset .. end), each the
     two views side by side under the caption bar; frame k shows the observation of step k."""

@@ -183,6 +183,24 @@ impl VlmPrefix {
             && self.steps.get(&key).is_some_and(|s| s.state.is_some() && s.images.iter().all(Option::is_some))
     }
 
+    /// The parts of a step's observation not received yet, for the log.
+    fn missing(&self, key: (i64, i64)) -> String {
+        let mut m = Vec::new();
+        if !self.instruction.contains_key(&key.0) {
+            m.push("instruction");
+        }
+        match self.steps.get(&key) {
+            None => m.push("every port"),
+            Some(s) => {
+                if s.state.is_none() {
+                    m.push("state");
+                }
+                m.extend(s.images.iter().zip(VIEW_PORTS).filter(|(i, _)| i.is_none()).map(|(_, p)| p));
+            }
+        }
+        m.join(", ")
+    }
+
     /// Runs the backbone for one complete step and returns the cache + normalised state.
     pub fn compute(&self, key: (i64, i64)) -> anyhow::Result<(KvCache, Vec<f32>)> {
         let m = &self.run.cfg.model;
@@ -280,7 +298,11 @@ impl Operator for VlmPrefix {
             ("plan_request", Payload::Text(_)) => {
                 let key = Self::ids(p, "plan_request")?;
                 self.slot(key).meta = Some(p.clone());
-                self.pending.insert(key);
+                if !self.pending.insert(key) && !self.ready(key) {
+                    // Asked again (the broker's REASK_MS) and still not computable: say
+                    // which part of the observation never came, so a lost message is named.
+                    tracing::warn!(episode = key.0, step = key.1, missing = %self.missing(key), "plan requested again; its observation is incomplete");
+                }
                 self.try_emit(key, out)
             }
             (port, Payload::Image(img)) => {
