@@ -678,8 +678,9 @@ class SimNode:
         sent = []
         for port, array in obs.items():
             meta = self._meta(**tensor_metadata(array))
-            self.send(port, pa.array(array.ravel()), meta)
-            sent.append((port, pa.array(array.ravel()), meta))
+            message = pa.array(array.ravel())
+            self.send(port, message, meta)
+            sent.append((port, message, meta))
         self._add_video_frame(obs)
         self._obs_sent = (int(self.sim.episode), int(self.sim.t), time.perf_counter())
         self._last_sent = sent
