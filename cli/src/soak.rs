@@ -162,12 +162,7 @@ pub fn soak(a: &SoakArgs) -> anyhow::Result<serde_json::Value> {
     let log_text = std::fs::read_to_string(&log).unwrap_or_default();
     let rows: Vec<serde_json::Value> =
         std::fs::read_to_string(&results).unwrap_or_default().lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
-    let failed: Vec<String> = log_text
-        .lines()
-        .filter(|l| l.contains("failed") && (l.contains("exited") || l.contains("node")) || l.contains("panicked"))
-        .map(|l| crate::dora::strip_ansi(l))
-        .take(20)
-        .collect();
+    let failed = failures_in_log(&log_text);
     let plans = broker_summary(&log_text);
     let g = growth(&samples, a.warmup_s);
     let bank_end = if bank_start.is_some() { Some(unimpa_model::bank::Bank::open(&bank_copy)?) } else { None };
@@ -234,9 +229,37 @@ pub fn soak(a: &SoakArgs) -> anyhow::Result<serde_json::Value> {
     Ok(summary)
 }
 
+/// The log lines that report a failure (a node that exited with an error, a failed input
+/// handler, a panic), at most 20. Every node's closing `node finished accepted=.. rejected=..
+/// failed={..}` line counts only when its `failed` map is not empty.
+fn failures_in_log(log: &str) -> Vec<String> {
+    log.lines()
+        .map(crate::dora::strip_ansi)
+        .filter(|l| {
+            let summary_without_failures = l.contains("node finished") && l.contains("failed={}");
+            l.contains("panicked")
+                || (l.contains("failed") && (l.contains("exited") || l.contains("node")) && !summary_without_failures)
+        })
+        .take(20)
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_clean_node_summary_is_not_a_failure_but_a_failed_input_is() {
+        let log = "\
+01:07:44 stdout safety: INFO node{name=safety-envelope}: node finished accepted={\"action\": 7418} rejected={} failed={}
+01:07:44 stdout sim: INFO node{name=x}: node finished accepted={\"a\": 3} rejected={} failed={\"a\": 1}
+19:25:02 stdout memory-writer: ERROR node{name=memory-writer}: input handler failed: episode 93
+thread 'main' panicked at src/main.rs:1:1
+01:07:45 stdout broker: INFO broker summary plan_requests=3";
+        let f = failures_in_log(log);
+        assert_eq!(f.len(), 3, "{f:?}");
+        assert!(f[0].contains("failed={\"a\": 1}") && f[1].contains("input handler failed") && f[2].contains("panicked"));
+    }
 
     #[test]
     fn broker_summary_is_read_from_a_coloured_log_line() {
