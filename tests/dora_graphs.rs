@@ -1046,8 +1046,8 @@ fn routable_local_ip() -> String {
 }
 
 /// The UniMPA deploy graph split over two machines (`deploy: {machine: ...}`):
-/// a coordinator and two daemons, `robot` and `policy`, on this machine; one episode runs with the sim and broker on one daemon and the
-/// policy operators on the other.
+/// a coordinator and two daemons, `robot` and `policy`, on this machine; one episode
+/// runs with the sim and broker on one daemon and the policy operators on the other.
 ///
 /// The daemons form their zenoh link explicitly (`--zenoh-listen` / `--zenoh-connect`,
 /// no multicast), as docs/robots.md tells a two-machine deployment to, on this host's
