@@ -110,7 +110,7 @@ pub fn soak(a: &SoakArgs) -> anyhow::Result<serde_json::Value> {
     let bank_copy = out.join("bank.umb");
     let bank_start = match &a.bank {
         Some(b) => {
-            let head = unimpa_model::bank::Bank::open(b)?;
+            let head = unimpa_model::bank::Bank::open_action_side(b)?;
             if head.header.layout.views == 0 {
                 bail!(
                     "--bank {}: an action-side export (`memory deploy-bank`), which online growth cannot append to; \
@@ -122,7 +122,7 @@ pub fn soak(a: &SoakArgs) -> anyhow::Result<serde_json::Value> {
             std::fs::copy(b, &bank_copy)
                 .with_context(|| format!("copying the bank {} to {}", b.display(), bank_copy.display()))?;
             ev.set.push(format!("BANK={}", bank_copy.display()));
-            Some(unimpa_model::bank::Bank::open(&bank_copy)?.len())
+            Some(unimpa_model::bank::Bank::open_action_side(&bank_copy)?.len())
         }
         None => None,
     };
@@ -165,7 +165,7 @@ pub fn soak(a: &SoakArgs) -> anyhow::Result<serde_json::Value> {
     let failed = failures_in_log(&log_text);
     let plans = broker_summary(&log_text);
     let g = growth(&samples, a.warmup_s);
-    let bank_end = if bank_start.is_some() { Some(unimpa_model::bank::Bank::open(&bank_copy)?) } else { None };
+    let bank_end = if bank_start.is_some() { Some(unimpa_model::bank::Bank::open_action_side(&bank_copy)?) } else { None };
     let bank_growth = match (&bank_end, bank_start) {
         (Some(b), Some(s)) => {
             let added = b.len().saturating_sub(s);

@@ -143,20 +143,27 @@ impl Entry {
         out.extend_from_slice(&h.to_le_bytes());
     }
 
-    fn decode(p: &[u8], l: &BankLayout) -> Self {
+    /// Decodes one verified payload; with `side == Side::Action` the visual keys and
+    /// values are skipped (left empty), not decoded.
+    fn decode(p: &[u8], l: &BankLayout, side: Side) -> Self {
         let episode = u64::from_le_bytes(p[0..8].try_into().unwrap_or_default());
         let t = u32::from_le_bytes(p[8..12].try_into().unwrap_or_default());
         let mut off = 12;
-        let mut take = |n: usize| -> Vec<f32> {
-            let v = p[off..off + 4 * n].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let mut take = |n: usize, keep: bool| -> Vec<f32> {
+            let v = if keep {
+                p[off..off + 4 * n].chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()
+            } else {
+                Vec::new()
+            };
             off += 4 * n;
             v
         };
-        let keys_v = take(l.views * l.d_m);
-        let values_v = take(l.views * l.value_v_len());
-        let key_a = take(l.d_m);
-        let value_a = take(l.value_a_len());
-        let chunk = take(l.chunk_len());
+        let visual = side == Side::Full;
+        let keys_v = take(l.views * l.d_m, visual);
+        let values_v = take(l.views * l.value_v_len(), visual);
+        let key_a = take(l.d_m, true);
+        let value_a = take(l.value_a_len(), true);
+        let chunk = take(l.chunk_len(), true);
         Self { episode, t, keys_v, values_v, key_a, value_a, chunk }
     }
 }
@@ -180,6 +187,8 @@ pub struct Bank {
     action: KeyIndex,
     values_a: Vec<f32>,
     values_v: Vec<Vec<f32>>,
+    /// What is kept of each entry (a bank loaded with `Side::Action` has no visual index).
+    side: Side,
     /// File length covered by acknowledged entries.
     committed_len: u64,
 }
@@ -190,6 +199,17 @@ pub enum Direction {
     /// Visual-Action bank, view `v`: visual key -> visual value u_v.
     Visual(usize),
     /// Action-Visual bank: action key -> action value u_a.
+    Action,
+}
+
+/// What a loaded [`Bank`] keeps of each entry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Side {
+    /// Everything: both directions' keys and values (training, the visual memory).
+    Full,
+    /// The action side only (action key and value, the chunk): what the action prior
+    /// reads. The visual keys and values, more than 99% of a full bank's bytes, are
+    /// verified on load but not kept ([`Bank::open_action_side`]).
     Action,
 }
 
@@ -242,6 +262,7 @@ fn scan_records(
     bytes: &[u8],
     base: usize,
     l: &BankLayout,
+    side: Side,
     mut on_commit: impl FnMut(Vec<Entry>) -> anyhow::Result<()>,
 ) -> anyhow::Result<(u64, Recovery)> {
     let mut committed = base as u64;
@@ -272,7 +293,7 @@ fn scan_records(
         if fnv1a(crate::FNV_OFFSET, body) != sum {
             bail!("{p}: record {index} at byte {at}: checksum mismatch (corrupt file)");
         }
-        pending.push(Entry::decode(&rest[9..9 + len], l));
+        pending.push(Entry::decode(&rest[9..9 + len], l, side));
         off += RECORD_OVERHEAD + len;
         index += 1;
         if rest[8] & COMMIT != 0 {
@@ -295,7 +316,11 @@ fn warn_recovery(p: &str, r: &Recovery, entries: usize) {
 
 /// Reads and verifies a bank file record by record, handing each committed
 /// group of entries to `on_commit` (so a caller keeps what it needs of them).
-fn scan(path: &Path, mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyhow::Result<()>) -> anyhow::Result<Scan> {
+fn scan(
+    path: &Path,
+    side: Side,
+    mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyhow::Result<()>,
+) -> anyhow::Result<Scan> {
     let mut bytes = Vec::new();
     std::fs::File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
@@ -304,7 +329,7 @@ fn scan(path: &Path, mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyho
     let (header, hl) = parse_header(&p, &bytes)?;
     let l = header.layout;
     let mut entries = 0usize;
-    let (committed_len, recovery) = scan_records(&p, &bytes[hl..], hl, &l, |group| {
+    let (committed_len, recovery) = scan_records(&p, &bytes[hl..], hl, &l, side, |group| {
         entries += group.len();
         on_commit(&header, group)
     })?;
@@ -382,7 +407,7 @@ pub struct BankAppender {
 impl BankAppender {
     pub fn open(path: &Path) -> anyhow::Result<Self> {
         let (mut episodes, mut len) = (Vec::new(), 0usize);
-        let scan = scan(path, |_, entries| {
+        let scan = scan(path, Side::Action, |_, entries| {
             for e in &entries {
                 if episodes.last() != Some(&e.episode) {
                     episodes.push(e.episode);
@@ -465,19 +490,21 @@ impl Bank {
             .with_context(|| format!("creating bank {}", path.display()))?;
         f.write_all(&bytes)?;
         f.sync_all()?;
-        Ok(Self::empty(path, header, bytes.len() as u64))
+        Ok(Self::empty(path, header, bytes.len() as u64, Side::Full))
     }
 
-    fn empty(path: &Path, header: BankHeader, committed_len: u64) -> Self {
+    fn empty(path: &Path, header: BankHeader, committed_len: u64, side: Side) -> Self {
         let l = header.layout;
+        let views = if side == Side::Full { l.views } else { 0 };
         Self {
             path: path.to_path_buf(),
             entries: Vec::new(),
             recovery: Recovery::default(),
-            visual: (0..l.views).map(|_| KeyIndex::new(l.d_m)).collect(),
+            visual: (0..views).map(|_| KeyIndex::new(l.d_m)).collect(),
             action: KeyIndex::new(l.d_m),
             values_a: Vec::new(),
-            values_v: vec![Vec::new(); l.views],
+            values_v: vec![Vec::new(); views],
+            side,
             header,
             committed_len,
         }
@@ -485,23 +512,64 @@ impl Bank {
 
     /// Loads a bank: every acknowledged entry, verified record by record.
     pub fn open(path: &Path) -> anyhow::Result<Self> {
+        Self::open_side(path, Side::Full)
+    }
+
+    /// Loads the action side of a bank (what the action prior retrieves from): every
+    /// record is verified as by [`Bank::open`], but the entries keep no visual keys or
+    /// values and there is no visual index. Online memory growth appends full entries to
+    /// the full bank file; a prior holding it this way costs the action side of the
+    /// entries (about 1% of the file), not twice the file. [`Bank::reload_if_grown`]
+    /// keeps the same side; [`Bank::append`] is refused.
+    pub fn open_action_side(path: &Path) -> anyhow::Result<Self> {
+        Self::open_side(path, Side::Action)
+    }
+
+    fn open_side(path: &Path, side: Side) -> anyhow::Result<Self> {
         let mut bank: Option<Bank> = None;
-        let scan = scan(path, |h, entries| {
-            let b = bank.get_or_insert_with(|| Self::empty(path, h.clone(), 0));
+        let scan = scan(path, side, |h, entries| {
+            let b = bank.get_or_insert_with(|| Self::empty(path, h.clone(), 0, side));
             for e in entries {
                 b.index(e)?;
             }
             Ok(())
         })?;
-        let mut bank = bank.unwrap_or_else(|| Self::empty(path, scan.header.clone(), 0));
+        let mut bank = bank.unwrap_or_else(|| Self::empty(path, scan.header.clone(), 0, side));
         bank.committed_len = scan.committed_len;
         bank.recovery = scan.recovery;
         Ok(bank)
     }
 
+    /// What this bank keeps of each entry.
+    pub fn side(&self) -> Side {
+        self.side
+    }
+
+    /// Bytes of entry data this bank holds in memory (every vector's capacity): what a
+    /// loaded bank costs, for the soak's accounting and the tests.
+    pub fn held_bytes(&self) -> usize {
+        let f = std::mem::size_of::<f32>();
+        let entries: usize = self
+            .entries
+            .iter()
+            .map(|e| {
+                std::mem::size_of::<Entry>()
+                    + f * (e.keys_v.capacity()
+                        + e.values_v.capacity()
+                        + e.key_a.capacity()
+                        + e.value_a.capacity()
+                        + e.chunk.capacity())
+            })
+            .sum::<usize>()
+            + std::mem::size_of::<Entry>() * (self.entries.capacity() - self.entries.len());
+        let values = f * (self.values_a.capacity() + self.values_v.iter().map(Vec::capacity).sum::<usize>());
+        let keys = self.action.held_bytes() + self.visual.iter().map(KeyIndex::held_bytes).sum::<usize>();
+        entries + values + keys
+    }
+
     fn index(&mut self, e: Entry) -> anyhow::Result<()> {
         let l = self.header.layout;
-        for v in 0..l.views {
+        for v in 0..self.visual.len() {
             self.visual[v]
                 .push_entries(e.episode, &e.keys_v[v * l.d_m..(v + 1) * l.d_m])
                 .map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))?;
@@ -520,6 +588,12 @@ impl Bank {
     pub fn append(&mut self, entries: Vec<Entry>) -> anyhow::Result<()> {
         if entries.is_empty() {
             return Ok(());
+        }
+        if self.side != Side::Full {
+            bail!(
+                "bank {}: loaded with its action side only (Bank::open_action_side); append through Bank::open or BankAppender",
+                self.path.display()
+            );
         }
         let last = self.entries.last().map(|e| e.episode);
         let n = write_records(&self.path, &self.header.layout, self.committed_len, last, &self.episode_ids(), &entries)?;
@@ -583,7 +657,7 @@ impl Bank {
             .and_then(|_| f.read_to_end(&mut tail))
             .with_context(|| format!("reading bank {p}"))?;
         let mut groups = Vec::new();
-        let (committed, recovery) = scan_records(&p, &tail, self.committed_len as usize, &self.header.layout, |g| {
+        let (committed, recovery) = scan_records(&p, &tail, self.committed_len as usize, &self.header.layout, self.side, |g| {
             groups.push(g);
             Ok(())
         })?;

@@ -218,6 +218,13 @@ impl KeyIndex {
         &self.episodes
     }
 
+    /// Bytes this index holds (its vectors' capacities).
+    pub fn held_bytes(&self) -> usize {
+        4 * self.keys.capacity()
+            + std::mem::size_of::<(u64, usize, usize)>() * self.episodes.capacity()
+            + 4 * self.episode_of.capacity()
+    }
+
     /// The normalised keys, row-major `[len, dim]`.
     pub fn keys(&self) -> &[f32] {
         &self.keys

@@ -7,7 +7,7 @@
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Command, Stdio};
-use unimpa_model::bank::{Bank, BankLayout, Direction, Entry};
+use unimpa_model::bank::{Bank, BankLayout, Direction, Entry, Side};
 use unimpa_model::retrieval::{Mode, Window};
 use unimpa_model::Rng;
 
@@ -17,7 +17,10 @@ fn layout() -> BankLayout {
 
 /// A deterministic entry: the same (episode, t) always gives the same values.
 fn entry(episode: u64, t: u32) -> Entry {
-    let l = layout();
+    entry_in(layout(), episode, t)
+}
+
+fn entry_in(l: BankLayout, episode: u64, t: u32) -> Entry {
     let mut r = Rng::derive(42, episode, t as u64);
     Entry {
         episode,
@@ -247,6 +250,57 @@ fn the_deploy_bank_keeps_the_action_side_and_retrieves_the_same() {
     let small = std::fs::metadata(&out).unwrap().len();
     let full = std::fs::metadata(d.path().join("full.umb")).unwrap().len();
     assert!(small * 2 < full, "{small} vs {full} bytes");
+}
+
+/// The action prior's view of a full bank: the same action-side entries, retrieval and
+/// pooled values as a full load, none of the visual side held (so a bank grown online
+/// costs the prior its action side), the same after an incremental reload of what a full
+/// bank appended, and an append through it refused without touching the file.
+#[test]
+fn an_action_side_open_holds_only_the_action_side_and_reloads_the_same() {
+    // Visual side at a realistic proportion: T_v = 64 tokens per view against M = 3.
+    let l = BankLayout { visual_tokens: 64, ..layout() };
+    let ent = |e: u64, t: u32| entry_in(l, e, t);
+    let d = tempfile::tempdir().unwrap();
+    let p = d.path().join("full.umb");
+    let mut w = Bank::create(&p, l, "side", &views()).unwrap();
+    w.append((0..6).map(|t| ent(4, t)).collect()).unwrap();
+    w.append((0..5).map(|t| ent(8, t)).collect()).unwrap();
+    let mut a = Bank::open_action_side(&p).unwrap();
+    assert_eq!((a.side(), a.len(), a.header.layout), (Side::Action, 11, l));
+    let check = |a: &Bank, full: &Bank| {
+        assert_eq!(a.episode_ids(), full.episode_ids());
+        for (x, y) in a.entries.iter().zip(&full.entries) {
+            assert_eq!((x.episode, x.t, &x.key_a, &x.value_a, &x.chunk), (y.episode, y.t, &y.key_a, &y.value_a, &y.chunk));
+            assert!(x.keys_v.is_empty() && x.values_v.is_empty());
+        }
+        let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
+        for q in [ent(8, 2).key_a, ent(4, 0).key_a, Rng::new(11).normals(8)] {
+            let wa = a.retrieve(Direction::Action, &q, mode).unwrap();
+            assert_eq!(wa, full.retrieve(Direction::Action, &q, mode).unwrap());
+            assert_eq!(a.pool(Direction::Action, &wa), full.pool(Direction::Action, &wa));
+        }
+        assert!(a.retrieve(Direction::Visual(0), &ent(4, 1).keys_v[..8], mode).is_err());
+        // Per entry a full load holds the visual side twice (the entry and the index):
+        // 2 x 2 views x (8 + 512) floats; the action side 8 + 24 + 8 floats and the
+        // vectors' headers.
+        let (ha, hf) = (a.held_bytes(), full.held_bytes());
+        let visual = a.len() * 2 * 2 * (8 + 512) * 4;
+        assert!(hf - ha >= visual && ha * 10 < hf, "action side holds {ha} bytes, the full bank {hf}");
+    };
+    check(&a, &Bank::open(&p).unwrap());
+
+    // The writer appends full entries; the prior's incremental reload keeps its side.
+    w.append((0..7).map(|t| ent(9, t)).collect()).unwrap();
+    assert!(a.reload_if_grown().unwrap());
+    assert_eq!((a.len(), a.side()), (18, Side::Action));
+    check(&a, &Bank::open(&p).unwrap());
+    assert_eq!(a.entries, Bank::open_action_side(&p).unwrap().entries);
+
+    let len = std::fs::metadata(&p).unwrap().len();
+    let err = a.append(vec![ent(12, 0)]).unwrap_err().to_string();
+    assert!(err.contains("action side only"), "{err}");
+    assert_eq!((std::fs::metadata(&p).unwrap().len(), a.len()), (len, 18));
 }
 
 /// The entries of episode `e` in the concurrency test: 1..24 entries of 32 KB, each

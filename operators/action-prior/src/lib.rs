@@ -287,7 +287,7 @@ impl Operator for ActionPriorNode {
         let bank = env_path(env, "BANK", "a bank file (`unimpa memory bank --out`)")?;
         let variant = Variant::parse(&env("VARIANT").unwrap_or_else(|| "biased-flow".into()))?;
         let mem = LoadedMemory::load(&run, &Device::Cpu).with_context(|| format!("env MEMORY={}", run.display()))?;
-        let bank = Bank::open(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
+        let bank = Bank::open_action_side(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
         let (k, d) = (b["K"], b["D"]);
         if (k, d) != (mem.cfg.chunk, mem.cfg.action_dim) {
             bail!("env CHUNK/ACTION_DIM = {k}/{d}: the memory has chunk {} and action_dim {}", mem.cfg.chunk, mem.cfg.action_dim);
