@@ -142,6 +142,28 @@ pub struct MemoryWriterNode {
     views: usize,
     episode: Option<i64>,
     steps: BTreeMap<i64, Step>,
+    /// A successful rollout whose `done` arrived before some of its frames: the sim's
+    /// episode events travel on their own input queue, and under backpressure (the
+    /// writer busy encoding the rollout before) the camera and action queues can lag
+    /// behind it. Written as soon as its `steps` executed steps are all buffered, or
+    /// with its complete prefix when the next rollout ends or the node stops.
+    pending: Option<Pending>,
+}
+
+struct Pending {
+    episode: i64,
+    steps: usize,
+    buffer: BTreeMap<i64, Step>,
+}
+
+/// The executed prefix of a buffer: steps with every view and an action, from step 0
+/// without gaps.
+fn complete_prefix(steps: &BTreeMap<i64, Step>) -> usize {
+    steps
+        .iter()
+        .enumerate()
+        .take_while(|(i, (t, s))| **t == *i as i64 && s.action.is_some() && s.images.iter().all(Option::is_some))
+        .count()
 }
 
 impl MemoryWriterNode {
@@ -154,34 +176,73 @@ impl MemoryWriterNode {
     }
 
     fn slot(&mut self, e: i64, t: i64) -> Option<&mut Step> {
-        self.enter_episode(e);
         let views = self.views;
-        Some(self.steps.entry(t).or_insert_with(|| Step { images: vec![None; views], action: None }))
+        let new = || Step { images: vec![None; views], action: None };
+        if self.pending.as_ref().is_some_and(|p| p.episode == e) {
+            return self.pending.as_mut().map(|p| p.buffer.entry(t).or_insert_with(new));
+        }
+        self.enter_episode(e);
+        Some(self.steps.entry(t).or_insert_with(new))
     }
 
-    fn on_done(&mut self, e: i64, success: bool) -> anyhow::Result<()> {
+    /// After an input for episode `e`: writes the pending rollout once it is complete.
+    fn settle(&mut self, e: i64) -> anyhow::Result<()> {
+        match &self.pending {
+            Some(p) if p.episode == e && complete_prefix(&p.buffer) >= p.steps => self.flush_pending(),
+            _ => Ok(()),
+        }
+    }
+
+    /// Writes the pending rollout with what of it has arrived.
+    fn flush_pending(&mut self) -> anyhow::Result<()> {
+        match self.pending.take() {
+            Some(p) => self.write(p.episode, p.buffer, Some(p.steps)),
+            None => Ok(()),
+        }
+    }
+
+    fn on_done(&mut self, e: i64, success: bool, executed: Option<usize>) -> anyhow::Result<()> {
+        if self.pending.as_ref().is_some_and(|p| p.episode != e) {
+            // The earlier rollout's failure is its own; this one is still handled.
+            if let Err(err) = self.flush_pending() {
+                tracing::error!(episode = e, "the rollout before it, written late: {err:#}");
+            }
+        }
         let steps = std::mem::take(&mut self.steps);
-        let Some(w) = self.writer.as_mut() else { return Ok(()) };
+        if self.writer.is_none() {
+            return Ok(());
+        }
         if self.episode != Some(e) || !success {
             tracing::info!(episode = e, success, "rollout not added to the memory");
             return Ok(());
         }
-        // The executed prefix: steps with every view and an action, from step 0 without gaps.
-        let mut frames = Vec::new();
-        let mut actions = Vec::new();
-        for (i, (t, s)) in steps.iter().enumerate() {
-            let (Some(a), true) = (&s.action, s.images.iter().all(Option::is_some)) else { break };
-            if *t != i as i64 {
-                break;
-            }
-            frames.push(s.images.iter().flatten().map(|(w, h, rgb)| (*w, *h, rgb.as_slice())).collect::<Vec<_>>());
-            actions.push(a.clone());
+        self.episode = None;
+        if let Some(n) = executed.filter(|&n| complete_prefix(&steps) < n) {
+            tracing::debug!(episode = e, executed = n, buffered = steps.len(), "done before the last frames; waiting for them");
+            self.pending = Some(Pending { episode: e, steps: n, buffer: steps });
+            return Ok(());
         }
-        if frames.len() < steps.len() {
+        self.write(e, steps, executed)
+    }
+
+    /// Appends the complete prefix of a successful rollout (`executed`: the steps the sim
+    /// says it ran, when known).
+    fn write(&mut self, e: i64, steps: BTreeMap<i64, Step>, executed: Option<usize>) -> anyhow::Result<()> {
+        let Some(w) = self.writer.as_mut() else { return Ok(()) };
+        let kept = complete_prefix(&steps).min(executed.unwrap_or(usize::MAX));
+        let mut frames = Vec::with_capacity(kept);
+        let mut actions = Vec::with_capacity(kept);
+        for s in steps.values().take(kept) {
+            frames.push(s.images.iter().flatten().map(|(w, h, rgb)| (*w, *h, rgb.as_slice())).collect::<Vec<_>>());
+            actions.push(s.action.clone().unwrap_or_default());
+        }
+        let expected = executed.unwrap_or(steps.len());
+        if kept < expected {
             tracing::warn!(
                 episode = e,
-                kept = frames.len(),
+                kept,
                 buffered = steps.len(),
+                executed,
                 "rollout has gaps; only its complete prefix is added"
             );
         }
@@ -223,7 +284,7 @@ impl Operator for MemoryWriterNode {
 
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
         let grow: u8 = env_parse(env, "GROW", 0, "0 (off) or 1 (append successful rollouts)")?;
-        let mut me = Self { writer: None, views: 0, episode: None, steps: BTreeMap::new() };
+        let mut me = Self { writer: None, views: 0, episode: None, steps: BTreeMap::new(), pending: None };
         match grow {
             0 => {
                 tracing::info!("online memory growth off (GROW=0): inputs are dropped");
@@ -260,7 +321,8 @@ impl Operator for MemoryWriterNode {
                 match get_str(p, "episode", "event")? {
                     Some("done") => {
                         let success = matches!(p.get("success"), Some(Parameter::Bool(true)));
-                        self.on_done(e, success)
+                        let executed = get_int(p, "episode", "steps")?.and_then(|n| usize::try_from(n).ok());
+                        self.on_done(e, success, executed)
                     }
                     // The reset travels on its own input queue and may arrive after the
                     // episode's first frames: those stay buffered.
@@ -280,7 +342,7 @@ impl Operator for MemoryWriterNode {
                 if let Some(slot) = self.slot(e, s) {
                     slot.action = Some(v);
                 }
-                Ok(())
+                self.settle(e)
             }
             (port, Payload::Image(img)) => {
                 let Some(v) = VIEW_PORTS.iter().position(|x| *x == port) else { bail!("port '{port}': not a camera port") };
@@ -292,9 +354,14 @@ impl Operator for MemoryWriterNode {
                 if let Some(slot) = self.slot(e, s) {
                     slot.images[v] = Some((img.width, img.height, rgb));
                 }
-                Ok(())
+                self.settle(e)
             }
             (port, payload) => bail!("port '{port}': unexpected {} payload", payload.kind()),
         }
+    }
+
+    /// A rollout still waiting for late frames is written with what arrived.
+    fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
+        self.flush_pending()
     }
 }

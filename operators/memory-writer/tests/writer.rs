@@ -23,6 +23,7 @@ fn feed(
     sim_ep: i64,
     success: bool,
     reset_after: Option<i64>,
+    done_before: Option<i64>,
 ) {
     let e = &ds.episodes[ep];
     let (ad, actions) = ds.column("action").unwrap();
@@ -34,10 +35,22 @@ fn feed(
     if reset_after.is_none() {
         send_reset(d);
     }
+    let mut done = ids(sim_ep, (e.to - e.from) as i64);
+    done.insert("event".into(), Parameter::String("done".into()));
+    done.insert("success".into(), Parameter::Bool(success));
+    if done_before.is_some() {
+        done.insert("steps".into(), Parameter::Integer((e.to - e.from) as i64));
+    }
+    let send_done = |d: &mut Dispatcher<memory_writer::MemoryWriterNode>| {
+        assert!(d.handle("episode", unimpa_msg::tensor::encode_text(&["done"]), &done).is_empty());
+    };
     for f in e.from..e.to {
         let t = (f - e.from) as i64;
         if reset_after == Some(t) {
             send_reset(d);
+        }
+        if done_before == Some(t) {
+            send_done(d);
         }
         for (port, view) in memory_writer::VIEW_PORTS.iter().zip(unimpa_datasets::synthetic::VIEWS) {
             let (w, h, rgb) = ds.image(view, f).unwrap();
@@ -50,10 +63,9 @@ fn feed(
         m.extend(ids(sim_ep, t));
         assert!(d.handle("action", Arc::new(Float32Array::from(actions[f * ad..(f + 1) * ad].to_vec())), &m).is_empty());
     }
-    let mut done = ids(sim_ep, (e.to - e.from) as i64);
-    done.insert("event".into(), Parameter::String("done".into()));
-    done.insert("success".into(), Parameter::Bool(success));
-    assert!(d.handle("episode", unimpa_msg::tensor::encode_text(&["done"]), &done).is_empty());
+    if done_before.is_none() {
+        send_done(d);
+    }
 }
 
 #[test]
@@ -80,10 +92,10 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     let (_, held) = t.data.split();
     let ep = held[0];
     // A failed rollout adds nothing.
-    feed(&mut d, &ds, ep, 6, false, None);
+    feed(&mut d, &ds, ep, 6, false, None, None);
     assert_eq!(Bank::open(&grown).unwrap().len(), before);
     // A successful one adds one entry per frame, as bank episode 1000 + 7.
-    feed(&mut d, &ds, ep, 7, true, None);
+    feed(&mut d, &ds, ep, 7, true, None, None);
     assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 0);
     let after = Bank::open(&grown).unwrap();
     let n = ds.episodes[ep].to - ds.episodes[ep].from;
@@ -102,7 +114,7 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
         assert!(close(&o.chunk, &g.chunk), "chunk t={} differs", o.t);
     }
     // The same id again is refused (it would mix two rollouts in one episode).
-    feed(&mut d, &ds, ep, 7, true, None);
+    feed(&mut d, &ds, ep, 7, true, None, None);
     assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
     assert_eq!(Bank::open(&grown).unwrap().len(), before + n);
     // A reader that loaded the bank before sees the growth when it reloads.
@@ -114,12 +126,43 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     // The sim's `reset` may reach the writer after the episode's first frames (its own
     // input queue): the frames already buffered for that episode are kept. (Found by the
     // 500-episode soak: 81 of 196 successful rollouts were lost this way.)
-    feed(&mut d, &ds, ep, 8, true, Some(2));
+    feed(&mut d, &ds, ep, 8, true, Some(2), None);
     assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
     let grown_again = Bank::open(&grown).unwrap();
     assert_eq!(grown_again.len(), before + 2 * n);
     let late: Vec<_> = grown_again.entries.iter().filter(|e| e.episode == 1008).collect();
     assert_eq!(late.iter().map(|e| e.t).collect::<Vec<_>>(), (0..n as u32).collect::<Vec<_>>());
+    // The `done` (with the sim's `steps`) may also overtake the rollout's last frames
+    // (the camera queues lag while the writer encodes the rollout before): the writer
+    // waits for them and appends the whole rollout, not the prefix before the `done`.
+    // (Found by the second 500-episode soak: one rollout of 450, kept=0 buffered=1.)
+    let late_at = n as i64 - 3;
+    feed(&mut d, &ds, ep, 9, true, None, Some(late_at));
+    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
+    let b = Bank::open(&grown).unwrap();
+    let overtaken: Vec<u32> = b.entries.iter().filter(|e| e.episode == 1009).map(|e| e.t).collect();
+    assert_eq!(overtaken, (0..n as u32).collect::<Vec<_>>());
+    // Overtaking from the first frame: the whole rollout once its frames come.
+    feed(&mut d, &ds, ep, 10, true, None, Some(0));
+    let b = Bank::open(&grown).unwrap();
+    assert_eq!(b.entries.iter().filter(|e| e.episode == 1010).count(), n);
+    // A `done` whose frames never come (a sim that says it ran 2 steps, none sent): the
+    // next rollout's `done` writes what arrived (nothing, so nothing is appended and the
+    // reason is logged) and that next rollout is appended whole.
+    let mut reset = ids(12, 0);
+    reset.insert("event".into(), Parameter::String("reset".into()));
+    assert!(d.handle("episode", unimpa_msg::tensor::encode_text(&["reset"]), &reset).is_empty());
+    let mut lost = ids(12, 2);
+    lost.insert("event".into(), Parameter::String("done".into()));
+    lost.insert("success".into(), Parameter::Bool(true));
+    lost.insert("steps".into(), Parameter::Integer(2));
+    assert!(d.handle("episode", unimpa_msg::tensor::encode_text(&["done"]), &lost).is_empty());
+    feed(&mut d, &ds, ep, 13, true, None, None);
+    let b = Bank::open(&grown).unwrap();
+    assert_eq!(b.entries.iter().filter(|e| e.episode == 1012).count(), 0);
+    assert_eq!(b.entries.iter().filter(|e| e.episode == 1013).count(), n);
+    assert_eq!(b.len(), before + 5 * n);
+    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
 }
 
 #[test]
