@@ -370,3 +370,19 @@ fn shipped_policies_sample_the_same_chunks_through_the_preallocated_plan() {
         }
     }
 }
+
+/// The committed `checkpoints/small-mw10-dart` and `unimpa-mw10-dart` (issue H's
+/// 10-demonstration regime, docs/policy-quality.md): each preset's 100-demonstration recipe on
+/// the first 10 demonstrations of each task of `data/mw100-dart`, snapshots every 5000 steps
+/// (the validation seed chose the last); the loss and the head fit the 3,563 frames.
+#[test]
+fn shipped_ten_demonstration_checkpoints_load_and_match_the_documented_commands() {
+    let own = ["data.episodes_per_task=10", "train.snapshot_every=5000"];
+    let (_, cfg) = shipped_head_run("small-mw10-dart", "small-recipe.yml", &own, &BASELINE_HEAD_RECIPE);
+    assert!(cfg.model.world.is_none(), "the baseline has no World Expert");
+    let mut own = own.to_vec();
+    own.push("stage2.bank=data/mw100-dart/features/bank-memory-small.umb");
+    let (_, cfg) = shipped_head_run("unimpa-mw10-dart", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE);
+    assert!(cfg.model.world.is_some(), "UniMPA's model has a World Expert");
+    assert_eq!(cfg.data.episodes_per_task, Some(10));
+}
