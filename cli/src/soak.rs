@@ -170,8 +170,12 @@ pub fn soak(a: &SoakArgs) -> anyhow::Result<serde_json::Value> {
         (Some(b), Some(s)) => {
             let added = b.len().saturating_sub(s);
             let per = b.header.layout.payload_len();
+            // What the action prior holds per entry (its action side, with the vectors'
+            // spare capacity): its share of the growth.
+            let held = b.held_bytes() / b.len().max(1);
             Some(serde_json::json!({"entries_start": s, "entries_end": b.len(), "entries_added": added,
-                "entry_bytes": per, "bytes_added": added * per}))
+                "entry_bytes": per, "bytes_added": added * per,
+                "action_side_held_bytes_per_entry": held, "action_side_bytes_added": added * held}))
         }
         _ => None,
     };

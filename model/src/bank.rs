@@ -232,6 +232,27 @@ struct Scan {
     recovery: Recovery,
 }
 
+/// Reads and verifies only the header of a bank file (its layout, encoders and views), not
+/// its records: a check before a slow open.
+pub fn read_header(path: &Path) -> anyhow::Result<BankHeader> {
+    let p = path.display().to_string();
+    let mut f = std::fs::File::open(path).with_context(|| format!("bank {p}"))?;
+    Ok(read_header_from(&p, &mut f)?.0)
+}
+
+/// Reads and verifies the header at the start of `f`, leaving `f` at the first record;
+/// returns it and its length in bytes.
+fn read_header_from(p: &str, f: &mut std::fs::File) -> anyhow::Result<(BankHeader, usize)> {
+    let mut head = Vec::new();
+    Read::by_ref(f).take(24).read_to_end(&mut head).with_context(|| format!("reading bank {p}"))?;
+    if head.len() == 24 && &head[..8] == MAGIC {
+        // The header's JSON and its checksum follow the first 16 bytes.
+        let jl = u64::from(u32::from_le_bytes([head[12], head[13], head[14], head[15]]));
+        Read::by_ref(f).take(jl).read_to_end(&mut head).with_context(|| format!("reading bank {p}"))?;
+    }
+    parse_header(p, &head)
+}
+
 /// Verifies a bank file's header at the start of `bytes`; returns it and its length in bytes.
 fn parse_header(p: &str, bytes: &[u8]) -> anyhow::Result<(BankHeader, usize)> {
     if bytes.len() < 24 || &bytes[..8] != MAGIC {
@@ -254,6 +275,74 @@ fn parse_header(p: &str, bytes: &[u8]) -> anyhow::Result<(BankHeader, usize)> {
     Ok((header, 24 + jl))
 }
 
+/// A verifying pass over a bank's records, fed block by block (so a 1 GB bank is never
+/// in memory at once): each complete record's checksum is checked and each committed
+/// group of entries handed on.
+struct RecordScan<'a> {
+    p: &'a str,
+    l: BankLayout,
+    side: Side,
+    /// File length covered by the last commit.
+    committed: u64,
+    pending: Vec<Entry>,
+    /// Records seen so far (the error messages' record number).
+    index: usize,
+}
+
+impl<'a> RecordScan<'a> {
+    fn new(p: &'a str, l: BankLayout, side: Side, base: u64) -> Self {
+        Self { p, l, side, committed: base, pending: Vec::new(), index: 0 }
+    }
+
+    /// Verifies the complete records at the start of `bytes` (byte `base` of the file),
+    /// handing each committed group to `on_commit`; returns the bytes they took. A record
+    /// cut short at the end of `bytes` is left for the next block.
+    fn feed(
+        &mut self,
+        bytes: &[u8],
+        base: usize,
+        on_commit: &mut impl FnMut(Vec<Entry>) -> anyhow::Result<()>,
+    ) -> anyhow::Result<usize> {
+        let (p, l, mut off) = (self.p, self.l, 0usize);
+        while off < bytes.len() {
+            let rest = &bytes[off..];
+            let (at, index) = (base + off, self.index);
+            if rest.len() < 9 {
+                break;
+            }
+            if &rest[..4] != TAG {
+                bail!("{p}: record {index} at byte {at}: bad tag (corrupt file)");
+            }
+            let len = u32::from_le_bytes([rest[4], rest[5], rest[6], rest[7]]) as usize;
+            if len != l.payload_len() {
+                bail!("{p}: record {index} at byte {at}: payload of {len} bytes, the layout needs {}", l.payload_len());
+            }
+            if rest.len() < RECORD_OVERHEAD + len {
+                break;
+            }
+            let body = &rest[..9 + len];
+            let sum = u64::from_le_bytes(rest[9 + len..17 + len].try_into().unwrap_or_default());
+            if fnv1a(crate::FNV_OFFSET, body) != sum {
+                bail!("{p}: record {index} at byte {at}: checksum mismatch (corrupt file)");
+            }
+            self.pending.push(Entry::decode(&rest[9..9 + len], &l, self.side));
+            off += RECORD_OVERHEAD + len;
+            self.index += 1;
+            if rest[8] & COMMIT != 0 {
+                on_commit(std::mem::take(&mut self.pending))?;
+                self.committed = (base + off) as u64;
+            }
+        }
+        Ok(off)
+    }
+
+    /// The file length covered by the last commit, and what lay beyond it (`torn`: the
+    /// bytes of an incomplete last record).
+    fn finish(self, torn: usize) -> (u64, Recovery) {
+        (self.committed, Recovery { torn_bytes: torn, uncommitted: self.pending.len() })
+    }
+}
+
 /// Verifies the records in `bytes`, which start at byte `base` of the file, handing each
 /// committed group of entries to `on_commit`. Returns the file length covered by the last
 /// commit (`base` if none) and what lay beyond it.
@@ -265,44 +354,9 @@ fn scan_records(
     side: Side,
     mut on_commit: impl FnMut(Vec<Entry>) -> anyhow::Result<()>,
 ) -> anyhow::Result<(u64, Recovery)> {
-    let mut committed = base as u64;
-    let mut recovery = Recovery::default();
-    let mut off = 0usize;
-    let mut pending = Vec::new();
-    let mut index = 0usize;
-    while off < bytes.len() {
-        let rest = &bytes[off..];
-        let at = base + off;
-        if rest.len() < 9 {
-            recovery.torn_bytes = rest.len();
-            break;
-        }
-        if &rest[..4] != TAG {
-            bail!("{p}: record {index} at byte {at}: bad tag (corrupt file)");
-        }
-        let len = u32::from_le_bytes([rest[4], rest[5], rest[6], rest[7]]) as usize;
-        if len != l.payload_len() {
-            bail!("{p}: record {index} at byte {at}: payload of {len} bytes, the layout needs {}", l.payload_len());
-        }
-        if rest.len() < RECORD_OVERHEAD + len {
-            recovery.torn_bytes = rest.len();
-            break;
-        }
-        let body = &rest[..9 + len];
-        let sum = u64::from_le_bytes(rest[9 + len..17 + len].try_into().unwrap_or_default());
-        if fnv1a(crate::FNV_OFFSET, body) != sum {
-            bail!("{p}: record {index} at byte {at}: checksum mismatch (corrupt file)");
-        }
-        pending.push(Entry::decode(&rest[9..9 + len], l, side));
-        off += RECORD_OVERHEAD + len;
-        index += 1;
-        if rest[8] & COMMIT != 0 {
-            on_commit(std::mem::take(&mut pending))?;
-            committed = (base + off) as u64;
-        }
-    }
-    recovery.uncommitted = pending.len();
-    Ok((committed, recovery))
+    let mut rs = RecordScan::new(p, *l, side, base as u64);
+    let used = rs.feed(bytes, base, &mut on_commit)?;
+    Ok(rs.finish(bytes.len() - used))
 }
 
 fn warn_recovery(p: &str, r: &Recovery, entries: usize) {
@@ -321,18 +375,28 @@ fn scan(
     side: Side,
     mut on_commit: impl FnMut(&BankHeader, Vec<Entry>) -> anyhow::Result<()>,
 ) -> anyhow::Result<Scan> {
-    let mut bytes = Vec::new();
-    std::fs::File::open(path)
-        .and_then(|mut f| f.read_to_end(&mut bytes))
-        .with_context(|| format!("reading bank {}", path.display()))?;
     let p = path.display().to_string();
-    let (header, hl) = parse_header(&p, &bytes)?;
+    let mut f = std::fs::File::open(path).with_context(|| format!("reading bank {p}"))?;
+    let (header, hl) = read_header_from(&p, &mut f)?;
     let l = header.layout;
-    let mut entries = 0usize;
-    let (committed_len, recovery) = scan_records(&p, &bytes[hl..], hl, &l, side, |group| {
-        entries += group.len();
-        on_commit(&header, group)
-    })?;
+    // Blocks of 8 MB (at least one record), the unread part of a record carried over.
+    let block = (8usize << 20).max(l.payload_len() + RECORD_OVERHEAD) as u64;
+    let mut buf = Vec::new();
+    let (mut base, mut entries) = (hl, 0usize);
+    let mut rs = RecordScan::new(&p, l, side, hl as u64);
+    loop {
+        let n = (&mut f).take(block).read_to_end(&mut buf).with_context(|| format!("reading bank {p}"))?;
+        let used = rs.feed(&buf, base, &mut |group| {
+            entries += group.len();
+            on_commit(&header, group)
+        })?;
+        buf.drain(..used);
+        base += used;
+        if n == 0 {
+            break;
+        }
+    }
+    let (committed_len, recovery) = rs.finish(buf.len());
     warn_recovery(&p, &recovery, entries);
     Ok(Scan { header, committed_len, recovery })
 }

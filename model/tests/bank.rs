@@ -7,7 +7,7 @@
 use std::io::{BufRead, BufReader};
 use std::path::Path;
 use std::process::{Command, Stdio};
-use unimpa_model::bank::{Bank, BankLayout, Direction, Entry, Side};
+use unimpa_model::bank::{read_header, Bank, BankLayout, Direction, Entry, Side};
 use unimpa_model::retrieval::{Mode, Window};
 use unimpa_model::Rng;
 
@@ -110,10 +110,20 @@ fn corrupt_or_foreign_files_are_refused_with_a_reason() {
     let mut b = Bank::create(&p, layout(), "e", &views()).unwrap();
     b.append(episode(1, 3)).unwrap();
     let good = std::fs::read(&p).unwrap();
+    // Each refusal is the same through the header-only read (which ignores the records).
     let try_bytes = |bytes: &[u8]| {
         let q = d.path().join("x.umb");
         std::fs::write(&q, bytes).unwrap();
-        Bank::open(&q).map(|b| b.len()).map_err(|e| e.to_string())
+        let full = Bank::open(&q).map(|b| b.len()).map_err(|e| e.to_string());
+        let head = read_header(&q).map_err(|e| e.to_string());
+        match (&full, &head) {
+            (Ok(_), h) => assert_eq!(h.as_ref().unwrap(), &b.header),
+            (Err(e), Err(h)) if e.contains("header") || e.contains("bank") && !e.contains("record") => {
+                assert_eq!(h, e)
+            }
+            (Err(_), h) => assert_eq!(h.as_ref().unwrap(), &b.header, "a record's fault is not the header's"),
+        }
+        full
     };
     // A byte flipped inside the second record's values.
     let rec = layout().payload_len() + 17;

@@ -16,13 +16,22 @@
 //! dropped. The `action-prior` re-opens the bank when a new episode starts
 //! and the file has grown, so later episodes retrieve the new entries.
 //!
+//! The encoding and the appends run on the node's own thread, in rollout
+//! order, so the event loop keeps draining its inputs meanwhile (dora's
+//! backpressure queues drop their oldest messages past a hard cap of 160).
+//! The configuration is checked before the first input (the bank's header
+//! against the memory run); the V-JEPA weights and the verification of every
+//! bank record load on that thread. A `done` that overtakes its rollout's
+//! last frames (dora delivers inputs round-robin across ports) waits for them.
+//!
 //! With `GROW=0` (the default) the node loads nothing and drops its inputs.
 
 use anyhow::{bail, Context};
 use candle_core::Device;
 use memory_trainer::{LoadedMemory, OnlineWriter};
 use std::collections::BTreeMap;
-use unimpa_model::bank::BankAppender;
+use std::sync::mpsc;
+use unimpa_model::bank::{read_header, BankAppender, BankHeader};
 use unimpa_model::pixel::patchify;
 use unimpa_model::preprocess::rgb8_to_pixels;
 use unimpa_msg::meta::{episode_step, get_int, get_str};
@@ -136,18 +145,135 @@ impl MemoryWriter {
     }
 }
 
+/// A finished successful rollout on its way to the worker: the views of every step
+/// (width, height, rgb8) and the executed actions.
+struct Rollout {
+    episode: i64,
+    frames: Vec<Vec<(usize, usize, Vec<u8>)>>,
+    actions: Vec<Vec<f32>>,
+}
+
+enum Job {
+    Write(Rollout),
+    /// Answered once every job before it is done.
+    Sync(mpsc::Sender<()>),
+}
+
+/// The thread that loads the encoders, opens the bank and writes the rollouts, in order.
+/// The node's event loop only buffers frames and hands rollouts over, so its input
+/// queues keep draining while a rollout is encoded (dora's backpressure queues drop
+/// their oldest messages past a hard cap: a writer that encoded on its event loop lost
+/// the frames of the rollouts that ran meanwhile, in the 500-episode soak).
+struct Worker {
+    jobs: Option<mpsc::Sender<Job>>,
+    errors: mpsc::Receiver<anyhow::Error>,
+    handle: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Worker {
+    fn spawn(load: impl FnOnce() -> anyhow::Result<MemoryWriter> + Send + 'static) -> anyhow::Result<Self> {
+        let (jobs, rx) = mpsc::channel::<Job>();
+        let (err_tx, errors) = mpsc::channel();
+        let handle = std::thread::Builder::new().name("memory-writer".into()).spawn(move || {
+            let t0 = std::time::Instant::now();
+            let mut w = match load() {
+                Ok(w) => {
+                    tracing::info!(
+                        secs = t0.elapsed().as_secs_f64(),
+                        bank_entries = w.bank.len(),
+                        "encoders loaded, bank opened"
+                    );
+                    Some(w)
+                }
+                Err(e) => {
+                    let _ = err_tx.send(e.context("the memory writer failed to load; no rollout will be appended"));
+                    None
+                }
+            };
+            for job in rx {
+                match (job, w.as_mut()) {
+                    (Job::Sync(ack), _) => {
+                        let _ = ack.send(());
+                    }
+                    (Job::Write(r), Some(w)) => {
+                        if let Err(e) = w.append(&r) {
+                            let _ = err_tx.send(e);
+                        }
+                    }
+                    (Job::Write(r), None) => {
+                        tracing::warn!(episode = r.episode, "rollout not added: the memory writer failed to load");
+                    }
+                }
+            }
+        })?;
+        Ok(Self { jobs: Some(jobs), errors, handle: Some(handle) })
+    }
+
+    fn send(&self, job: Job) -> anyhow::Result<()> {
+        self.jobs.as_ref().and_then(|j| j.send(job).ok()).context("the memory writer's thread has stopped")
+    }
+
+    /// The errors the thread reported since the last call, as one.
+    fn take_errors(&self) -> anyhow::Result<()> {
+        let errs: Vec<String> = self.errors.try_iter().map(|e| format!("{e:#}")).collect();
+        if errs.is_empty() {
+            Ok(())
+        } else {
+            bail!("{}", errs.join("; "))
+        }
+    }
+
+    /// Waits until every rollout handed over so far is written; returns their errors.
+    fn sync(&self) -> anyhow::Result<()> {
+        let (ack, done) = mpsc::channel();
+        self.send(Job::Sync(ack))?;
+        done.recv().context("the memory writer's thread has stopped")?;
+        self.take_errors()
+    }
+
+    /// Lets the thread finish the rollouts handed over, then joins it.
+    fn finish(&mut self) -> anyhow::Result<()> {
+        drop(self.jobs.take());
+        if let Some(h) = self.handle.take() {
+            h.join().map_err(|_| anyhow::anyhow!("the memory writer's thread panicked"))?;
+        }
+        self.take_errors()
+    }
+}
+
+impl MemoryWriter {
+    fn append(&mut self, r: &Rollout) -> anyhow::Result<()> {
+        let frames: Vec<Vec<(usize, usize, &[u8])>> =
+            r.frames.iter().map(|views| views.iter().map(|(w, h, rgb)| (*w, *h, rgb.as_slice())).collect()).collect();
+        let t0 = std::time::Instant::now();
+        let id = self.offset + r.episode as u64;
+        let n = self.write_rollout(id, &frames, &r.actions).with_context(|| format!("episode {}", r.episode))?;
+        tracing::info!(
+            episode = r.episode,
+            bank_episode = id,
+            entries = n,
+            bank_entries = self.bank.len(),
+            secs = t0.elapsed().as_secs_f64(),
+            "successful rollout appended to the memory bank"
+        );
+        Ok(())
+    }
+}
+
 pub struct MemoryWriterNode {
     /// None with GROW=0.
-    pub writer: Option<MemoryWriter>,
+    worker: Option<Worker>,
     views: usize,
     episode: Option<i64>,
     steps: BTreeMap<i64, Step>,
-    /// A successful rollout whose `done` arrived before some of its frames: the sim's
-    /// episode events travel on their own input queue, and under backpressure (the
-    /// writer busy encoding the rollout before) the camera and action queues can lag
-    /// behind it. Written as soon as its `steps` executed steps are all buffered, or
-    /// with its complete prefix when the next rollout ends or the node stops.
+    /// A successful rollout whose `done` arrived before some of its frames: dora delivers
+    /// the inputs round-robin across ports, so with frames queued the sim's `done` (its
+    /// own input) can come first. Written as soon as its `steps` executed steps are all
+    /// buffered, or with its complete prefix when the next rollout ends or the node stops.
     pending: Option<Pending>,
+    /// The last episode whose `done` came: a frame of it (or of an earlier one) arriving
+    /// later, when it is not pending, is dropped instead of displacing the running episode.
+    last_done: Option<i64>,
 }
 
 struct Pending {
@@ -167,6 +293,17 @@ fn complete_prefix(steps: &BTreeMap<i64, Step>) -> usize {
 }
 
 impl MemoryWriterNode {
+    /// True with GROW=1.
+    pub fn is_growing(&self) -> bool {
+        self.worker.is_some()
+    }
+
+    /// Waits until every rollout handed to the writer's thread so far is in the bank file;
+    /// returns the errors of those writes (also reported by the next input otherwise).
+    pub fn sync(&mut self) -> anyhow::Result<()> {
+        self.worker.as_ref().map_or(Ok(()), Worker::sync)
+    }
+
     /// Makes `e` the buffered episode; another episode's steps are dropped, `e`'s own kept.
     fn enter_episode(&mut self, e: i64) {
         if self.episode != Some(e) {
@@ -181,11 +318,14 @@ impl MemoryWriterNode {
         if self.pending.as_ref().is_some_and(|p| p.episode == e) {
             return self.pending.as_mut().map(|p| p.buffer.entry(t).or_insert_with(new));
         }
+        if self.last_done.is_some_and(|d| e <= d) {
+            return None;
+        }
         self.enter_episode(e);
         Some(self.steps.entry(t).or_insert_with(new))
     }
 
-    /// After an input for episode `e`: writes the pending rollout once it is complete.
+    /// After an input for episode `e`: hands the pending rollout over once it is complete.
     fn settle(&mut self, e: i64) -> anyhow::Result<()> {
         match &self.pending {
             Some(p) if p.episode == e && complete_prefix(&p.buffer) >= p.steps => self.flush_pending(),
@@ -193,7 +333,7 @@ impl MemoryWriterNode {
         }
     }
 
-    /// Writes the pending rollout with what of it has arrived.
+    /// Hands the pending rollout over with what of it has arrived.
     fn flush_pending(&mut self) -> anyhow::Result<()> {
         match self.pending.take() {
             Some(p) => self.write(p.episode, p.buffer, Some(p.steps)),
@@ -209,14 +349,13 @@ impl MemoryWriterNode {
             }
         }
         let steps = std::mem::take(&mut self.steps);
-        if self.writer.is_none() {
-            return Ok(());
-        }
-        if self.episode != Some(e) || !success {
+        let current = self.episode == Some(e);
+        self.last_done = Some(self.last_done.map_or(e, |d| d.max(e)));
+        self.episode = None;
+        if !current || !success {
             tracing::info!(episode = e, success, "rollout not added to the memory");
             return Ok(());
         }
-        self.episode = None;
         if let Some(n) = executed.filter(|&n| complete_prefix(&steps) < n) {
             tracing::debug!(episode = e, executed = n, buffered = steps.len(), "done before the last frames; waiting for them");
             self.pending = Some(Pending { episode: e, steps: n, buffer: steps });
@@ -225,41 +364,25 @@ impl MemoryWriterNode {
         self.write(e, steps, executed)
     }
 
-    /// Appends the complete prefix of a successful rollout (`executed`: the steps the sim
-    /// says it ran, when known).
+    /// Hands the complete prefix of a successful rollout to the writer's thread
+    /// (`executed`: the steps the sim says it ran, when known).
     fn write(&mut self, e: i64, steps: BTreeMap<i64, Step>, executed: Option<usize>) -> anyhow::Result<()> {
-        let Some(w) = self.writer.as_mut() else { return Ok(()) };
+        let Some(w) = self.worker.as_ref() else { return Ok(()) };
         let kept = complete_prefix(&steps).min(executed.unwrap_or(usize::MAX));
-        let mut frames = Vec::with_capacity(kept);
-        let mut actions = Vec::with_capacity(kept);
-        for s in steps.values().take(kept) {
-            frames.push(s.images.iter().flatten().map(|(w, h, rgb)| (*w, *h, rgb.as_slice())).collect::<Vec<_>>());
-            actions.push(s.action.clone().unwrap_or_default());
-        }
         let expected = executed.unwrap_or(steps.len());
+        let buffered = steps.len();
         if kept < expected {
-            tracing::warn!(
-                episode = e,
-                kept,
-                buffered = steps.len(),
-                executed,
-                "rollout has gaps; only its complete prefix is added"
-            );
+            tracing::warn!(episode = e, kept, buffered, executed, "rollout has gaps; only its complete prefix is added");
         }
-        if frames.is_empty() {
+        if kept == 0 {
             bail!("episode {e}: success, but no complete step was buffered (are image and action ports connected?)");
         }
-        let t0 = std::time::Instant::now();
-        let n = w.write_rollout(w.offset + e as u64, &frames, &actions)?;
-        tracing::info!(
-            episode = e,
-            bank_episode = w.offset + e as u64,
-            entries = n,
-            bank_entries = w.bank.len(),
-            secs = t0.elapsed().as_secs_f64(),
-            "successful rollout appended to the memory bank"
-        );
-        Ok(())
+        let (mut frames, mut actions) = (Vec::with_capacity(kept), Vec::with_capacity(kept));
+        for s in steps.into_values().take(kept) {
+            frames.push(s.images.into_iter().flatten().collect());
+            actions.push(s.action.unwrap_or_default());
+        }
+        w.send(Job::Write(Rollout { episode: e, frames, actions }))
     }
 }
 
@@ -282,9 +405,12 @@ impl Operator for MemoryWriterNode {
         .input("episode", PortSpec::text().describe("sim episode events: done (metadata success) ends a rollout"))
     }
 
+    /// Checks the configuration at once (the memory run, the bank's header against it, the
+    /// action size); the slow part (the V-JEPA weights, verifying every bank record) runs
+    /// on the writer's thread while the node already buffers the first rollouts.
     fn from_env(env: &dyn Fn(&str) -> Option<String>, b: &Bindings) -> anyhow::Result<Self> {
         let grow: u8 = env_parse(env, "GROW", 0, "0 (off) or 1 (append successful rollouts)")?;
-        let mut me = Self { writer: None, views: 0, episode: None, steps: BTreeMap::new(), pending: None };
+        let mut me = Self { worker: None, views: 0, episode: None, steps: BTreeMap::new(), pending: None, last_done: None };
         match grow {
             0 => {
                 tracing::info!("online memory growth off (GROW=0): inputs are dropped");
@@ -297,22 +423,27 @@ impl Operator for MemoryWriterNode {
         let bank = env_path(env, "BANK", "the bank file to grow (`unimpa memory bank --out`)")?;
         let vjepa = env_path(env, "VJEPA", "the V-JEPA model of the memory's feature cache")?;
         let mem = LoadedMemory::load(&run, &Device::Cpu).with_context(|| format!("env MEMORY={}", run.display()))?;
-        let enc = vjepa_encoder::FrozenEncoder::load(&vjepa, env("VJEPA_CONFIG").as_deref(), mem.cfg.feature_tokens)
-            .with_context(|| format!("env VJEPA={}", vjepa.display()))?;
-        let bank = BankAppender::open(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
         let offset: u64 = env_parse(env, "EPISODE_OFFSET", 1_000_000, "a non-negative integer")?;
         if mem.cfg.action_dim != b["D"] {
             bail!("env ACTION_DIM = {}: the memory has action_dim {}", b["D"], mem.cfg.action_dim);
         }
+        let header = read_header(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
+        check_bank(&bank, &header, &mem)?;
         me.views = mem.cfg.views;
-        me.writer = Some(MemoryWriter::new(mem, enc, bank, offset)?);
+        let vjepa_config = env("VJEPA_CONFIG");
+        me.worker = Some(Worker::spawn(move || {
+            let enc = vjepa_encoder::FrozenEncoder::load(&vjepa, vjepa_config.as_deref(), mem.cfg.feature_tokens)
+                .with_context(|| format!("env VJEPA={}", vjepa.display()))?;
+            let bank = BankAppender::open(&bank).with_context(|| format!("env BANK={}", bank.display()))?;
+            MemoryWriter::new(mem, enc, bank, offset)
+        })?);
         Ok(me)
     }
 
     fn on_input(&mut self, input: Input<'_>, _out: &mut Outputs) -> anyhow::Result<()> {
-        if self.writer.is_none() {
-            return Ok(());
-        }
+        let Some(w) = self.worker.as_ref() else { return Ok(()) };
+        // What the writer's thread reported since the last input (a refused rollout).
+        w.take_errors()?;
         let p = input.params;
         let ids = |port: &str| episode_step(p, port);
         match (input.port, &input.payload) {
@@ -327,7 +458,9 @@ impl Operator for MemoryWriterNode {
                     // The reset travels on its own input queue and may arrive after the
                     // episode's first frames: those stay buffered.
                     Some("reset") => {
-                        self.enter_episode(e);
+                        if self.last_done.is_none_or(|d| e > d) {
+                            self.enter_episode(e);
+                        }
                         Ok(())
                     }
                     _ => Ok(()),
@@ -350,9 +483,8 @@ impl Operator for MemoryWriterNode {
                     return Ok(());
                 }
                 let (e, s) = ids(port)?;
-                let rgb = img.rgb().to_vec();
                 if let Some(slot) = self.slot(e, s) {
-                    slot.images[v] = Some((img.width, img.height, rgb));
+                    slot.images[v] = Some((img.width, img.height, img.rgb().to_vec()));
                 }
                 self.settle(e)
             }
@@ -360,8 +492,27 @@ impl Operator for MemoryWriterNode {
         }
     }
 
-    /// A rollout still waiting for late frames is written with what arrived.
+    /// A rollout still waiting for late frames is handed over with what arrived, and the
+    /// node waits for the writer's thread to append what it was given.
     fn on_stop(&mut self, _out: &mut Outputs) -> anyhow::Result<()> {
-        self.flush_pending()
+        let flushed = self.flush_pending();
+        let finished = self.worker.as_mut().map_or(Ok(()), Worker::finish);
+        flushed.and(finished)
     }
+}
+
+/// The checks [`MemoryWriter::new`] makes on the bank, from its header alone.
+fn check_bank(path: &std::path::Path, h: &BankHeader, mem: &LoadedMemory) -> anyhow::Result<()> {
+    if h.encoders != mem.id {
+        bail!("bank {} was built by encoders {}, the memory run has {}", path.display(), h.encoders, mem.id);
+    }
+    if h.layout.views != mem.cfg.views {
+        bail!(
+            "bank {} has {} views, the memory {}: online growth needs the full bank (not a `memory deploy-bank` export)",
+            path.display(),
+            h.layout.views,
+            mem.cfg.views
+        );
+    }
+    Ok(())
 }

@@ -68,6 +68,11 @@ fn feed(
     }
 }
 
+/// Counters of dropped and failed inputs, summed.
+fn failures(d: &Dispatcher<memory_writer::MemoryWriterNode>) -> u64 {
+    d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>()
+}
+
 #[test]
 fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     let tmp = tempfile::tempdir().unwrap();
@@ -93,10 +98,12 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     let ep = held[0];
     // A failed rollout adds nothing.
     feed(&mut d, &ds, ep, 6, false, None, None);
+    d.op.sync().unwrap();
     assert_eq!(Bank::open(&grown).unwrap().len(), before);
     // A successful one adds one entry per frame, as bank episode 1000 + 7.
     feed(&mut d, &ds, ep, 7, true, None, None);
-    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 0);
+    d.op.sync().unwrap();
+    assert_eq!(failures(&d), 0);
     let after = Bank::open(&grown).unwrap();
     let n = ds.episodes[ep].to - ds.episodes[ep].from;
     assert_eq!(after.len(), before + n);
@@ -113,9 +120,16 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
         assert!(close(&o.key_a, &g.key_a) && close(&o.value_a, &g.value_a), "action entry t={} differs", o.t);
         assert!(close(&o.chunk, &g.chunk), "chunk t={} differs", o.t);
     }
-    // The same id again is refused (it would mix two rollouts in one episode).
+    // Within a run the sim never repeats an episode: frames and events of an episode that
+    // is done are stale, dropped. Another run on the same bank (a new process, the sim's
+    // episodes from 0 again) with the same ids is refused (it would mix two rollouts in one
+    // bank episode), reported by the next sync or input, and nothing is appended.
     feed(&mut d, &ds, ep, 7, true, None, None);
-    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
+    d.op.sync().unwrap();
+    let mut again = Dispatcher::<memory_writer::MemoryWriterNode>::new(&env).unwrap();
+    feed(&mut again, &ds, ep, 7, true, None, None);
+    let err = again.op.sync().unwrap_err().to_string();
+    assert!(err.contains("already has an episode with this id"), "{err}");
     assert_eq!(Bank::open(&grown).unwrap().len(), before + n);
     // A reader that loaded the bank before sees the growth when it reloads.
     let mut old = Bank::open(&t.bank).unwrap();
@@ -127,7 +141,8 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     // input queue): the frames already buffered for that episode are kept. (Found by the
     // 500-episode soak: 81 of 196 successful rollouts were lost this way.)
     feed(&mut d, &ds, ep, 8, true, Some(2), None);
-    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
+    d.op.sync().unwrap();
+    assert_eq!(failures(&d), 0);
     let grown_again = Bank::open(&grown).unwrap();
     assert_eq!(grown_again.len(), before + 2 * n);
     let late: Vec<_> = grown_again.entries.iter().filter(|e| e.episode == 1008).collect();
@@ -138,12 +153,14 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     // (Found by the second 500-episode soak: one rollout of 450, kept=0 buffered=1.)
     let late_at = n as i64 - 3;
     feed(&mut d, &ds, ep, 9, true, None, Some(late_at));
-    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
+    d.op.sync().unwrap();
+    assert_eq!(failures(&d), 0);
     let b = Bank::open(&grown).unwrap();
     let overtaken: Vec<u32> = b.entries.iter().filter(|e| e.episode == 1009).map(|e| e.t).collect();
     assert_eq!(overtaken, (0..n as u32).collect::<Vec<_>>());
     // Overtaking from the first frame: the whole rollout once its frames come.
     feed(&mut d, &ds, ep, 10, true, None, Some(0));
+    d.op.sync().unwrap();
     let b = Bank::open(&grown).unwrap();
     assert_eq!(b.entries.iter().filter(|e| e.episode == 1010).count(), n);
     // A `done` whose frames never come (a sim that says it ran 2 steps, none sent): the
@@ -158,18 +175,19 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     lost.insert("steps".into(), Parameter::Integer(2));
     assert!(d.handle("episode", unimpa_msg::tensor::encode_text(&["done"]), &lost).is_empty());
     feed(&mut d, &ds, ep, 13, true, None, None);
+    d.op.sync().unwrap();
     let b = Bank::open(&grown).unwrap();
     assert_eq!(b.entries.iter().filter(|e| e.episode == 1012).count(), 0);
     assert_eq!(b.entries.iter().filter(|e| e.episode == 1013).count(), n);
     assert_eq!(b.len(), before + 5 * n);
-    assert_eq!(d.counters.failed.values().sum::<u64>() + d.counters.rejected.values().sum::<u64>(), 1);
+    assert_eq!(failures(&d), 0);
 }
 
 #[test]
 fn grow_off_loads_nothing_and_drops_inputs() {
     let env = |k: &str| (k == "GROW").then(|| "0".to_string());
     let mut d = Dispatcher::<memory_writer::MemoryWriterNode>::new(&env).unwrap();
-    assert!(d.op.writer.is_none());
+    assert!(!d.op.is_growing());
     assert!(d
         .handle(
             "action",
