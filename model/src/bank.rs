@@ -208,8 +208,8 @@ pub enum Side {
     /// Everything: both directions' keys and values (training, the visual memory).
     Full,
     /// The action side only (action key and value, the chunk): what the action prior
-    /// reads. The visual keys and values, more than 99% of a full bank's bytes, are
-    /// verified on load but not kept ([`Bank::open_action_side`]).
+    /// reads. The visual keys and values, most of a full bank's bytes (92% of an
+    /// entry at the small preset), are verified on load but not kept ([`Bank::open_action_side`]).
     Action,
 }
 
@@ -583,7 +583,7 @@ impl Bank {
     /// record is verified as by [`Bank::open`], but the entries keep no visual keys or
     /// values and there is no visual index. Online memory growth appends full entries to
     /// the full bank file; a prior holding it this way costs the action side of the
-    /// entries (about 1% of the file), not twice the file. [`Bank::reload_if_grown`]
+    /// entries (8% of the file at the small preset), not twice the file. [`Bank::reload_if_grown`]
     /// keeps the same side; [`Bank::append`] is refused.
     pub fn open_action_side(path: &Path) -> anyhow::Result<Self> {
         Self::open_side(path, Side::Action)
