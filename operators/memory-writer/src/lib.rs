@@ -62,9 +62,7 @@ pub struct MemoryWriter {
 
 impl MemoryWriter {
     pub fn new(mem: LoadedMemory, enc: vjepa_encoder::FrozenEncoder, bank: BankAppender, offset: u64) -> anyhow::Result<Self> {
-        if bank.header.encoders != mem.id {
-            bail!("bank {} was built by encoders {}, the memory run has {}", bank.path.display(), bank.header.encoders, mem.id);
-        }
+        check_bank(&bank.path, &bank.header, &mem)?;
         let c = &mem.cfg;
         if (enc.tokens, enc.feature_dim()) != (c.feature_tokens, c.feature_dim) {
             bail!(
@@ -73,14 +71,6 @@ impl MemoryWriter {
                 enc.feature_dim(),
                 c.feature_tokens,
                 c.feature_dim
-            );
-        }
-        if bank.header.layout.views != c.views {
-            bail!(
-                "bank {} has {} views, the memory {}: online growth needs the full bank (not a `memory deploy-bank` export)",
-                bank.path.display(),
-                bank.header.layout.views,
-                c.views
             );
         }
         if c.views > VIEW_PORTS.len() {
@@ -501,7 +491,8 @@ impl Operator for MemoryWriterNode {
     }
 }
 
-/// The checks [`MemoryWriter::new`] makes on the bank, from its header alone.
+/// The bank's header against the memory run: its encoders and its views (online growth
+/// needs the full bank). Checked before the slow open, and again by [`MemoryWriter::new`].
 fn check_bank(path: &std::path::Path, h: &BankHeader, mem: &LoadedMemory) -> anyhow::Result<()> {
     if h.encoders != mem.id {
         bail!("bank {} was built by encoders {}, the memory run has {}", path.display(), h.encoders, mem.id);
