@@ -1,6 +1,7 @@
 //! `unimpa data merge A B --out C`: every episode of A then of B, frame for frame (the
 //! same state, action and PNG bytes), statistics over all of them, the sources recorded;
-//! an existing `--out` and sources with other features are refused.
+//! an existing `--out` and sources with other features are refused. `unimpa data subset`
+//! keeps the first episodes of each task.
 
 use std::path::Path;
 use std::process::Command;
@@ -112,4 +113,67 @@ fn merge_carries_the_feature_caches_over() {
         let diff = f2.frame(i).unwrap().iter().zip(fc.frame(j).unwrap()).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
         assert!(diff < 1e-5, "frame {i}: {diff}");
     }
+}
+
+/// `unimpa data subset SRC --episodes-per-task N --out DST`: the first N episodes of each
+/// task in dataset order (the sampler's `data.episodes_per_task` choice), frame for frame,
+/// with statistics over those frames only, and the source indices in `subset_of.json`.
+#[test]
+fn subset_keeps_the_first_episodes_of_each_task_with_their_own_statistics() {
+    use unimpa_datasets::{DatasetWriter, Feature, Frame, FrameValue};
+    let d = tempfile::tempdir().unwrap();
+    let src = d.path().join("src");
+    let features =
+        vec![("observation.state".to_string(), Feature::vector(1, &["x"])), ("action".to_string(), Feature::vector(1, &["dx"]))];
+    // Tasks a, a, a, b, b, b, b; episode e's states are 10 e + t, so every frame is traceable.
+    let tasks = ["a", "a", "a", "b", "b", "b", "b"];
+    let mut w = DatasetWriter::create(&src, 10.0, Some("synthetic"), features).unwrap();
+    for (e, task) in tasks.iter().enumerate() {
+        for t in 0..3 + e % 2 {
+            let mut f = Frame::new();
+            f.insert("observation.state".into(), FrameValue::Floats(vec![(10 * e + t) as f32]));
+            f.insert("action".into(), FrameValue::Floats(vec![1.0]));
+            w.add_frame(&f, task).unwrap();
+        }
+        w.save_episode().unwrap();
+    }
+    w.finish().unwrap();
+    let ds = LeRobotDataset::open(&src).unwrap();
+    assert_eq!(ds.first_episodes_per_task(2), vec![0, 1, 3, 4]);
+    assert_eq!(ds.first_episodes_per_task(9), (0..7).collect::<Vec<_>>());
+
+    let run = |n: &str, out: &Path| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_unimpa"));
+        c.args(["data", "subset"]).arg(&src).args(["--episodes-per-task", n, "--out"]).arg(out).env("RUST_BACKTRACE", "0");
+        c.output().unwrap()
+    };
+    let dst = d.path().join("dst");
+    let out = run("2", &dst);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let sub = LeRobotDataset::open(&dst).unwrap();
+    let want = [0usize, 1, 3, 4];
+    assert_eq!(sub.episodes.len(), 4);
+    let mut states = Vec::new();
+    for (k, &e) in want.iter().enumerate() {
+        let (got, s) = (&sub.episodes[k], &ds.episodes[e]);
+        assert_eq!((got.episode_index, got.length, &got.tasks), (k, s.length, &s.tasks));
+        for t in 0..got.length {
+            assert_eq!(sub.row("observation.state", got.from + t), Some(&[(10 * e + t) as f32][..]), "episode {k} frame {t}");
+            states.push((10 * e + t) as f64);
+        }
+    }
+    // Statistics over the 14 kept frames, not the source's 25.
+    let mean = states.iter().sum::<f64>() / states.len() as f64;
+    let got = sub.stats["observation.state"].get("mean")[0];
+    assert!((got - mean).abs() < 1e-6, "mean {got} vs {mean}");
+    assert!((ds.stats["observation.state"].get("mean")[0] - mean).abs() > 1.0);
+    let of: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dst.join("subset_of.json")).unwrap()).unwrap();
+    assert_eq!(of["source_episode_index"], serde_json::json!([0, 1, 3, 4]));
+    assert_eq!(of["episodes_per_task"], 2);
+
+    // Refused: an existing --out and zero episodes.
+    let err = String::from_utf8_lossy(&run("2", &dst).stderr).to_string();
+    assert!(err.contains("exists"), "{err}");
+    let err = String::from_utf8_lossy(&run("0", &d.path().join("none")).stderr).to_string();
+    assert!(err.contains("at least 1"), "{err}");
 }

@@ -304,6 +304,42 @@ pub fn merge(inputs: &[PathBuf], out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `unimpa data subset SRC --episodes-per-task N --out DST`: the first N episodes of each task
+/// of SRC (the episodes a run with `data.episodes_per_task: N` trains on) as a dataset of its
+/// own, so that what is computed from a whole dataset (the normalisation statistics, UniMPA's
+/// memory bank and priors) sees only them. Writes `subset_of.json`: the source and, for each
+/// new episode, its index there.
+pub fn subset(src: &Path, episodes_per_task: usize, out: &Path) -> anyhow::Result<()> {
+    if out.exists() {
+        bail!("--out {}: exists; subset writes a new dataset (remove it or choose another path)", out.display());
+    }
+    if episodes_per_task == 0 {
+        bail!("--episodes-per-task 0: expected at least 1");
+    }
+    let ds = LeRobotDataset::open(src)?;
+    let kept = ds.first_episodes_per_task(episodes_per_task);
+    let order: Vec<_> = kept.iter().map(|&pos| (&ds, pos)).collect();
+    let info = unimpa_datasets::merge::write_episodes(out, &order, None)?;
+    let source_index: Vec<usize> = kept.iter().map(|&pos| ds.episodes[pos].episode_index).collect();
+    std::fs::write(
+        out.join("subset_of.json"),
+        serde_json::to_string_pretty(&serde_json::json!({
+            "dataset": src.display().to_string(),
+            "episodes_per_task": episodes_per_task,
+            "source_episode_index": source_index,
+        }))?,
+    )?;
+    println!(
+        "{}: {} episodes ({} per task at most), {} frames of {}",
+        out.display(),
+        info.total_episodes,
+        episodes_per_task,
+        info.total_frames,
+        src.display()
+    );
+    Ok(())
+}
+
 /// The scripted experts' success per task at generation (which episodes were dropped).
 fn print_generation(log: &Path) {
     let text = std::fs::read_to_string(log).unwrap_or_default();

@@ -553,6 +553,15 @@ enum DataCmd {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Write the first N episodes of each task of a dataset as a new dataset (what
+    /// `data.episodes_per_task: N` trains on, with its own statistics).
+    Subset {
+        dir: PathBuf,
+        #[arg(long)]
+        episodes_per_task: usize,
+        #[arg(long)]
+        out: PathBuf,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -726,6 +735,7 @@ fn main() -> anyhow::Result<()> {
             unimpa::bench_step::bench_step(&a)
         }
         Cmd::Data { cmd: DataCmd::Merge { inputs, out } } => data::merge(&inputs, &out),
+        Cmd::Data { cmd: DataCmd::Subset { dir, episodes_per_task, out } } => data::subset(&dir, episodes_per_task, &out),
         Cmd::Data { cmd: DataCmd::Info { dir, json } } => {
             let ds = unimpa_datasets::LeRobotDataset::open(&dir)?;
             if json {

@@ -335,6 +335,22 @@ impl LeRobotDataset {
         self.episode_index.len()
     }
 
+    /// Positions (into `episodes`) of the first `n` episodes of each task, in dataset order:
+    /// the episodes a run with `data.episodes_per_task: n` trains on, and those
+    /// `unimpa data subset --episodes-per-task n` writes. An episode counts for its first task.
+    pub fn first_episodes_per_task(&self, n: usize) -> Vec<usize> {
+        let mut per_task: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
+        let mut kept = Vec::new();
+        for (pos, e) in self.episodes.iter().enumerate() {
+            let seen = per_task.entry(e.tasks.first().map_or("", String::as_str)).or_default();
+            if *seen < n {
+                *seen += 1;
+                kept.push(pos);
+            }
+        }
+        kept
+    }
+
     /// Row `i` of a numeric feature.
     pub fn row(&self, feature: &str, i: usize) -> Option<&[f32]> {
         let (d, v) = self.numeric.get(feature)?;

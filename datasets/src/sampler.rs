@@ -135,17 +135,7 @@ impl<'a> BatchSampler<'a> {
             None => (0..ds.num_frames()).collect(),
             Some(0) => return Err(DatasetError::Frame("sampler: episodes_per_task must be >= 1".into())),
             Some(n) => {
-                let mut per_task: std::collections::HashMap<&str, usize> = std::collections::HashMap::new();
-                let mut order = Vec::new();
-                for e in &ds.episodes {
-                    let task = e.tasks.first().map_or("", String::as_str);
-                    let seen = per_task.entry(task).or_default();
-                    if *seen < n {
-                        *seen += 1;
-                        order.extend(e.from..e.to);
-                    }
-                }
-                order
+                ds.first_episodes_per_task(n).into_iter().flat_map(|pos| ds.episodes[pos].from..ds.episodes[pos].to).collect()
             }
         };
         let mut s = Self { ds, rng: SplitMix64(cfg.seed), cfg, views, action_dim, order, pos: 0, epoch: 0, frame_ep };
