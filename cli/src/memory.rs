@@ -54,7 +54,7 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
             std::hint::black_box(read());
         }
         let read_ms = t0.elapsed().as_secs_f64() * 1000.0 / reps as f64;
-        let gbs = (idx.keys().len() * 4) as f64 / (read_ms / 1000.0) / 1e9;
+        let gbs = (idx.keys().len() * dim * 4) as f64 / (read_ms / 1000.0) / 1e9;
         let c2f = report["coarse-to-fine (32)"]["ms_per_query"].as_f64().unwrap_or(f64::NAN);
         println!(
             "  {m:>9} {:>22} {read_ms:>12.3} {:>16}   ({gbs:.1} GB/s; single c2f query at {:.0}% of the read bound)",
@@ -94,7 +94,8 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
         if let Some(dir) = dump {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
             let dev = candle_core::Device::Cpu;
-            let keys = candle_core::Tensor::from_slice(idx.keys(), (m, dim), &dev)?;
+            let rows: Vec<f32> = (0..m).flat_map(|i| idx.keys().row(i).iter().copied()).collect();
+            let keys = candle_core::Tensor::from_vec(rows, (m, dim), &dev)?;
             let q = candle_core::Tensor::from_vec(qs.concat(), (queries, dim), &dev)?;
             let t = candle_core::Tensor::from_vec(top1, queries, &dev)?;
             unimpa_model::train::save_safetensors(

@@ -17,7 +17,7 @@
 //! refused with the offset and the reason.
 
 use crate::fnv1a;
-use crate::retrieval::{KeyIndex, Mode};
+use crate::retrieval::{KeyIndex, Mode, Rows};
 use anyhow::{bail, Context};
 use serde::{Deserialize, Serialize};
 use std::io::{Read, Seek, SeekFrom, Write};
@@ -88,7 +88,9 @@ pub struct BankHeader {
     pub views: Vec<String>,
 }
 
-/// One memory entry M_{e,t}.
+/// One memory entry M_{e,t}. In a bank loaded with [`Bank::open_action_side`] an entry
+/// keeps only its episode, `t` and chunk: its action key is in the index and its value
+/// `u_a` in the bank's value store ([`Bank::value`]), and its visual side is not held.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Entry {
     pub episode: u64,
@@ -185,8 +187,10 @@ pub struct Bank {
     pub recovery: Recovery,
     visual: Vec<KeyIndex>,
     action: KeyIndex,
-    values_a: Vec<f32>,
-    values_v: Vec<Vec<f32>>,
+    /// `u_a` of every entry, `[len, M d_m]`.
+    values_a: Rows,
+    /// `u_v` of every entry, one store per view, `[len, T_v d_m]`.
+    values_v: Vec<Rows>,
     /// What is kept of each entry (a bank loaded with `Side::Action` has no visual index).
     side: Side,
     /// File length covered by acknowledged entries.
@@ -207,8 +211,8 @@ pub enum Direction {
 pub enum Side {
     /// Everything: both directions' keys and values (training, the visual memory).
     Full,
-    /// The action side only (action key and value, the chunk): what the action prior
-    /// reads. The visual keys and values, most of a full bank's bytes (92% of an
+    /// The action side only (the action key in the index, the value u_a in the value
+    /// store, the chunk in the entry, each held once): what the action prior reads. The visual keys and values, most of a full bank's bytes (92% of an
     /// entry at the small preset), are verified on load but not kept ([`Bank::open_action_side`]).
     Action,
 }
@@ -566,8 +570,8 @@ impl Bank {
             recovery: Recovery::default(),
             visual: (0..views).map(|_| KeyIndex::new(l.d_m)).collect(),
             action: KeyIndex::new(l.d_m),
-            values_a: Vec::new(),
-            values_v: vec![Vec::new(); views],
+            values_a: Rows::new(l.value_a_len()),
+            values_v: (0..views).map(|_| Rows::new(l.value_v_len())).collect(),
             side,
             header,
             committed_len,
@@ -581,10 +585,12 @@ impl Bank {
 
     /// Loads the action side of a bank (what the action prior retrieves from): every
     /// record is verified as by [`Bank::open`], but the entries keep no visual keys or
-    /// values and there is no visual index. Online memory growth appends full entries to
-    /// the full bank file; a prior holding it this way costs the action side of the
-    /// entries (8% of the file at the small preset), not twice the file. [`Bank::reload_if_grown`]
-    /// keeps the same side; [`Bank::append`] is refused.
+    /// values and there is no visual index, and the action key and value are held once
+    /// (in the index and the value store; the entry keeps the chunk). Online memory growth
+    /// appends full entries to the full bank file; a prior holding it this way costs the
+    /// action side of each entry once (8% of the file at the small preset), not twice the
+    /// file. [`Bank::reload_if_grown`] keeps the same side; [`Bank::append`] and
+    /// [`Bank::export_action_side`] are refused.
     pub fn open_action_side(path: &Path) -> anyhow::Result<Self> {
         Self::open_side(path, Side::Action)
     }
@@ -626,21 +632,27 @@ impl Bank {
             })
             .sum::<usize>()
             + std::mem::size_of::<Entry>() * (self.entries.capacity() - self.entries.len());
-        let values = f * (self.values_a.capacity() + self.values_v.iter().map(Vec::capacity).sum::<usize>());
+        let values = self.values_a.held_bytes() + self.values_v.iter().map(Rows::held_bytes).sum::<usize>();
         let keys = self.action.held_bytes() + self.visual.iter().map(KeyIndex::held_bytes).sum::<usize>();
         entries + values + keys
     }
 
-    fn index(&mut self, e: Entry) -> anyhow::Result<()> {
+    fn index(&mut self, mut e: Entry) -> anyhow::Result<()> {
         let l = self.header.layout;
         for v in 0..self.visual.len() {
             self.visual[v]
                 .push_entries(e.episode, &e.keys_v[v * l.d_m..(v + 1) * l.d_m])
                 .map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))?;
-            self.values_v[v].extend_from_slice(&e.values_v[v * l.value_v_len()..(v + 1) * l.value_v_len()]);
+            self.values_v[v].push(&e.values_v[v * l.value_v_len()..(v + 1) * l.value_v_len()]);
         }
         self.action.push_entries(e.episode, &e.key_a).map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))?;
-        self.values_a.extend_from_slice(&e.value_a);
+        self.values_a.push(&e.value_a);
+        if self.side == Side::Action {
+            // The index holds the action key (normalised) and the value store u_a: the
+            // action prior reads those and the entry's chunk, so the entry keeps only that.
+            e.key_a = Vec::new();
+            e.value_a = Vec::new();
+        }
         self.entries.push(e);
         Ok(())
     }
@@ -683,6 +695,12 @@ impl Bank {
     /// head's memory). The action prior (biased flow, nn-copy) works on it
     /// unchanged; online growth needs the full bank.
     pub fn export_action_side(&self, path: &Path) -> anyhow::Result<Bank> {
+        if self.side != Side::Full {
+            bail!(
+                "bank {}: loaded with its action side only (Bank::open_action_side); export from Bank::open",
+                self.path.display()
+            );
+        }
         let layout = BankLayout { views: 0, ..self.header.layout };
         let mut out = Bank::create(path, layout, &self.header.encoders, &[])?;
         for ep in self.entries.chunk_by(|a, b| a.episode == b.episode) {
@@ -763,10 +781,18 @@ impl Bank {
 
     /// `sum_j w_j u_j` over the values of direction `dir`.
     pub fn pool(&self, dir: Direction, weights: &[(usize, f32)]) -> Vec<f32> {
-        let l = self.header.layout;
         match dir {
-            Direction::Visual(v) => KeyIndex::pool_values(weights, &self.values_v[v], l.value_v_len()),
-            Direction::Action => KeyIndex::pool_values(weights, &self.values_a, l.value_a_len()),
+            Direction::Visual(v) => self.values_v[v].pool(weights),
+            Direction::Action => self.values_a.pool(weights),
+        }
+    }
+
+    /// Entry `i`'s value in direction `dir` (`u_v` of view `v` or `u_a`); on an
+    /// action-side bank this is where `u_a` is (its entries keep only the chunk).
+    pub fn value(&self, dir: Direction, i: usize) -> &[f32] {
+        match dir {
+            Direction::Visual(v) => self.values_v[v].row(i),
+            Direction::Action => self.values_a.row(i),
         }
     }
 }

@@ -1,7 +1,7 @@
 //! Memory-bank retrieval (paper Eqs. key_similarity, soft_retrieval,
 //! coarse_episode_retrieval, fine_episode_retrieval).
 //!
-//! Keys are l2-normalised and stored row-major in one contiguous buffer,
+//! Keys are l2-normalised and stored row-major in fixed-size blocks ([`Rows`]),
 //! grouped by episode (entries of an episode are contiguous, in time order).
 //! Similarities of a query against the whole bank are one matrix-vector
 //! product ([`KeyIndex::similarities`]); the coarse stage takes the episode
@@ -48,7 +48,7 @@ pub enum Mode {
 #[derive(Debug, Clone, Default)]
 pub struct KeyIndex {
     dim: usize,
-    keys: Vec<f32>,
+    keys: Rows,
     /// `(episode id, first entry, end entry)` in insertion order.
     episodes: Vec<(u64, usize, usize)>,
     /// Entry -> position in `episodes`.
@@ -197,9 +197,126 @@ mod avx2 {
     }
 }
 
+/// Values per block of a [`Rows`] store: 4 MiB of `f32`.
+pub const BLOCK_FLOATS: usize = 1 << 20;
+
+/// Rows of `dim` values, appended in order and stored in blocks of at most
+/// [`BLOCK_FLOATS`] values. A full block is never moved or freed; only the last one
+/// grows (by doubling, up to its fixed size). A bank that grows online for hours
+/// therefore holds its rows plus at most one block of spare capacity, and never
+/// copies what it already holds. A single `Vec` would double instead: each step
+/// copies everything into a buffer twice the size, and the allocator may keep the
+/// old buffer resident. The soak's action prior rose 54 MB above its entries' share
+/// that way (docs/reliability.md).
+#[derive(Debug, Clone, Default)]
+pub struct Rows {
+    dim: usize,
+    len: usize,
+    per_block: usize,
+    blocks: Vec<Vec<f32>>,
+}
+
+impl Rows {
+    pub fn new(dim: usize) -> Self {
+        Self::with_block_floats(dim, BLOCK_FLOATS)
+    }
+
+    /// A store whose blocks hold `block_floats` values (at least one row): for tests
+    /// that need several blocks without megabytes of rows.
+    pub fn with_block_floats(dim: usize, block_floats: usize) -> Self {
+        Self { dim, len: 0, per_block: (block_floats / dim.max(1)).max(1), blocks: Vec::new() }
+    }
+
+    pub fn dim(&self) -> usize {
+        self.dim
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    /// Rows per block.
+    pub fn rows_per_block(&self) -> usize {
+        self.per_block
+    }
+
+    /// Appends one row; `row.len()` must be `dim` (callers check their input first).
+    pub fn push(&mut self, row: &[f32]) {
+        assert_eq!(row.len(), self.dim, "Rows::push: a row of {} values into rows of {}", row.len(), self.dim);
+        if self.len % self.per_block == 0 {
+            self.blocks.push(Vec::new());
+        }
+        let full = self.per_block * self.dim;
+        if let Some(b) = self.blocks.last_mut() {
+            if b.capacity() - b.len() < self.dim {
+                let want = (2 * b.capacity()).max(16 * self.dim).min(full).max(b.len() + self.dim);
+                b.reserve_exact(want - b.len());
+            }
+            b.extend_from_slice(row);
+        }
+        self.len += 1;
+    }
+
+    /// Row `i` (panics past the end, as slice indexing does).
+    pub fn row(&self, i: usize) -> &[f32] {
+        assert!(i < self.len, "row {i} of {}", self.len);
+        let (b, r) = (i / self.per_block, i % self.per_block);
+        &self.blocks[b][r * self.dim..(r + 1) * self.dim]
+    }
+
+    /// The rows split into at most `parts` runs of consecutive rows (each at least
+    /// `min_rows` rows, but the last), for a pass split across threads. A run is a list of
+    /// contiguous slices `(first row, values)`, in row order, each inside one block.
+    pub fn runs(&self, parts: usize, min_rows: usize) -> Vec<Vec<(usize, &[f32])>> {
+        let per = self.len.div_ceil(parts.max(1)).max(min_rows).max(1);
+        let mut out = Vec::new();
+        let mut row = 0;
+        while row < self.len {
+            let end = (row + per).min(self.len);
+            let mut run = Vec::new();
+            let mut r = row;
+            while r < end {
+                let (b, o) = (r / self.per_block, r % self.per_block);
+                let n = (self.per_block - o).min(end - r);
+                run.push((r, &self.blocks[b][o * self.dim..(o + n) * self.dim]));
+                r += n;
+            }
+            out.push(run);
+            row = end;
+        }
+        out
+    }
+
+    /// Bytes held (the blocks' capacities).
+    pub fn held_bytes(&self) -> usize {
+        4 * self.blocks.iter().map(Vec::capacity).sum::<usize>() + std::mem::size_of::<Vec<f32>>() * self.blocks.capacity()
+    }
+
+    /// `sum_j w_j u_j` over rows `j` (as [`KeyIndex::pool_values`] on a flat buffer).
+    pub fn pool(&self, weights: &[(usize, f32)]) -> Vec<f32> {
+        let mut out = vec![0f32; self.dim];
+        for &(j, w) in weights {
+            for (o, v) in out.iter_mut().zip(self.row(j)) {
+                *o += w * v;
+            }
+        }
+        out
+    }
+}
+
 impl KeyIndex {
     pub fn new(dim: usize) -> Self {
-        Self { dim, ..Default::default() }
+        Self { dim, keys: Rows::new(dim), ..Default::default() }
+    }
+
+    /// An index whose key store has blocks of `block_floats` values
+    /// ([`Rows::with_block_floats`]): for tests of the passes that cross blocks.
+    pub fn with_block_floats(dim: usize, block_floats: usize) -> Self {
+        Self { dim, keys: Rows::with_block_floats(dim, block_floats), ..Default::default() }
     }
 
     pub fn dim(&self) -> usize {
@@ -220,13 +337,13 @@ impl KeyIndex {
 
     /// Bytes this index holds (its vectors' capacities).
     pub fn held_bytes(&self) -> usize {
-        4 * self.keys.capacity()
+        self.keys.held_bytes()
             + std::mem::size_of::<(u64, usize, usize)>() * self.episodes.capacity()
             + 4 * self.episode_of.capacity()
     }
 
-    /// The normalised keys, row-major `[len, dim]`.
-    pub fn keys(&self) -> &[f32] {
+    /// The normalised keys, `[len, dim]`.
+    pub fn keys(&self) -> &Rows {
         &self.keys
     }
 
@@ -244,7 +361,7 @@ impl KeyIndex {
         for row in keys.chunks_exact(self.dim) {
             let mut r = row.to_vec();
             normalise(&mut r);
-            self.keys.extend_from_slice(&r);
+            self.keys.push(&r);
         }
         self.episode_of.extend(std::iter::repeat_n(pos, n));
         self.episodes.push((episode, start, start + n));
@@ -265,7 +382,7 @@ impl KeyIndex {
         for row in keys.chunks_exact(self.dim) {
             let mut r = row.to_vec();
             normalise(&mut r);
-            self.keys.extend_from_slice(&r);
+            self.keys.push(&r);
             self.episode_of.push(pos);
         }
         if let Some(last) = self.episodes.last_mut() {
@@ -275,18 +392,21 @@ impl KeyIndex {
     }
 
     /// `k_j . q / |q|` for every entry (cosine similarity): one mat-vec over
-    /// the contiguous key buffer, split across the available cores.
+    /// the key blocks, split across the available cores.
     pub fn similarities(&self, q: &[f32]) -> Vec<f32> {
         let mut qn = q.to_vec();
         normalise(&mut qn);
         let mut out = vec![0f32; self.len()];
-        let threads = cores();
-        let per = self.len().div_ceil(threads.max(1)).max(4096);
+        let mut rest = &mut out[..];
         std::thread::scope(|sc| {
-            for (chunk_out, chunk_keys) in out.chunks_mut(per).zip(self.keys.chunks(per * self.dim)) {
+            for run in self.keys.runs(cores(), 4096) {
+                let rows: usize = run.iter().map(|(_, k)| k.len() / self.dim).sum();
+                let (mine, tail) = std::mem::take(&mut rest).split_at_mut(rows);
+                rest = tail;
                 let qn = &qn;
                 sc.spawn(move || {
-                    for (o, k) in chunk_out.iter_mut().zip(chunk_keys.chunks_exact(self.dim)) {
+                    let keys = run.iter().flat_map(|(_, k)| k.chunks_exact(self.dim));
+                    for (o, k) in mine.iter_mut().zip(keys) {
                         *o = dot(k, qn);
                     }
                 });
@@ -359,20 +479,22 @@ impl KeyIndex {
     /// split across the cores as the retrieval is): the memory-read floor of a
     /// single query, for `unimpa bench retrieval`.
     pub fn read_pass(&self) -> f32 {
-        let threads = cores();
-        let per = self.keys.len().div_ceil(threads).max(1);
         std::thread::scope(|sc| {
             let hs: Vec<_> = self
                 .keys
-                .chunks(per)
-                .map(|c| {
+                .runs(cores(), 1)
+                .into_iter()
+                .map(|run| {
                     sc.spawn(move || {
                         let mut acc = [0f32; 16];
-                        let it = c.chunks_exact(16);
-                        let tail: f32 = it.remainder().iter().sum();
-                        for x in it {
-                            for l in 0..16 {
-                                acc[l] += x[l];
+                        let mut tail = 0f32;
+                        for (_, c) in run {
+                            let it = c.chunks_exact(16);
+                            tail += it.remainder().iter().sum::<f32>();
+                            for x in it {
+                                for l in 0..16 {
+                                    acc[l] += x[l];
+                                }
                             }
                         }
                         acc.iter().sum::<f32>() + tail
@@ -394,27 +516,30 @@ impl KeyIndex {
                 v
             })
             .collect();
-        let threads = cores();
-        let per = self.len().div_ceil(threads.max(1)).max(4096);
-        let parts: Vec<Vec<f32>> = std::thread::scope(|sc| {
+        // One list of `(rows, similarities [nq, rows])` per run, each piece inside one block.
+        let parts: Vec<Vec<(usize, Vec<f32>)>> = std::thread::scope(|sc| {
             let handles: Vec<_> = self
                 .keys
-                .chunks(per * d)
-                .map(|chunk_keys| {
+                .runs(cores(), 4096)
+                .into_iter()
+                .map(|run| {
                     let qn = &qn;
                     sc.spawn(move || {
-                        let rows = chunk_keys.len() / d;
-                        let mut local = vec![0f32; nq * rows];
-                        kernel(chunk_keys, rows, qn, nq, d, &mut local);
-                        local
+                        run.iter()
+                            .map(|(_, chunk_keys)| {
+                                let rows = chunk_keys.len() / d;
+                                let mut local = vec![0f32; nq * rows];
+                                kernel(chunk_keys, rows, qn, nq, d, &mut local);
+                                (rows, local)
+                            })
+                            .collect::<Vec<_>>()
                     })
                 })
                 .collect();
             handles.into_iter().map(|h| h.join().unwrap_or_default()).collect()
         });
         let mut out = vec![Vec::with_capacity(self.len()); nq];
-        for part in &parts {
-            let rows = part.len() / nq.max(1);
+        for (rows, part) in parts.iter().flatten() {
             for (qi, o) in out.iter_mut().enumerate() {
                 o.extend_from_slice(&part[qi * rows..(qi + 1) * rows]);
             }

@@ -280,9 +280,11 @@ fn an_action_side_open_holds_only_the_action_side_and_reloads_the_same() {
     assert_eq!((a.side(), a.len(), a.header.layout), (Side::Action, 11, l));
     let check = |a: &Bank, full: &Bank| {
         assert_eq!(a.episode_ids(), full.episode_ids());
-        for (x, y) in a.entries.iter().zip(&full.entries) {
-            assert_eq!((x.episode, x.t, &x.key_a, &x.value_a, &x.chunk), (y.episode, y.t, &y.key_a, &y.value_a, &y.chunk));
-            assert!(x.keys_v.is_empty() && x.values_v.is_empty());
+        for (i, (x, y)) in a.entries.iter().zip(&full.entries).enumerate() {
+            assert_eq!((x.episode, x.t, &x.chunk), (y.episode, y.t, &y.chunk));
+            // u_a is held once, in the value store; the key in the index.
+            assert_eq!((a.value(Direction::Action, i), full.value(Direction::Action, i)), (&y.value_a[..], &y.value_a[..]));
+            assert!(x.keys_v.is_empty() && x.values_v.is_empty() && x.key_a.is_empty() && x.value_a.is_empty());
         }
         let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
         for q in [ent(8, 2).key_a, ent(4, 0).key_a, Rng::new(11).normals(8)] {
@@ -292,11 +294,14 @@ fn an_action_side_open_holds_only_the_action_side_and_reloads_the_same() {
         }
         assert!(a.retrieve(Direction::Visual(0), &ent(4, 1).keys_v[..8], mode).is_err());
         // Per entry a full load holds the visual side twice (the entry and the index):
-        // 2 x 2 views x (8 + 512) floats; the action side 8 + 24 + 8 floats and the
-        // vectors' headers.
+        // 2 x 2 views x (8 + 512) floats; the action side holds 8 + 24 + 8 floats once,
+        // the entry's header and the episode map.
         let (ha, hf) = (a.held_bytes(), full.held_bytes());
         let visual = a.len() * 2 * 2 * (8 + 512) * 4;
         assert!(hf - ha >= visual && ha * 10 < hf, "action side holds {ha} bytes, the full bank {hf}");
+        let once = a.len() * ((8 + 24 + 8) * 4 + std::mem::size_of::<Entry>() + 4);
+        let spare = 3 * 16 * 24 * 4 + 4096; // the last block of each store grows by doubling from 16 rows
+        assert!(ha <= once + spare, "action side holds {ha} bytes, {once} once");
     };
     check(&a, &Bank::open(&p).unwrap());
 
@@ -306,6 +311,9 @@ fn an_action_side_open_holds_only_the_action_side_and_reloads_the_same() {
     assert_eq!((a.len(), a.side()), (18, Side::Action));
     check(&a, &Bank::open(&p).unwrap());
     assert_eq!(a.entries, Bank::open_action_side(&p).unwrap().entries);
+    let err =
+        a.export_action_side(&d.path().join("x.umb")).err().expect("an export of an action-side bank is refused").to_string();
+    assert!(err.contains("action side only"), "{err}");
 
     let len = std::fs::metadata(&p).unwrap().len();
     let err = a.append(vec![ent(12, 0)]).unwrap_err().to_string();

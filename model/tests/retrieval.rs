@@ -2,7 +2,7 @@
 //! banks, ties and single-entry episodes included.
 
 use proptest::prelude::*;
-use unimpa_model::retrieval::{KeyIndex, Mode, Window};
+use unimpa_model::retrieval::{KeyIndex, Mode, Rows, Window};
 
 /// The paper's equations written out entry by entry, in f64.
 fn reference(eps: &[Vec<Vec<f32>>], q: &[f32], mode: Mode) -> Vec<(usize, f64)> {
@@ -134,6 +134,86 @@ fn threaded_similarities_equal_a_plain_loop_on_a_big_bank() {
     // Nearest = the argmax of those similarities.
     let best = idx.retrieve(&q, Mode::Nearest).unwrap()[0].0;
     assert!(got.iter().all(|s| *s <= got[best] + 1e-6));
+}
+
+/// A store in blocks: every row where it was put, each block allocated once and never
+/// past its size, runs that cover the rows in order, pooling as on a flat buffer.
+#[test]
+fn rows_in_blocks_keep_every_row_and_never_outgrow_a_block() {
+    let (d, n) = (3, 9);
+    let mut r = Rows::with_block_floats(d, 7); // 2 rows per block
+    let flat: Vec<f32> = (0..n * d).map(|x| x as f32 * 0.5 - 3.0).collect();
+    for row in flat.chunks(d) {
+        r.push(row);
+    }
+    assert_eq!((r.len(), r.dim(), r.rows_per_block()), (n, d, 2));
+    for i in 0..n {
+        assert_eq!(r.row(i), &flat[i * d..(i + 1) * d], "row {i}");
+    }
+    for parts in 1..=5 {
+        for min_rows in [1, 3, 20] {
+            let runs = r.runs(parts, min_rows);
+            assert!(runs.len() <= parts, "{parts} parts, {min_rows} min rows: {} runs", runs.len());
+            let pieces: Vec<(usize, &[f32])> = runs.into_iter().flatten().collect();
+            let mut next = 0;
+            for (first, vals) in &pieces {
+                assert_eq!(*first, next, "runs cover the rows in order");
+                assert!(vals.len() / d <= 2 && first / 2 == (first + vals.len() / d - 1) / 2, "a piece inside one block");
+                assert_eq!(*vals, &flat[first * d..first * d + vals.len()]);
+                next += vals.len() / d;
+            }
+            assert_eq!(next, n);
+        }
+    }
+    // 5 blocks of at most 2 rows: no block's capacity passes its size.
+    assert!(r.held_bytes() <= 5 * 2 * d * 4 + 5 * std::mem::size_of::<Vec<f32>>() * 2, "{} bytes", r.held_bytes());
+    let w = [(0, 0.25), (4, 0.5), (8, 0.25)];
+    assert_eq!(r.pool(&w), KeyIndex::pool_values(&w, &flat, d));
+    // The default block is 4 MiB: a 100-float row store of 20,000 rows holds 8 MB of
+    // rows and at most one block (4 MiB) more, not the doubling's up to 2x.
+    let mut big = Rows::new(100);
+    for i in 0..20_000 {
+        big.push(&[i as f32; 100]);
+    }
+    let rows_bytes = 20_000 * 100 * 4;
+    assert!(big.held_bytes() <= rows_bytes + (4 << 20) + 4096, "{} bytes for {rows_bytes}", big.held_bytes());
+    assert_eq!(big.row(19_999)[99], 19_999.0);
+    assert_eq!(big.rows_per_block(), 10_485);
+    assert_eq!((big.row(10_484)[0], big.row(10_485)[0]), (10_484.0, 10_485.0), "across the first block boundary");
+}
+
+/// Keys in many small blocks give the same similarities, batched similarities,
+/// read pass and retrieval as keys in one block (runs cross block boundaries).
+#[test]
+fn keys_in_many_blocks_retrieve_as_keys_in_one() {
+    let (m, d, nq) = (10_000, 37, 5);
+    let mut rng = unimpa_model::Rng::new(21);
+    let keys = rng.normals(m * d);
+    let mut one = KeyIndex::new(d);
+    let mut many = KeyIndex::with_block_floats(d, 1000 * d + 5);
+    for (e, chunk) in keys.chunks(77 * d).enumerate() {
+        one.push_episode(e as u64, chunk).unwrap();
+        many.push_episode(e as u64, chunk).unwrap();
+    }
+    assert_eq!((many.keys().rows_per_block(), many.len()), (1000, m));
+    assert_eq!(one.keys().rows_per_block(), (1 << 20) / d);
+    let qs = rng.normals(nq * d);
+    for q in qs.chunks(d) {
+        assert_eq!(many.similarities(q), one.similarities(q), "the same dot products, bit for bit");
+    }
+    assert_eq!(many.similarities_batch(&qs), one.similarities_batch(&qs));
+    assert_eq!(many.similarities_batch_portable(&qs), one.similarities_batch_portable(&qs));
+    // The read pass sums every normalised key value: both stores against an f64 sum.
+    let want: f64 = (0..m).map(|i| one.keys().row(i).iter().map(|x| f64::from(*x)).sum::<f64>()).sum();
+    for got in [many.read_pass(), one.read_pass()] {
+        assert!((f64::from(got) - want).abs() < 0.05, "read pass {got} vs {want}");
+    }
+    for mode in [Mode::Nearest, Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) }] {
+        assert_eq!(many.retrieve_batch(&qs, mode).unwrap(), one.retrieve_batch(&qs, mode).unwrap());
+    }
+    // A query equal to a key in the last block finds it.
+    let j = 9_876;
+    assert_eq!(many.retrieve(&keys[j * d..(j + 1) * d], Mode::Nearest).unwrap(), vec![(j, 1.0)]);
 }
 
 #[test]

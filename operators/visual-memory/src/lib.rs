@@ -82,11 +82,10 @@ impl VisualMemory {
         let q = self.mem.model.encoders.visual_key(v, &f)?.to_vec1::<f32>()?;
         let w = self.bank.retrieve_excluding(Direction::Visual(v), &q, self.mode, exclude)?;
         let keys = self.bank.keys(Direction::Visual(v));
-        let d = keys.dim();
         // Keys and q are unit vectors: the similarity is the dot product.
         let best = w
             .iter()
-            .map(|(j, _)| keys.keys()[j * d..(j + 1) * d].iter().zip(&q).map(|(a, b)| a * b).sum::<f32>())
+            .map(|(j, _)| keys.keys().row(*j).iter().zip(&q).map(|(a, b)| a * b).sum::<f32>())
             .fold(f32::NEG_INFINITY, f32::max);
         Ok((self.bank.pool(Direction::Visual(v), &w), best))
     }
