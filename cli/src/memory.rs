@@ -3,7 +3,7 @@
 use anyhow::Context;
 use std::path::Path;
 use std::time::Instant;
-use unimpa_model::retrieval::{KeyIndex, Mode, Window};
+use unimpa_model::retrieval::{dot, KeyIndex, Mode, Window};
 use unimpa_model::Rng;
 
 /// Times one query at a time against banks of `entries` keys of `dim` (episodes
@@ -44,6 +44,49 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
             println!("  {m:>9} {name:>22} {ms:>12.3} {:>16.3e}", m as f64 / (ms / 1000.0));
             report.insert(name.to_string(), serde_json::json!({"ms_per_query": ms}));
         }
+        // The storage's cost: the single-query similarity pass over the key blocks against the
+        // same pass over one contiguous buffer (how the keys were kept before the blocks, split
+        // across the threads the same way), interleaved, 3 rounds; the results must be equal.
+        let flat: Vec<f32> = (0..m).flat_map(|i| idx.keys().row(i).iter().copied()).collect();
+        let one_buffer = |q: &[f32]| -> Vec<f32> {
+            let n = q.iter().map(|x| x * x).sum::<f32>().sqrt();
+            let qn: Vec<f32> = q.iter().map(|x| if n > 0.0 { x / n } else { *x }).collect();
+            let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(8);
+            let per = m.div_ceil(threads).max(4096);
+            let mut out = vec![0f32; m];
+            std::thread::scope(|sc| {
+                for (o, k) in out.chunks_mut(per).zip(flat.chunks(per * dim)) {
+                    let qn = &qn;
+                    sc.spawn(move || {
+                        for (x, row) in o.iter_mut().zip(k.chunks_exact(dim)) {
+                            *x = dot(row, qn);
+                        }
+                    });
+                }
+            });
+            out
+        };
+        if one_buffer(&qs[0]) != idx.similarities(&qs[0]) {
+            anyhow::bail!("bench retrieval: the key blocks and one buffer give different similarities");
+        }
+        let (mut t_blocks, mut t_buffer) = (0f64, 0f64);
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            qs.iter().for_each(|q| drop(std::hint::black_box(idx.similarities(q))));
+            t_blocks += t0.elapsed().as_secs_f64();
+            let t0 = Instant::now();
+            qs.iter().for_each(|q| drop(std::hint::black_box(one_buffer(q))));
+            t_buffer += t0.elapsed().as_secs_f64();
+        }
+        drop(flat);
+        let (ms_blocks, ms_buffer) = (t_blocks * 1000.0 / (3 * queries) as f64, t_buffer * 1000.0 / (3 * queries) as f64);
+        println!(
+            "  {m:>9} {:>22} {ms_blocks:>12.3} {:>16}   (one contiguous buffer {ms_buffer:.3} ms: blocks at {:.2}x its time)",
+            "similarities, blocks",
+            "",
+            ms_blocks / ms_buffer
+        );
+        report.insert("blocks_vs_buffer".to_string(), serde_json::json!({"blocks_ms": ms_blocks, "buffer_ms": ms_buffer}));
         // The memory-read floor of a single query: one pass over the key matrix
         // (sum of every value, split across the cores as the retrieval is).
         let read = || idx.read_pass();

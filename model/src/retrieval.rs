@@ -60,8 +60,9 @@ fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get()).min(8)
 }
 
-/// Dot product with 8 independent partial sums (so the compiler can use SIMD lanes).
-fn dot(a: &[f32], b: &[f32]) -> f32 {
+/// Dot product with 8 independent partial sums (so the compiler can use SIMD lanes): the
+/// product [`KeyIndex::similarities`] takes per key.
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f32 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| x * y).sum();
@@ -208,12 +209,19 @@ pub const BLOCK_FLOATS: usize = 1 << 20;
 /// copies everything into a buffer twice the size, and the allocator may keep the
 /// old buffer resident. The soak's action prior rose 54 MB above its entries' share
 /// that way (docs/reliability.md).
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct Rows {
     dim: usize,
     len: usize,
     per_block: usize,
     blocks: Vec<Vec<f32>>,
+}
+
+impl Default for Rows {
+    /// Rows of no values (a store for [`KeyIndex::default`]; blocks of the default size).
+    fn default() -> Self {
+        Self::new(0)
+    }
 }
 
 impl Rows {

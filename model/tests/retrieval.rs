@@ -169,6 +169,11 @@ fn rows_in_blocks_keep_every_row_and_never_outgrow_a_block() {
     assert!(r.held_bytes() <= 5 * 2 * d * 4 + 5 * std::mem::size_of::<Vec<f32>>() * 2, "{} bytes", r.held_bytes());
     let w = [(0, 0.25), (4, 0.5), (8, 0.25)];
     assert_eq!(r.pool(&w), KeyIndex::pool_values(&w, &flat, d));
+    // Rows of no values (the default store) count their rows too.
+    let mut z = Rows::default();
+    z.push(&[]);
+    z.push(&[]);
+    assert_eq!((z.len(), z.row(1).len(), z.runs(2, 1).len()), (2, 0, 2));
     // The default block is 4 MiB: a 100-float row store of 20,000 rows holds 8 MB of
     // rows and at most one block (4 MiB) more, not the doubling's up to 2x.
     let mut big = Rows::new(100);
