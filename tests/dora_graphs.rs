@@ -666,6 +666,30 @@ fn stage1_memory_graph_equals_the_cli_then_stage2_and_both_memory_deploy_graphs_
     assert!(plan["dora"]["steps"].as_u64().unwrap() >= 1 && plan["dora"]["steps"] == plan["in_process"]["steps"], "{b}");
     assert!(plan["in_process"]["mean_ms"].as_f64().unwrap() > 0.0 && plan["dora"]["mean_ms"].as_f64().unwrap() > 0.0, "{b}");
 
+    // The closed loop with the pixel head's predicted future in the video: the dense gate
+    // opens at every plan, so the panel gets frames; the GIF is three 128-px panels wide.
+    let json = w.join("eval-future.json");
+    let videos = w.join("videos");
+    let future_sets = [
+        format!("MEMORY={}", cli_run.display()),
+        format!("BANK={}", bank.display()),
+        format!("VISUAL_BANK={}", bank.display()),
+        format!("VJEPA={}", fx.display()),
+    ];
+    let future_graph = root().join("graphs/deploy/metaworld-future.yml");
+    let mut args = unimpa_graph(&future_graph, &policy, &future_sets, &json);
+    args.extend([Path::new("--video"), videos.as_path()]);
+    unimpa(&["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "12", "--graph"], &args);
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let ep = &v["episodes"][0];
+    let steps = ep["steps"].as_u64().unwrap();
+    assert!((1..=12).contains(&steps), "{v}");
+    assert!(ep["future_frames"].as_u64().is_some_and(|n| n >= 1 && n <= steps.div_ceil(4)), "one per plan at most: {v}");
+    let gif = std::fs::read(ep["video"].as_str().unwrap()).unwrap();
+    // GIF logical screen: width and height, little-endian u16 at bytes 6..10.
+    let (gw, gh) = (u16::from_le_bytes([gif[6], gif[7]]), u16::from_le_bytes([gif[8], gif[9]]));
+    assert_eq!((gw, gh), (3 * 128, 128 + 14), "corner | gripper | predicted future, under the caption bar");
+
     let json = w.join("eval.json");
     let out = unimpa(
         &["eval", "--tasks", "reach", "--episodes", "1", "--max-steps", "20", "--graph"],

@@ -11,24 +11,23 @@
 
 use anyhow::{bail, Context};
 use candle_core::{Device, Tensor};
-use policy_trainer::VisualRetrieval;
 use std::path::Path;
-use unimpa_model::pixel::{patchify, unpatchify_rgb8};
+use unimpa_model::pixel::patchify;
 use unimpa_model::preprocess::{resize_rgb8, rgb8_to_pixels};
 use unimpa_model::run::load_run;
 use unimpa_model::tokenizer::WordHashTokenizer;
-use unimpa_model::trigger::{chunk_motion, decide, latent_score, ActionSpace};
 use unimpa_model::Observation;
 use unimpa_msg::image::encode_png;
 
 pub fn future(run: &Path, data: &Path, episode: usize, rows: usize, out: &Path) -> anyhow::Result<()> {
     let dev = Device::Cpu;
     let lr = load_run(run, &dev)?;
-    let (m, s2) = (&lr.cfg.model, lr.cfg.stage2.as_ref().context("the run has no 'stage2' section")?);
-    let p =
-        m.world.as_ref().and_then(|w| w.pixel.clone()).context("the run's model has no pixel head (key 'model.world.pixel')")?;
-    let gate = s2.gate.as_ref().context("the run has no 'stage2.gate'")?;
-    let vm = policy_trainer::stage2_visual_memory(s2)?;
+    let s2 = lr.cfg.stage2.clone().context("the run has no 'stage2' section")?;
+    let vm = policy_trainer::stage2_visual_memory(&s2)?;
+    // The gate and h_pix as the closed loop's `pixel-future` node runs them.
+    let fm = pixel_future::FutureModel::new(lr, vm)?;
+    let (lr, size) = (&fm.run, fm.image_size);
+    let m = &lr.cfg.model;
     let ds = unimpa_datasets::LeRobotDataset::open(data)?;
     let e = ds
         .episodes
@@ -44,14 +43,9 @@ pub fn future(run: &Path, data: &Path, episode: usize, rows: usize, out: &Path) 
     };
     let (sd, states) = ds.column(&lr.cfg.data.state).context("no state column")?;
     let (d, actions) = ds.column(&lr.cfg.data.action).context("no action column")?;
-    let space = match d {
-        4 => ActionSpace::metaworld(),
-        7 => ActionSpace::libero(),
-        _ => ActionSpace::bimanual_joints(),
-    };
     let tok = WordHashTokenizer::new(m.text_vocab(), m.max_text_tokens);
     let s = m.vision.image_size;
-    let (ps, size) = (p.patch_size, p.image_size);
+    let ps = m.world.as_ref().and_then(|w| w.pixel.as_ref()).map_or(1, |p| p.patch_size);
     let mut shown: Vec<(usize, Vec<u8>, Vec<u8>, Vec<u8>)> = Vec::new();
     let (mut fired, mut total, mut l1_sum) = (0usize, 0usize, 0f64);
     let mut rng = unimpa_model::Rng::new(0);
@@ -74,24 +68,19 @@ pub fn future(run: &Path, data: &Path, episode: usize, rows: usize, out: &Path) 
         };
         let (z, _) = lr.policy.world_step(&lr.policy.prefix_cache(&obs)?)?;
         let z = z.context("no World Expert")?;
-        let f_hat = lr.policy.latent(&z)?.narrow(1, 0, 1)?.flatten_all()?.to_vec1::<f32>()?;
-        let r = latent_score(&f_hat, cache.view(t, vi).context("feature cache frame")?, 1e-6);
+        let f_hat = fm.latent_main(&z)?;
         let p0 = if t == e.from { t } else { t - 1 };
         let end = (t + m.chunk).min(e.to);
         let mut chunk = actions[t * d..end * d].to_vec();
         while chunk.len() < m.chunk * d {
             chunk.extend_from_slice(&actions[(e.to - 1) * d..e.to * d]);
         }
-        let motion = chunk_motion(&space, &actions[p0 * d..(p0 + 1) * d], &chunk, d).map_err(anyhow::Error::msg)?;
-        let m_t = decide(gate.variant, &gate.thresholds, r, &motion, rng.uniform() as f32).m;
+        let f_main = cache.view(t, vi).context("feature cache frame")?;
+        let u = rng.uniform() as f32;
+        let fut = fm.step(&z, &f_hat, f_main, &actions[p0 * d..(p0 + 1) * d], &chunk, u, e.episode_index as u64)?;
         total += 1;
-        if !m_t {
-            continue;
-        }
+        let Some(frame) = fut.frame else { continue };
         fired += 1;
-        let (vals, _) = vm.retrieve_main(&f_hat, e.episode_index as u64)?;
-        let (tv, dm) = vm.value_shape();
-        let pred = lr.policy.pixel(&z, &Tensor::from_vec(vals, (1, tv, dm), &dev)?)?.flatten_all()?.to_vec1::<f32>()?;
         let g = (t + s2.horizon).min(e.to - 1);
         let small = |i: usize| -> anyhow::Result<Vec<u8>> {
             let (w, h, rgb) = ds.image(main, i)?;
@@ -99,8 +88,8 @@ pub fn future(run: &Path, data: &Path, episode: usize, rows: usize, out: &Path) 
         };
         let truth = small(g)?;
         let target = patchify(&rgb8_to_pixels(&truth, size, size, size).map_err(anyhow::Error::msg)?, size, ps);
-        l1_sum += pred.iter().zip(&target).map(|(a, b)| f64::from((a - b).abs())).sum::<f64>() / target.len() as f64;
-        shown.push((t, small(t)?, unpatchify_rgb8(&pred, size, ps), truth));
+        l1_sum += frame.patches.iter().zip(&target).map(|(a, b)| f64::from((a - b).abs())).sum::<f64>() / target.len() as f64;
+        shown.push((t, small(t)?, frame.rgb, truth));
     }
     if shown.is_empty() {
         bail!("the gate opened on none of the {total} frames of episode {episode}");

@@ -18,6 +18,7 @@ pub fn schemas() -> Vec<NodeSchema> {
         visual_memory::VisualMemoryNode::schema(),
         trigger_gate::TriggerGate::schema(),
         world_expert::WorldExpert::schema(),
+        pixel_future::PixelFutureNode::schema(),
         memory_writer::MemoryWriterNode::schema(),
         safety_envelope::SafetyNode::schema(),
         observation_sync::ObservationSync::schema(),

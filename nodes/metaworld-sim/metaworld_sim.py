@@ -168,6 +168,9 @@ class SimConfig:
     # MEMORY_FRAMES: the LeRobot dataset the memory bank was built from; with VIDEO_DIR the
     # video gets a third panel, the frame of the action prior's best match (input `memory`).
     memory_frames: str = ""
+    # FUTURE_PANEL=1: with VIDEO_DIR one more panel, the pixel head's predicted frame at the
+    # steps the trigger gate opened (input `future`, from the pixel-future node).
+    future_panel: bool = False
     mujoco_gl: str = "egl"
     # (i, n): this process runs the global episodes e with e % n == i (parallel
     # dataset generation; seeds and tasks stay those of the whole run).
@@ -273,6 +276,7 @@ class SimConfig:
             video_dir=video_dir,
             video_stride=_int_var(env, "VIDEO_STRIDE", 1, 1, MAX_PATH_LENGTH),
             memory_frames=memory_frames,
+            future_panel=_flag_var(env, "FUTURE_PANEL", False),
             mujoco_gl=gl,
             action_noise=action_noise,
             action_noise_hold=_int_var(env, "ACTION_NOISE_HOLD", 10, 1, MAX_PATH_LENGTH),
@@ -731,6 +735,7 @@ class SimNode:
                 self.sim.task,
                 self.config.video_stride,
                 memory_panel=self._memory_frames is not None,
+                future_panel=self.config.future_panel,
             )
             self._memory = None
         self._event("reset", seed=int(self.sim.seed))
@@ -765,6 +770,9 @@ class SimNode:
             self._add_video_frame(sim.observation(), last=True)
             try:
                 row["video"] = str(self._video.finish(bool(sim.succeeded)))
+                if self._video.future_panel:
+                    # How many gated predictions the panel shows (the pixel-future node's).
+                    row["future_frames"] = len(self._video.futures)
             except OSError as exc:
                 _log(f"error: cannot write the video of episode {sim.episode}: {exc}")
             self._video = None
@@ -793,12 +801,15 @@ class SimNode:
         if port == "memory":
             self._on_memory(metadata)
             return
+        if port == "future":
+            self._on_future(value, metadata)
+            return
         if port == "tick":
             self.on_tick()
             return
         if port not in ("action", "action_chunk"):
             _log(
-                f"input '{port}': unknown port (expected action, action_chunk, memory or tick), dropped"
+                f"input '{port}': unknown port (expected action, action_chunk, memory, future or tick), dropped"
             )
             return
         episode = metadata.get("episode")
@@ -857,6 +868,38 @@ class SimNode:
             if frame is None:
                 label += " (not in MEMORY_FRAMES)"
         self._memory = (frame, label)
+
+    def _on_future(self, value: pa.Array, metadata: Mapping[str, Any]) -> None:
+        """The pixel-future node's predicted frame (RGB8, width/height metadata) made at plan
+        step ``step`` for step ``target``: kept for the video's future panel."""
+        if self._video is None or not self.config.future_panel:
+            return
+        if metadata.get("episode") != self.sim.episode:
+            return  # a late prediction of an episode that is over
+        made, target = metadata.get("step"), metadata.get("target")
+        w, h = metadata.get("width"), metadata.get("height")
+        if not all(isinstance(x, int) and not isinstance(x, bool) for x in (made, target, w, h)):
+            _log(f"error: input 'future': expected integer step/target/width/height metadata, got "
+                 f"{made!r}/{target!r}/{w!r}/{h!r}; dropped")
+            return
+        if metadata.get("encoding", "rgb8") != "rgb8" or not 0 < w <= 1024 or not 0 < h <= 1024:
+            _log(f"error: input 'future': expected an rgb8 image of at most 1024 px, got "
+                 f"{metadata.get('encoding')!r} {w}x{h}; dropped")
+            return
+        try:
+            pixels = value.to_numpy(zero_copy_only=False)
+        except (pa.ArrowInvalid, TypeError) as exc:
+            _log(f"error: input 'future': not a flat array ({exc}); dropped")
+            return
+        if pixels.dtype != np.uint8 or pixels.size != w * h * 3:
+            _log(f"error: input 'future': {pixels.size} {pixels.dtype} values, expected {w}x{h}x3 uint8; dropped")
+            return
+        parts = []
+        for key, name in (("r_lat", "r"), ("best_sim", "sim")):
+            x = metadata.get(key)
+            if isinstance(x, (int, float)) and not isinstance(x, bool):
+                parts.append(f"{name} {x:.3f}")
+        self._video.add_future(made, target, pixels.reshape(h, w, 3), " ".join(parts))
 
     def close(self) -> None:
         """Close the results file and the simulator."""

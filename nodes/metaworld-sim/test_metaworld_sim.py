@@ -612,3 +612,63 @@ def test_video_memory_panel_shows_the_retrieved_dataset_frame(tmp_path, capsys):
     assert all(np.all(p < 3) for p in panels[3:]), "a match the dataset lacks shows black"
     with pytest.raises(ms.ConfigError, match="MEMORY_FRAMES.*meta/info.json"):
         ms.SimConfig.from_env(dict(env, VIDEO_DIR=str(tmp_path), MEMORY_FRAMES=str(tmp_path / "nowhere")))
+
+
+def test_video_future_panel_shows_each_prediction_from_its_target_step(tmp_path, capsys):
+    """FUTURE_PANEL + VIDEO_DIR: a third panel holds the pixel-future node's predicted frame
+    made at plan step t for t + Delta, from frame t + Delta on until the next prediction's
+    target, even when it arrives after that frame was recorded; black before the first one.
+    Late predictions of another episode and malformed ones are dropped."""
+    from PIL import Image
+
+    import video
+
+    env = dict(BASE_ENV, MAX_STEPS="6", EPISODES_PER_TASK="1", TASKS="reach", IMAGE_SIZE="32")
+    cfg = ms.SimConfig.from_env(dict(env, VIDEO_DIR=str(tmp_path / "v"), FUTURE_PANEL="1"))
+    node = ms.SimNode(ms.MetaWorldSim(cfg), lambda *a: None)
+    node.start()
+    act = pa.array([0.5, -0.5, 0.2, 0.0], pa.float32())
+    red, blue = np.zeros((16, 16, 3), np.uint8), np.zeros((16, 16, 3), np.uint8)
+    red[..., 0], blue[..., 2] = 200, 220
+
+    def future(image, step, target, episode=0, **extra):
+        meta = {"episode": episode, "step": step, "target": target, "width": 16, "height": 16, "encoding": "rgb8"}
+        node.on_input("future", pa.array(image.ravel()), {**meta, "r_lat": 0.12, "best_sim": 0.98, **extra})
+
+    node.on_input("action", act, {"episode": 0})  # step 1
+    future(red, 0, 2)  # made at plan step 0 for step 2
+    for _ in range(3):
+        node.on_input("action", act, {"episode": 0})  # steps 2..4
+    future(blue, 2, 4)  # arrives after frame 4 was recorded: still shown from 4 on
+    future(red, 2, 3, episode=7)  # another episode's: dropped
+    future(red[:8], 2, 3)  # 8 rows for a 16x16 image: dropped with an error
+    future(red, 2, 3, width="16")  # malformed metadata: dropped with an error
+    for _ in range(2):
+        node.on_input("action", act, {"episode": 0})  # steps 5, 6 (the last)
+    node.close()
+    assert node.results[0]["future_frames"] == 2
+    err = capsys.readouterr().err
+    assert "expected 16x16x3 uint8" in err and "expected integer step/target/width/height" in err, err
+    with Image.open(tmp_path / "v" / "ep0000-reach-failure.gif") as gif:
+        assert gif.n_frames == 6 + 1
+        assert gif.size == (3 * 32, 32 + video.BAR)
+        panels = []
+        for k in range(7):
+            gif.seek(k)
+            # Below the two-line label, inside the third panel.
+            panels.append(np.median(np.asarray(gif.convert("RGB"))[video.BAR + 24 :, 64:].reshape(-1, 3), 0))
+    assert np.all(panels[0] < 3) and np.all(panels[1] < 3), "nothing before the first target"
+    for k in (2, 3):
+        assert np.abs(panels[k] - [200, 0, 0]).max() < 12, f"frame {k}: {panels[k]}"
+    for k in (4, 5, 6):
+        assert np.abs(panels[k] - [0, 0, 220]).max() < 12, f"frame {k}: {panels[k]}"
+    # Without FUTURE_PANEL the input is ignored and the video keeps two panels.
+    cfg = ms.SimConfig.from_env(dict(env, VIDEO_DIR=str(tmp_path / "off")))
+    node = ms.SimNode(ms.MetaWorldSim(cfg), lambda *a: None)
+    node.start()
+    node.on_input("future", pa.array(red.ravel()), {"episode": 0, "step": 0, "target": 0, "width": 16, "height": 16})
+    for _ in range(6):
+        node.on_input("action", act, {"episode": 0})
+    node.close()
+    with Image.open(next((tmp_path / "off").iterdir())) as gif:
+        assert gif.size == (2 * 32, 32 + video.BAR)
