@@ -203,18 +203,20 @@ pub fn train(
 
 /// `unimpa memory bank`: builds (or extends) a bank from a dataset with frozen encoders.
 pub fn bank(run: &Path, data: &Path, out: &Path, all: bool, no_temporal: bool, episode_offset: u64) -> anyhow::Result<()> {
-    use memory_trainer::{build_bank_with_offset, LoadedMemory, MemoryData, Stage1Config};
+    use memory_trainer::{write_bank_with_offset, LoadedMemory, MemoryData, Stage1Config};
     let cfg = Stage1Config::load(&run.join(memory_trainer::files::CONFIG))?;
     let mem = LoadedMemory::load(run, &candle_core::Device::Cpu)?;
     let md = MemoryData::open(data, &mem.cfg, &cfg.data)?;
     let eps: Vec<usize> = if all { (0..md.episodes.len()).collect() } else { md.split().0 };
     let t0 = Instant::now();
-    let b = build_bank_with_offset(&mem, &md, &eps, out, !no_temporal && cfg.objective.temporal, episode_offset)?;
+    // Streamed to the file: the bank is never held whole in memory.
+    let (entries, episodes) =
+        write_bank_with_offset(&mem, &md, &eps, out, !no_temporal && cfg.objective.temporal, episode_offset)?;
     println!(
         "bank {}: {} entries of {} episodes, {:.1} s, {:.1} MB",
         out.display(),
-        b.len(),
-        b.episode_ids().len(),
+        entries,
+        episodes,
         t0.elapsed().as_secs_f64(),
         std::fs::metadata(out).map(|m| m.len() as f64 / 1e6).unwrap_or(0.0)
     );

@@ -26,7 +26,7 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 use unimpa_datasets::{LeRobotDataset, NormMode, Normalizer};
-use unimpa_model::bank::{AppendEntries, Bank, BankLayout, Entry};
+use unimpa_model::bank::{AppendEntries, Bank, BankAppender, BankLayout, Entry};
 use unimpa_model::mamba::init_ssm;
 use unimpa_model::memory::{bank_loss, MemoryConfig, MemoryModel, MemoryState, Objective, Target, Targets, Window};
 use unimpa_model::train::{load_safetensors, lr_at, save_safetensors, seeded_init, sorted_vars, AdamW};
@@ -693,14 +693,58 @@ pub fn build_bank_with_offset(
 ) -> anyhow::Result<Bank> {
     let mut bank = if path.exists() {
         let b = Bank::open(path)?;
-        if b.header.encoders != mem.id {
-            bail!("{}: made by encoders {}, these are {}; use a new bank path", path.display(), b.header.encoders, mem.id);
-        }
+        check_encoders(path, &b.header, mem)?;
         b
     } else {
         Bank::create(path, BankLayout::from_config(&mem.cfg), &mem.id, &data.views)?
     };
     let have = bank.episode_ids();
+    append_episodes(&mut bank, &have, mem, data, episodes, temporal, episode_offset)?;
+    tracing::info!(entries = bank.len(), episodes = bank.episode_ids().len(), bank = %path.display(), "bank ready");
+    Ok(bank)
+}
+
+/// [`build_bank_with_offset`] without holding the bank: each episode's entries are
+/// appended to the file as they are encoded (a [`BankAppender`]), so building a bank
+/// costs the dataset's frames, not the frames plus the bank (which a loaded [`Bank`]
+/// holds about twice; 83,532 frames were killed for memory at 17 GB). An existing
+/// file is extended, as there. Returns the bank's (entries, episodes).
+pub fn write_bank_with_offset(
+    mem: &LoadedMemory,
+    data: &MemoryData,
+    episodes: &[usize],
+    path: &Path,
+    temporal: bool,
+    episode_offset: u64,
+) -> anyhow::Result<(usize, usize)> {
+    if !path.exists() {
+        Bank::create(path, BankLayout::from_config(&mem.cfg), &mem.id, &data.views)?;
+    }
+    let mut bank = BankAppender::open(path)?;
+    check_encoders(path, &bank.header, mem)?;
+    let have = bank.episode_ids();
+    append_episodes(&mut bank, &have, mem, data, episodes, temporal, episode_offset)?;
+    tracing::info!(entries = bank.len(), episodes = bank.episode_ids().len(), bank = %path.display(), "bank ready");
+    Ok((bank.len(), bank.episode_ids().len()))
+}
+
+fn check_encoders(path: &Path, h: &unimpa_model::bank::BankHeader, mem: &LoadedMemory) -> anyhow::Result<()> {
+    if h.encoders != mem.id {
+        bail!("{}: made by encoders {}, these are {}; use a new bank path", path.display(), h.encoders, mem.id);
+    }
+    Ok(())
+}
+
+/// Encodes and appends every episode of `episodes` whose bank id is not in `have`.
+fn append_episodes(
+    bank: &mut impl AppendEntries,
+    have: &[u64],
+    mem: &LoadedMemory,
+    data: &MemoryData,
+    episodes: &[usize],
+    temporal: bool,
+    episode_offset: u64,
+) -> anyhow::Result<()> {
     let bar = indicatif::ProgressBar::new(episodes.len() as u64);
     for &ep in episodes {
         bar.inc(1);
@@ -711,8 +755,7 @@ pub fn build_bank_with_offset(
         bank.append(encode_episode_as(mem, data, ep, temporal, id)?)?;
     }
     bar.finish();
-    tracing::info!(entries = bank.len(), episodes = bank.episode_ids().len(), bank = %path.display(), "bank ready");
-    Ok(bank)
+    Ok(())
 }
 
 /// Within-rollout memory insertion (the paper's future work 1, behind a

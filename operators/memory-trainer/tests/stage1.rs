@@ -6,8 +6,8 @@
 
 use memory_trainer::eval::{alignment, episode_codes, plot_offsets, plot_prototype, plot_values_pca, retrieval};
 use memory_trainer::{
-    build_bank, build_bank_with_offset, encode_episode, LoadedMemory, MemoryData, MemoryTrainer, OnlineWriter, Stage1Config,
-    Stage1Metrics,
+    build_bank, build_bank_with_offset, encode_episode, write_bank_with_offset, LoadedMemory, MemoryData, MemoryTrainer,
+    OnlineWriter, Stage1Config, Stage1Metrics,
 };
 use std::path::{Path, PathBuf};
 use unimpa_datasets::{synthetic, LeRobotDataset};
@@ -109,6 +109,12 @@ fn train_resume_bank_and_evaluate() {
     let len = std::fs::metadata(&bank_path).unwrap().len();
     build_bank(&mem, &md, &train, &bank_path, true).unwrap();
     assert_eq!(std::fs::metadata(&bank_path).unwrap().len(), len);
+    // The streamed build (what `unimpa memory bank` runs) writes the same bytes, and
+    // extends a file that holds some of the episodes as the held build does.
+    let streamed = tmp.path().join("streamed.umb");
+    assert_eq!(write_bank_with_offset(&mem, &md, &train[..1], &streamed, true, 0).unwrap(), (12, 1));
+    assert_eq!(write_bank_with_offset(&mem, &md, &train, &streamed, true, 0).unwrap(), (4 * 12, 4));
+    assert!(std::fs::read(&streamed).unwrap() == std::fs::read(&bank_path).unwrap(), "streamed bank differs");
     let bank = Bank::open(&bank_path).unwrap();
 
     // Within-rollout insertion: a held-out episode fed frame by frame gives the
