@@ -9,8 +9,9 @@
 # has none): `bash scripts/unimpa_data.sh data/demo` makes one.
 #   unimpa eval --graph graphs/deploy/metaworld-future.yml --checkpoint checkpoints/unimpa-small-pix \
 #     --episodes 1 --video DIR --set VISUAL_BANK=$PWD/data/demo/features/bank-memory-small.umb
-# Differs from metaworld.yml only by that node, the sim's future input and FUTURE_PANEL, and the
-# default checkpoint.
+# Each episode's results row counts the plans, the gate's openings and the mean r_lat (sim input
+# `gate`), with or without --video. Differs from metaworld.yml only by that node, the sim's future
+# and gate inputs and FUTURE_PANEL, and the default checkpoint.
 nodes:
   - id: sim
     path: ../../nodes/metaworld-sim/metaworld_sim.py
@@ -19,6 +20,7 @@ nodes:
       tick: dora/timer/millis/500   # re-sends an observation left RESEND_MS without its action
       memory: action-prior/prior   # the best match's episode/frame, for the video's memory panel
       future: pixel-future/future  # h_pix's predicted frames, for the video's future panel
+      gate: pixel-future/gate      # m_t and r_lat of every plan: gate_plans/gate_open/r_lat_mean per episode
     outputs: [image_corner4, image_gripper, state, obs_full, instruction, episode]
     env:
       TASKS: reach,push,pick-place,drawer-open,button-press-topdown

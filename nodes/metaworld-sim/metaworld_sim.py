@@ -639,6 +639,8 @@ class SimNode:
         # The memory panel of the video: the dataset's frames, and the latest match shown.
         self._memory_frames: MemoryFrames | None = None
         self._memory: tuple[np.ndarray | None, str] | None = None
+        # The pixel-future node's gate decisions of the running episode: (m_t, r_lat).
+        self._gate: list[tuple[float, float]] = []
         if self.config.video_dir and self.config.memory_frames:
             try:
                 self._memory_frames = MemoryFrames(self.config.memory_frames)
@@ -738,6 +740,7 @@ class SimNode:
                 future_panel=self.config.future_panel,
             )
             self._memory = None
+        self._gate = []
         self._event("reset", seed=int(self.sim.seed))
         self.send("instruction", pa.array([self.sim.instruction()]), self._meta())
         self._emit_observation()
@@ -764,6 +767,11 @@ class SimNode:
             row["min_distance"] = round(sim.min_distance, 4)
         if sim.perturber.config.active:
             row["perturb"] = sim.perturber.summary()
+        if self._gate:
+            # The trigger gate at this episode's plans (graphs/deploy/metaworld-future.yml).
+            row["gate_plans"] = len(self._gate)
+            row["gate_open"] = int(sum(m for m, _ in self._gate))
+            row["r_lat_mean"] = round(float(np.mean([r for _, r in self._gate])), 5)
         self.results.append(row)
         if self._video is not None:
             # The state the episode ended in (no observation of it is sent).
@@ -804,12 +812,15 @@ class SimNode:
         if port == "future":
             self._on_future(value, metadata)
             return
+        if port == "gate":
+            self._on_gate(value, metadata)
+            return
         if port == "tick":
             self.on_tick()
             return
         if port not in ("action", "action_chunk"):
             _log(
-                f"input '{port}': unknown port (expected action, action_chunk, memory, future or tick), dropped"
+                f"input '{port}': unknown port (expected action, action_chunk, memory, future, gate or tick), dropped"
             )
             return
         episode = metadata.get("episode")
@@ -900,6 +911,22 @@ class SimNode:
             if isinstance(x, (int, float)) and not isinstance(x, bool):
                 parts.append(f"{name} {x:.3f}")
         self._video.add_future(made, target, pixels.reshape(h, w, 3), " ".join(parts))
+
+    def _on_gate(self, value: pa.Array, metadata: Mapping[str, Any]) -> None:
+        """The pixel-future node's gate decision for a plan (m_t, metadata r_lat): counted
+        per episode for the results row (``gate_plans``, ``gate_open``, ``r_lat_mean``)."""
+        if metadata.get("episode") != self.sim.episode:
+            return
+        r = metadata.get("r_lat")
+        try:
+            m = float(value.to_numpy(zero_copy_only=False)[0])
+        except (pa.ArrowInvalid, TypeError, IndexError) as exc:
+            _log(f"error: input 'gate': expected one float32 value ({exc}); dropped")
+            return
+        if not isinstance(r, (int, float)) or isinstance(r, bool) or not np.isfinite(r) or m not in (0.0, 1.0):
+            _log(f"error: input 'gate': expected m_t in {{0, 1}} and a finite r_lat, got {m!r} / {r!r}; dropped")
+            return
+        self._gate.append((m, float(r)))
 
     def close(self) -> None:
         """Close the results file and the simulator."""

@@ -13,6 +13,8 @@ inputs:
   # the pixel-future node's predicted frames, for the video's future panel (VIDEO_DIR +
   # FUTURE_PANEL=1)
   future: {dtype: uint8, shape: [P, P, 3], encoding: rgb8, required: false}
+  # the pixel-future node's m_t per plan (metadata r_lat): counted in the results row
+  gate: {dtype: float32, shape: [1], required: false}
   # dora/timer/millis/N: an observation left RESEND_MS without its action is sent again
   tick: {dtype: utf8, shape: [], required: false, timer: true}
 required_one_of: [[action, action_chunk]]

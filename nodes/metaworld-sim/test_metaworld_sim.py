@@ -647,6 +647,7 @@ def test_video_future_panel_shows_each_prediction_from_its_target_step(tmp_path,
         node.on_input("action", act, {"episode": 0})  # steps 5, 6 (the last)
     node.close()
     assert node.results[0]["future_frames"] == 2
+    assert "gate_plans" not in node.results[0], "no gate input, no gate counts"
     err = capsys.readouterr().err
     assert "expected 16x16x3 uint8" in err and "expected integer step/target/width/height" in err, err
     with Image.open(tmp_path / "v" / "ep0000-reach-failure.gif") as gif:
@@ -672,3 +673,29 @@ def test_video_future_panel_shows_each_prediction_from_its_target_step(tmp_path,
     node.close()
     with Image.open(next((tmp_path / "off").iterdir())) as gif:
         assert gif.size == (2 * 32, 32 + video.BAR)
+
+
+def test_gate_input_is_counted_per_episode(capsys):
+    """Input `gate` (the pixel-future node's m_t per plan, metadata r_lat): each episode's row
+    counts the plans, the openings and the mean r_lat; another episode's and malformed ones
+    are dropped."""
+    env = dict(BASE_ENV, MAX_STEPS="3", EPISODES_PER_TASK="1", TASKS="reach,push", IMAGE_SIZE="32")
+    node = ms.SimNode(ms.MetaWorldSim(ms.SimConfig.from_env(env)), lambda *a: None)
+    node.start()
+    act = pa.array([0.5, -0.5, 0.2, 0.0], pa.float32())
+    gate = lambda m, ep=0, **meta: node.on_input("gate", pa.array([m], pa.float32()), {"episode": ep, **meta})
+    gate(1.0, r_lat=0.2)
+    gate(0.0, r_lat=0.1)
+    gate(1.0, ep=1, r_lat=0.5)  # not the running episode: dropped
+    gate(0.5, r_lat=0.1)  # not 0 or 1
+    gate(1.0, r_lat=float("nan"))
+    for _ in range(3):
+        node.on_input("action", act, {"episode": 0})
+    gate(1.0, ep=1, r_lat=0.4)
+    for _ in range(3):
+        node.on_input("action", act, {"episode": 1})
+    node.close()
+    first, second = node.results
+    assert (first["gate_plans"], first["gate_open"]) == (2, 1) and abs(first["r_lat_mean"] - 0.15) < 1e-9
+    assert (second["gate_plans"], second["gate_open"], second["r_lat_mean"]) == (1, 1, 0.4)
+    assert capsys.readouterr().err.count("input 'gate'") == 2
