@@ -13,6 +13,18 @@ pub enum NormMode {
     Identity,
 }
 
+impl NormMode {
+    /// The config spelling (`data.norm`): `mean_std`, `quantile` or `identity`.
+    pub fn parse(s: &str) -> Option<Self> {
+        Some(match s {
+            "mean_std" => Self::MeanStd,
+            "quantile" => Self::Quantile,
+            "identity" => Self::Identity,
+            _ => return None,
+        })
+    }
+}
+
 const EPS: f32 = 1e-6;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

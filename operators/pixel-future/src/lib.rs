@@ -111,12 +111,9 @@ impl FutureModel {
         let stats = unimpa_datasets::reader::read_stats_json(&run.dir.join(unimpa_model::run::files::STATS))?;
         let feature = &run.cfg.data.action;
         let s = stats.get(feature).with_context(|| format!("{origin}/stats.json: no statistics for '{feature}'"))?;
-        let mode = match run.cfg.data.norm.as_str() {
-            "mean_std" => unimpa_datasets::NormMode::MeanStd,
-            "quantile" => unimpa_datasets::NormMode::Quantile,
-            "identity" | "" => unimpa_datasets::NormMode::Identity,
-            other => bail!("{origin}: data.norm = {other:?}: expected mean_std, quantile or identity"),
-        };
+        let norm = &run.cfg.data.norm;
+        let mode = unimpa_datasets::NormMode::parse(norm)
+            .with_context(|| format!("{origin}: data.norm = {norm:?}: expected mean_std, quantile or identity"))?;
         let action_norm = Normalizer::from_stats(feature, s, mode)?;
         let space = match m.action_dim {
             4 => ActionSpace::metaworld(),
@@ -367,9 +364,10 @@ impl Operator for PixelFutureNode {
         let key = episode_step(p, port)?;
         match (port, &input.payload) {
             ("world", Payload::Bundle(b)) => {
-                let w = world_expert::decode_world(b, &self.model.run.cfg.model, &Device::Cpu)?;
+                // Only Z_tr: the world K/V are the denoiser's.
+                let z_tr = world_expert::decode_z_tr(b, &self.model.run.cfg.model, &Device::Cpu)?;
                 let slot = self.slot(key);
-                slot.z_tr = Some(w.z_tr);
+                slot.z_tr = Some(z_tr);
                 slot.meta = p.clone();
                 self.try_emit(key, out)
             }

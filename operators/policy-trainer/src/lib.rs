@@ -70,12 +70,7 @@ pub struct Metrics {
 }
 
 pub fn norm_mode(s: &str) -> anyhow::Result<NormMode> {
-    Ok(match s {
-        "mean_std" => NormMode::MeanStd,
-        "quantile" => NormMode::Quantile,
-        "identity" => NormMode::Identity,
-        other => bail!("normalisation {other:?}: expected mean_std, quantile or identity"),
-    })
+    NormMode::parse(s).with_context(|| format!("normalisation {s:?}: expected mean_std, quantile or identity"))
 }
 
 /// Normaliser for `feature` from a LeRobot stats file or dataset.

@@ -57,26 +57,38 @@ pub fn encode_world<'a>(
 /// World Expert, missing layer, wrong shape, non-finite value) is a
 /// specific error.
 pub fn decode_world(b: &Bundle, cfg: &PolicyConfig, dev: &Device) -> anyhow::Result<WorldOut> {
-    let Some(w) = &cfg.world else { bail!("world message: this checkpoint (preset {}) has no World Expert", cfg.preset) };
-    let g = &w.expert;
-    let n = w.tokens;
-    let read = |name: &str, want: &[usize]| -> anyhow::Result<Tensor> {
-        let (shape, vals) = b.get::<f32>(name).with_context(|| format!("world bundle: entry '{name}'"))?;
-        if shape != want {
-            bail!("world bundle: '{name}' has shape {shape:?}, this model expects {want:?} (preset {})", cfg.preset);
-        }
-        if let Some(bad) = vals.iter().find(|v| !v.is_finite()) {
-            bail!("world bundle: '{name}' holds a non-finite value ({bad})");
-        }
-        Ok(Tensor::from_slice(&vals, want, dev)?)
-    };
-    let z_tr = read("z_tr", &[n, g.width])?.unsqueeze(0)?;
+    let w = world_config(cfg)?;
+    let (g, n) = (&w.expert, w.tokens);
+    let z_tr = decode_z_tr(b, cfg, dev)?;
     let want = [1, g.num_kv_heads, n, g.head_dim];
     let layers = (0..g.depth)
-        .map(|l| Ok((read(&format!("k.{l}"), &want)?, read(&format!("v.{l}"), &want)?)))
+        .map(|l| Ok((read_entry(b, cfg, &format!("k.{l}"), &want, dev)?, read_entry(b, cfg, &format!("v.{l}"), &want, dev)?)))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let kv = KvCache { layers, blocks: vec![WORLD_BLOCK; n], valid: vec![true; n], next_pos: vec![n as u32] };
     Ok(WorldOut { z_tr, kv })
+}
+
+/// Only Z_tr `[1, N_w, w]` of a world bundle (what the `pixel-future` node reads), with
+/// the checks of [`decode_world`].
+pub fn decode_z_tr(b: &Bundle, cfg: &PolicyConfig, dev: &Device) -> anyhow::Result<Tensor> {
+    let w = world_config(cfg)?;
+    Ok(read_entry(b, cfg, "z_tr", &[w.tokens, w.expert.width], dev)?.unsqueeze(0)?)
+}
+
+fn world_config(cfg: &PolicyConfig) -> anyhow::Result<&unimpa_model::WorldConfig> {
+    cfg.world.as_ref().with_context(|| format!("world message: this checkpoint (preset {}) has no World Expert", cfg.preset))
+}
+
+/// One f32 entry of a world bundle, checked for its shape and finite values.
+fn read_entry(b: &Bundle, cfg: &PolicyConfig, name: &str, want: &[usize], dev: &Device) -> anyhow::Result<Tensor> {
+    let (shape, vals) = b.get::<f32>(name).with_context(|| format!("world bundle: entry '{name}'"))?;
+    if shape != want {
+        bail!("world bundle: '{name}' has shape {shape:?}, this model expects {want:?} (preset {})", cfg.preset);
+    }
+    if let Some(bad) = vals.iter().find(|v| !v.is_finite()) {
+        bail!("world bundle: '{name}' holds a non-finite value ({bad})");
+    }
+    Ok(Tensor::from_slice(&vals, want, dev)?)
 }
 
 /// The cache the action expert reads: prefix K/V followed by the world K/V
