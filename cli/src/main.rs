@@ -450,6 +450,21 @@ enum BenchCmd {
         #[arg(long)]
         set: Vec<String>,
     },
+    /// Batch assembly (gather + augmentation) for a training config against one training step.
+    Loader {
+        #[arg(long)]
+        config: PathBuf,
+        #[arg(long)]
+        data: PathBuf,
+        /// Config overrides, as `unimpa train --set`.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        #[arg(long, default_value_t = 50)]
+        batches: usize,
+        /// Training steps to time (0 = the loader only).
+        #[arg(long, default_value_t = 10)]
+        steps: usize,
+    },
     /// Cached 10-step sampling vs one uncached forward vs naive recompute.
     Denoise {
         #[arg(long, default_value = "small")]
@@ -720,6 +735,9 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Model { cmd: ModelCmd::Future { run, data, episode, rows, out } } => {
             unimpa::future::future(&run, &data, episode, rows, &out)
+        }
+        Cmd::Bench { cmd: BenchCmd::Loader { config, data, set, batches, steps } } => {
+            policy::bench_loader(&config, &data, &set, batches, steps)
         }
         Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
         Cmd::Bench { cmd: BenchCmd::TrainStep { preset, batch, reps, reference, json, export } } => {

@@ -243,3 +243,62 @@ pub(crate) fn mem_available() -> Option<u64> {
 pub fn run_config(dir: &Path) -> anyhow::Result<TrainConfig> {
     unimpa_model::run::load_run(dir, &Device::Cpu).map(|r| r.cfg).with_context(|| format!("checkpoint {}", dir.display()))
 }
+
+/// `unimpa bench loader`: what assembling one batch costs (gather, colour
+/// jitter, paraphrases) for a training config, with its augmentation and with
+/// it off, against one training step of the same config. `Trainer::run` builds
+/// the next batch on a second thread, so the loader is off the step's path as
+/// long as its time stays under the step's.
+pub fn bench_loader(config: &Path, data: &Path, set: &[String], batches: usize, steps: usize) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(config).map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
+    let cfg = TrainConfig::from_yaml_with_overrides(&text, &config.display().to_string(), set)?;
+    let ds = unimpa_datasets::LeRobotDataset::open(data)?;
+    let batches = batches.max(1);
+    let time_loader = |cfg: &TrainConfig| -> anyhow::Result<f64> {
+        let mut src = policy_trainer::BatchSource::new(cfg, &ds)?;
+        src.next_batch()?;
+        let t0 = Instant::now();
+        for _ in 0..batches {
+            std::hint::black_box(src.next_batch()?);
+        }
+        Ok(1e3 * t0.elapsed().as_secs_f64() / batches as f64)
+    };
+    let mut off = cfg.clone();
+    off.data.augment = Default::default();
+    let mut rows = vec![("loader, augmentation off", time_loader(&off)?)];
+    if !cfg.data.augment.is_off() {
+        rows.push(("loader, the config's augmentation", time_loader(&cfg)?));
+    }
+    if steps > 0 {
+        let out = std::env::temp_dir().join(format!("unimpa-bench-loader-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let mut t = policy_trainer::Trainer::new(cfg.clone(), &ds, &out)?;
+        let one = |t: &mut policy_trainer::Trainer| -> anyhow::Result<f64> {
+            let raw = t.source.next_batch()?;
+            let t0 = Instant::now();
+            t.learner.train_step(&raw)?;
+            Ok(t0.elapsed().as_secs_f64())
+        };
+        one(&mut t)?;
+        let mut secs = Vec::new();
+        for _ in 0..steps {
+            secs.push(one(&mut t)?);
+        }
+        secs.sort_by(f64::total_cmp);
+        rows.push(("training step (median)", 1e3 * secs[secs.len() / 2]));
+        let _ = std::fs::remove_dir_all(&out);
+    }
+    println!(
+        "bench loader: {} at batch {}, {} ({} frames); profile: {}",
+        config.display(),
+        cfg.train.batch_size,
+        data.display(),
+        ds.num_frames(),
+        if cfg!(debug_assertions) { "dev (target/debug, what the trainers run)" } else { "release" }
+    );
+    println!("| what | ms per batch |\n|---|---:|");
+    for (what, ms) in &rows {
+        println!("| {what} | {ms:.1} |");
+    }
+    Ok(())
+}

@@ -1135,11 +1135,30 @@ impl<'a> Trainer<'a> {
             "training"
         );
         let mut log = Logger::open(&self.learner)?;
-        while self.learner.step < stop {
-            let raw = self.source.next_batch()?;
-            let (loss, gn, lr) = self.learner.train_step(&raw)?;
-            bar.inc(1);
-            if let Some(m) = log.after_step(&self.learner, loss, gn, lr, self.source.epoch(), stop)? {
+        let (source, learner) = (&mut self.source, &mut self.learner);
+        // The next batch is assembled (gathered, augmented) on a second thread
+        // while this one trains on the current one. Batches are drawn in the
+        // same order from the same seeded streams, so the run is unchanged;
+        // the loader's serial work (colour jitter, paraphrases) leaves the step's path.
+        std::thread::scope(|scope| -> anyhow::Result<()> {
+            let n = stop.saturating_sub(learner.step);
+            // At most two batches ahead: one in the channel, one being assembled.
+            let (tx, rx) = std::sync::mpsc::sync_channel::<anyhow::Result<(RawBatch, usize)>>(1);
+            scope.spawn(move || {
+                for _ in 0..n {
+                    let item = source.next_batch().map(|b| (b, source.epoch()));
+                    let failed = item.is_err();
+                    // A closed channel: the trainer stopped on an error of its own.
+                    if tx.send(item).is_err() || failed {
+                        break;
+                    }
+                }
+            });
+            for _ in 0..n {
+                let (raw, epoch) = rx.recv().map_err(|_| anyhow::anyhow!("the batch loader thread stopped"))??;
+                let (loss, gn, lr) = learner.train_step(&raw)?;
+                bar.inc(1);
+                let Some(m) = log.after_step(learner, loss, gn, lr, epoch, stop)? else { continue };
                 bar.set_message(format!("loss {:.4} lr {:.2e} {:.1} samples/s", m.loss, m.lr, m.samples_per_s));
                 if bar.is_hidden() {
                     tracing::info!(
@@ -1152,7 +1171,8 @@ impl<'a> Trainer<'a> {
                     );
                 }
             }
-        }
+            Ok(())
+        })?;
         bar.finish();
         Ok(log.lines)
     }

@@ -132,6 +132,45 @@ fn random_shift_moves_each_view_by_its_drawn_offset() {
     assert!(any_moved, "no view was moved");
 }
 
+/// `Trainer::run` assembles the next batch on a second thread while it trains
+/// on the current one; the weights must be those of the plain loop over the
+/// same source, with colour jitter and paraphrases drawing from their streams.
+#[test]
+fn prefetching_run_trains_on_the_batches_of_the_sequential_loop() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 3);
+    let table = tmp.path().join("paraphrases.yml");
+    std::fs::write(&table, "follow the square:\n  - chase the square\n  - track the moving square\n").unwrap();
+    let cfg = config(
+        &format!(
+            ", augment: {{shift: 2, color: {{brightness: 0.4, hue: 0.05, noise: 8}}, language: {{paraphrases: '{}', p: 0.5, word_dropout: 0.1}}}}",
+            table.display()
+        ),
+        "",
+    );
+    let (a, b) = (tmp.path().join("run-a"), tmp.path().join("run-b"));
+    let mut by_hand = Trainer::new(cfg.clone(), &ds, &a).unwrap();
+    let mut batches = Vec::new();
+    for _ in 0..7 {
+        let raw = by_hand.source.next_batch().unwrap();
+        by_hand.learner.train_step(&raw).unwrap();
+        batches.push(raw);
+    }
+    // 3 steps, stop, resume to 7: the prefetch thread's one batch too many at the stop is not used.
+    let mut t = Trainer::new(cfg.clone(), &ds, &b).unwrap();
+    t.run(Some(3)).unwrap();
+    assert_eq!(t.source.position, 3, "the loader stops at the run's last batch");
+    let mut t = Trainer::new(cfg.clone(), &ds, &b).unwrap();
+    t.run(Some(7)).unwrap();
+    assert_eq!((t.learner.step, t.source.position), (7, 7));
+    assert_eq!(to_map(t.learner.weights()), to_map(by_hand.learner.weights()), "same batches, same weights");
+    // The augmentation did act on these batches (else the check above would not see the streams).
+    let mut plain = BatchSource::new(&config("", ""), &ds).unwrap();
+    let first = plain.next_batch().unwrap();
+    assert_eq!(first.frames, batches[0].frames);
+    assert_ne!(first.images, batches[0].images);
+}
+
 #[test]
 fn instruction_augmentation_paraphrases_the_batch_and_is_saved_with_the_run() {
     let tmp = tempfile::tempdir().unwrap();
