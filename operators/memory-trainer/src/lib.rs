@@ -777,6 +777,11 @@ impl OnlineWriter {
         Self { episode, t: 0, state: None, pending: Default::default() }
     }
 
+    /// The recurrent state carried to the next frame (none before the first).
+    pub fn state(&self) -> Option<&MemoryState> {
+        self.state.as_ref()
+    }
+
     /// One frame: features `[V, N_v, d_f]`, patches `[V, T_v, 3 p^2]` (in [0, 1]),
     /// history `[M, D]` normalised. The entry waits for its chunk.
     pub fn push_frame(&mut self, mem: &LoadedMemory, features: &[f32], patches: &[f32], history: &[f32]) -> anyhow::Result<()> {
@@ -788,7 +793,10 @@ impl OnlineWriter {
             history: Tensor::from_slice(history, (1, 1, c.history, c.action_dim), &dev)?,
         };
         let (e, st) = mem.model.encoders.forward(&w, self.state.as_ref(), true)?;
-        self.state = Some(st);
+        // The loaded weights are `Var`s, so every output records the ops it came from:
+        // a state carried as is would keep every earlier frame's Mamba scan alive
+        // (1.1 GB of the memory writer's RSS after one 51-step rollout).
+        self.state = Some(st.detach());
         let flat = |x: &Tensor| -> anyhow::Result<Vec<f32>> { Ok(x.flatten_all()?.to_vec1::<f32>()?) };
         let entry = Entry {
             episode: self.episode,

@@ -127,6 +127,11 @@ fn train_resume_bank_and_evaluate() {
     for t in 0..12 {
         let (f, p) = md.frame_inputs(ep, t);
         wr.push_frame(&mem, &f, &p, &md.history(ep, t)).unwrap();
+        // The carried state holds values only, not the ops of the frames before
+        // (the weights are Vars: an undetached state kept every earlier frame's graph).
+        let st = wr.state().unwrap();
+        let held_graph = st.visual.iter().chain([&st.action]).flat_map(|s| s.conv.iter().chain(&s.ssm)).any(|x| x.track_op());
+        assert!(!held_graph, "step {t}: the online writer's state still records its ops");
         let a = &md.chunk(ep, t, true)[..2];
         wr.push_action(&mem, a, &mut live).unwrap();
         seen_during = seen_during.max(live.len() - before);
