@@ -177,8 +177,15 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
     if let Some(dir) = &a.export {
         return export(dir, &cfg, &vm, &policy, &opt, &x);
     }
+    // Inference runs the weights as `load_run` gives them: plain tensors, no ops recorded.
+    // `tracked` runs the training `Var`s instead (what `load_run` loaded before), for the table.
+    let frozen = match kind {
+        Kind::Infer => Some(Policy::new(&cfg, train::inference_builder(&vm, &Device::Cpu)?)?),
+        Kind::TrainStep => None,
+    };
     // One timed run: total ms and its phases (train: forward, backward, optimizer).
-    let mut once = |fused_on: bool| -> anyhow::Result<(f64, [f64; 3])> {
+    let mut once_with = |fused_on: bool, tracked: bool| -> anyhow::Result<(f64, [f64; 3])> {
+        let policy = if tracked { &policy } else { frozen.as_ref().unwrap_or(&policy) };
         fused::set_enabled(fused_on);
         let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
         let t0 = Instant::now();
@@ -208,15 +215,19 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
         }
         Ok((ms(t0), phases))
     };
-    // Warm-up (page faults, thread pools), then alternate the two modes.
+    let infer = kind == Kind::Infer;
+    // Warm-up (page faults, thread pools), then alternate the modes.
     for _ in 0..2 {
-        once(true)?;
-        once(false)?;
+        once_with(true, false)?;
+        once_with(false, false)?;
     }
-    let (mut on, mut off) = (Vec::new(), Vec::new());
+    let (mut on, mut off, mut tracked) = (Vec::new(), Vec::new(), Vec::new());
     for _ in 0..a.reps {
-        off.push(once(false)?);
-        on.push(once(true)?);
+        off.push(once_with(false, false)?);
+        on.push(once_with(true, false)?);
+        if infer {
+            tracked.push(once_with(true, true)?.0);
+        }
     }
     fused::set_enabled(true);
     let phase = |v: &[(f64, [f64; 3])], i: usize| median(v.iter().map(|r| r.1[i]).collect());
@@ -263,6 +274,11 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
         let vs = reference.map(|r| format!(" {:.2}x |", r / ms)).unwrap_or_default();
         println!("| {name} | {ms:.1} | {:.1} | {:.2}x |{split}{vs}", rate(ms), m_off / ms);
     }
+    if infer {
+        let t = median(tracked.clone());
+        let vs = reference.map(|r| format!(" {:.2}x |", r / t)).unwrap_or_default();
+        println!("| fused, weights as training Vars (ops recorded) | {t:.1} | {:.1} | {:.2}x |{vs}", rate(t), m_off / t);
+    }
     if let Some(r) = reference {
         println!("| PyTorch reference | {r:.1} | {:.1} | {:.2}x |{} 1.00x |", rate(r), m_off / r, if train { " |" } else { "" });
     }
@@ -271,6 +287,7 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
             "bench": if kind == Kind::TrainStep { "train-step" } else { "infer" },
             "preset": cfg.preset, "params": params, "batch": b, "reps": a.reps, "machine": m,
             "composed_ms": m_off, "fused_ms": m_on, "composed_all_ms": off, "fused_all_ms": on,
+            "fused_vars_all_ms": tracked,
             "phases_ms": {"names": ["forward", "backward", "adamw"], "composed": phases_off, "fused": phases_on},
             "pytorch_ms": reference,
         });

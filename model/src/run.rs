@@ -484,9 +484,12 @@ pub fn load_run(dir: &Path, dev: &candle_core::Device) -> anyhow::Result<LoadedR
     let (tensors, meta) = crate::train::load_safetensors(&mpath, dev)?;
     let step = meta.get("step").and_then(|s| s.parse().ok()).unwrap_or(0);
     tracing::info!(weights = %mpath.display(), step, "policy weights");
+    // Checked against the model's variables (names, shapes, nothing extra), then
+    // rebuilt over the same storage as plain tensors: inference records no ops.
     let vm = candle_nn::VarMap::new();
-    let policy = crate::Policy::new(&cfg.model, candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, dev))?;
+    crate::Policy::new(&cfg.model, candle_nn::VarBuilder::from_varmap(&vm, candle_core::DType::F32, dev))?;
     crate::train::assign_vars(&vm, &tensors, &mpath.display().to_string())?;
+    let policy = crate::Policy::new(&cfg.model, crate::train::inference_builder(&vm, dev)?)?;
     Ok(LoadedRun { cfg, policy, step, dir: dir.to_path_buf(), weights: mpath })
 }
 

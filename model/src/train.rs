@@ -6,7 +6,7 @@
 use crate::rng::Rng;
 use anyhow::{bail, Context};
 use candle_core::{backprop::GradStore, DType, Device, Tensor, Var};
-use candle_nn::VarMap;
+use candle_nn::{VarBuilder, VarMap};
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -266,6 +266,17 @@ pub fn assign_vars(vm: &VarMap, map: &HashMap<String, Tensor>, origin: &str) -> 
         );
     }
     Ok(())
+}
+
+/// A builder over the variables' current values as plain tensors (sharing their
+/// storage, no copy): a model built from it records no autograd ops. Models
+/// built from the `VarMap` itself record every op's inputs (the weights are
+/// `Var`s), which at inference keeps intermediates alive for nothing, and
+/// keeps a carried recurrent state's whole history alive.
+pub fn inference_builder(vm: &VarMap, dev: &Device) -> anyhow::Result<VarBuilder<'static>> {
+    let data = vm.data().lock().map_err(|_| anyhow::anyhow!("the model's variables are poisoned (a thread panicked)"))?;
+    let map: HashMap<String, Tensor> = data.iter().map(|(k, v)| (k.clone(), v.as_tensor().detach())).collect();
+    Ok(VarBuilder::from_tensors(map, DType::F32, dev))
 }
 
 /// The step of a resumable run from `<ck>/state.json` (`None`: nothing to

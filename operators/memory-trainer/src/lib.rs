@@ -399,9 +399,11 @@ impl LoadedMemory {
             bail!("{origin}: action_norm has {} dims, the config {}", norm.lo.len(), cfg.action_dim);
         }
         let step = get("step")?.parse().unwrap_or(0);
+        // Frozen after stage 1: checked against the variables, then built over plain tensors (no ops recorded).
         let vm = VarMap::new();
-        let model = MemoryModel::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, dev))?;
+        MemoryModel::new(&cfg, VarBuilder::from_varmap(&vm, DType::F32, dev))?;
         unimpa_model::train::assign_vars(&vm, &tensors, &origin)?;
+        let model = MemoryModel::new(&cfg, unimpa_model::train::inference_builder(&vm, dev)?)?;
         let bytes = std::fs::read(&file)?;
         let id = format!("{:016x}", unimpa_model::fnv1a(unimpa_model::FNV_OFFSET, &bytes));
         Ok(Self { cfg, model, views, norm, id, step })
