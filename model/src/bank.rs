@@ -88,9 +88,12 @@ pub struct BankHeader {
     pub views: Vec<String>,
 }
 
-/// One memory entry M_{e,t}. In a bank loaded with [`Bank::open_action_side`] an entry
-/// keeps only its episode, `t` and chunk: its action key is in the index and its value
-/// `u_a` in the bank's value store ([`Bank::value`]), and its visual side is not held.
+/// One memory entry M_{e,t}. In a loaded [`Bank`] an entry's visual values `u_v` are
+/// held once, in the bank's per-view value stores ([`Bank::value`],
+/// [`Bank::entry_values_v`]), so its `values_v` is empty. In a bank loaded with
+/// [`Bank::open_action_side`] an entry keeps only its episode, `t` and chunk: its action
+/// key is in the index and its value `u_a` in the bank's value store, and its visual side
+/// is not held.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Entry {
     pub episode: u64,
@@ -645,6 +648,8 @@ impl Bank {
                 .map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))?;
             self.values_v[v].push(&e.values_v[v * l.value_v_len()..(v + 1) * l.value_v_len()]);
         }
+        // u_v, most of an entry's bytes, is held once: in the value store the pooling reads.
+        e.values_v = Vec::new();
         self.action.push_entries(e.episode, &e.key_a).map_err(|m| anyhow::anyhow!("{}: {m}", self.path.display()))?;
         self.values_a.push(&e.value_a);
         if self.side == Side::Action {
@@ -785,6 +790,23 @@ impl Bank {
             Direction::Visual(v) => self.values_v[v].pool(weights),
             Direction::Action => self.values_a.pool(weights),
         }
+    }
+
+    /// Entry `i`'s visual values `[V, T_v, d_m]`, every view's (a copy out of the value
+    /// stores, where a loaded bank holds them; empty on an action-side bank).
+    pub fn entry_values_v(&self, i: usize) -> Vec<f32> {
+        self.values_v.iter().flat_map(|s| s.row(i).iter().copied()).collect()
+    }
+
+    /// Entry `i` whole, its visual values copied back from the value stores: what was
+    /// appended, e.g. to append it to another bank (a full bank's `entries[i]` has an
+    /// empty `values_v`, and the bank file refuses an entry without them).
+    pub fn entry(&self, i: usize) -> Entry {
+        let mut e = self.entries[i].clone();
+        if self.side == Side::Full {
+            e.values_v = self.entry_values_v(i);
+        }
+        e
     }
 
     /// Entry `i`'s value in direction `dir` (`u_v` of view `v` or `u_a`); on an

@@ -229,9 +229,9 @@ fn sigkill_during_appends_loses_no_acknowledged_entry() {
         let b = Bank::open(&p).unwrap_or_else(|e| panic!("round {round}: bank does not load after kill -9: {e}"));
         eprintln!("round {round}: acked {acked}, loaded {}, recovery {:?}", b.len(), b.recovery);
         assert!(acked > 0 && b.len() >= acked, "round {round}: {} entries loaded, {acked} were acknowledged", b.len());
-        for e in &b.entries {
+        for (i, e) in b.entries.iter().enumerate() {
             let v = (e.episode * 1000 + e.t as u64) as f32;
-            assert!(e.values_v.iter().chain(&e.chunk).all(|x| *x == v), "round {round}: entry content changed");
+            assert!(b.entry_values_v(i).iter().chain(&e.chunk).all(|x| *x == v), "round {round}: entry content changed");
         }
     }
 }
@@ -293,12 +293,19 @@ fn an_action_side_open_holds_only_the_action_side_and_reloads_the_same() {
             assert_eq!(a.pool(Direction::Action, &wa), full.pool(Direction::Action, &wa));
         }
         assert!(a.retrieve(Direction::Visual(0), &ent(4, 1).keys_v[..8], mode).is_err());
-        // Per entry a full load holds the visual side twice (the entry and the index):
-        // 2 x 2 views x (8 + 512) floats; the action side holds 8 + 24 + 8 floats once,
-        // the entry's header and the episode map.
+        // Per entry a full load holds the visual values once (the value store, not the
+        // entry) and the visual keys twice (raw in the entry, normalised in the index):
+        // 2 views x (512 + 2 x 8) floats, and at most the last growing block of each store
+        // more; the action side holds 8 + 24 + 8 floats once, the entry's header and the
+        // episode map.
         let (ha, hf) = (a.held_bytes(), full.held_bytes());
-        let visual = a.len() * 2 * 2 * (8 + 512) * 4;
+        let visual = a.len() * 2 * (512 + 2 * 8) * 4;
         assert!(hf - ha >= visual && ha * 10 < hf, "action side holds {ha} bytes, the full bank {hf}");
+        assert!(hf - ha <= visual + 2 * (16 * 512 + 16 * 8) * 4 + 4096, "the full bank holds {hf} bytes: u_v more than once?");
+        assert!(full.entries.iter().all(|e| e.values_v.is_empty()), "a full load keeps u_v in the entries too");
+        for i in 0..full.len() {
+            assert_eq!(full.entry(i), ent(full.entries[i].episode, full.entries[i].t), "entry {i} whole again");
+        }
         let once = a.len() * ((8 + 24 + 8) * 4 + std::mem::size_of::<Entry>() + 4);
         let spare = 3 * 16 * 24 * 4 + 4096; // the last block of each store grows by doubling from 16 rows
         assert!(ha <= once + spare, "action side holds {ha} bytes, {once} once");
@@ -374,7 +381,9 @@ fn a_reader_sees_a_prefix_of_the_committed_entries_while_another_process_appends
         for (i, e) in b.entries.iter().enumerate() {
             assert_eq!((e.episode, e.t), expected[i], "{what}: entry {i} is not the committed entry {i}");
             let v = (e.episode * 1000 + e.t as u64) as f32;
-            assert!(e.values_v.iter().chain(&e.chunk).chain(&e.key_a).all(|x| *x == v), "{what}: entry {i} torn");
+            let values_v = b.entry_values_v(i);
+            assert_eq!(values_v.len(), BIG.views * BIG.value_v_len(), "{what}: entry {i}'s visual values");
+            assert!(values_v.iter().chain(&e.chunk).chain(&e.key_a).all(|x| *x == v), "{what}: entry {i} torn");
         }
         // Whole appends only: an episode is either absent or complete.
         if let Some(last) = b.entries.last() {

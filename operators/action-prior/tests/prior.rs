@@ -168,7 +168,7 @@ fn a_bank_of_other_encoders_is_refused() {
     let other = Path::new(&s.bank).with_file_name("other.umb");
     let layout = unimpa_model::bank::BankLayout::from_config(&mem.cfg);
     let mut b = Bank::create(&other, layout, "not-these-encoders", &s.md.views).unwrap();
-    b.append(vec![Bank::open(&s.bank).unwrap().entries[0].clone()]).unwrap();
+    b.append(vec![Bank::open(&s.bank).unwrap().entry(0)]).unwrap();
     let e = ActionPrior::new(mem, Bank::open(&other).unwrap(), Variant::BiasedFlow, Mode::Nearest).err().unwrap().to_string();
     assert!(e.contains("not-these-encoders"), "{e}");
 }

@@ -103,7 +103,7 @@ fn train_resume_bank_and_evaluate() {
     assert_eq!(bank.episode_ids().len(), 4);
     // The stored entries are the encoders' outputs; the chunk is A_t in raw units.
     let again = encode_episode(&mem, &md, train[1], true).unwrap();
-    assert_eq!(&bank.entries[12..24], again.as_slice());
+    assert_eq!((12..24).map(|i| bank.entry(i)).collect::<Vec<_>>(), again);
     assert_eq!(again[3].chunk, md.chunk(train[1], 3, true));
     // Rebuilding skips the episodes already there.
     let len = std::fs::metadata(&bank_path).unwrap().len();
@@ -142,10 +142,11 @@ fn train_resume_bank_and_evaluate() {
     let online = &reloaded.entries[before..];
     let offline = encode_episode(&mem, &md, ep, true).unwrap();
     assert_eq!(online.len(), 12);
-    for (a, b) in online.iter().zip(&offline) {
+    for (k, (a, b)) in online.iter().zip(&offline).enumerate() {
         assert_eq!((a.episode, a.t, &a.chunk), (900, b.t, &b.chunk));
-        let close = |x: &[f32], y: &[f32]| x.iter().zip(y).all(|(p, q)| (p - q).abs() < 1e-4);
-        assert!(close(&a.values_v, &b.values_v) && close(&a.value_a, &b.value_a) && close(&a.keys_v, &b.keys_v));
+        let close = |x: &[f32], y: &[f32]| x.len() == y.len() && x.iter().zip(y).all(|(p, q)| (p - q).abs() < 1e-4);
+        let values_v = reloaded.entry_values_v(before + k);
+        assert!(close(&values_v, &b.values_v) && close(&a.value_a, &b.value_a) && close(&a.keys_v, &b.keys_v));
     }
     // Asynchronous construction: the held-out episodes appended under new ids.
     let more = build_bank_with_offset(&mem, &md, &held, &bank_path, true, 1000).unwrap();

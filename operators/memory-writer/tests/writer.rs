@@ -107,16 +107,17 @@ fn a_successful_rollout_grows_the_bank_like_an_offline_episode() {
     let after = Bank::open(&grown).unwrap();
     let n = ds.episodes[ep].to - ds.episodes[ep].from;
     assert_eq!(after.len(), before + n);
-    let new: Vec<_> = after.entries.iter().filter(|e| e.episode == 1007).collect();
+    let new: Vec<_> = after.entries.iter().enumerate().filter(|(_, e)| e.episode == 1007).collect();
     assert_eq!(new.len(), n);
     // The same episode through the offline path (feature cache + build_bank).
     let mem = memory_trainer::LoadedMemory::load(&t.run, &candle_core::Device::Cpu).unwrap();
     let offline = memory_trainer::build_bank(&mem, &t.data, &[ep], &tmp.path().join("offline.umb"), true).unwrap();
     assert_eq!(offline.len(), n);
     let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() <= 1e-4);
-    for (o, g) in offline.entries.iter().zip(&new) {
+    for ((j, o), (i, g)) in offline.entries.iter().enumerate().zip(new) {
         assert_eq!(o.t, g.t);
-        assert!(close(&o.keys_v, &g.keys_v) && close(&o.values_v, &g.values_v), "visual entry t={} differs", o.t);
+        let (vo, vg) = (offline.entry_values_v(j), after.entry_values_v(i));
+        assert!(close(&o.keys_v, &g.keys_v) && close(&vo, &vg), "visual entry t={} differs", o.t);
         assert!(close(&o.key_a, &g.key_a) && close(&o.value_a, &g.value_a), "action entry t={} differs", o.t);
         assert!(close(&o.chunk, &g.chunk), "chunk t={} differs", o.t);
     }
