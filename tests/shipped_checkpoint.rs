@@ -190,11 +190,13 @@ fn shipped_head_run_falling(
 ) -> (std::path::PathBuf, TrainConfig) {
     let dir = root().join("checkpoints").join(name);
     let run = load_run(&dir, &candle_core::Device::Cpu).unwrap();
-    let sets: Vec<&str> = own.iter().chain(recipe).copied().collect();
+    // The run's own overrides come after the recipe's, so one may set a longer schedule.
+    let sets: Vec<&str> = recipe.iter().chain(own).copied().collect();
     assert_eq!(run.cfg, documented_config(config, &sets), "checkpoints/{name} was not trained with the documented command");
-    assert_eq!((run.step, run.cfg.model.privileged_dim), (15000, 6));
+    let steps = run.cfg.train.steps;
+    assert_eq!((run.step, run.cfg.model.privileged_dim), (steps, 6));
     assert_eq!(run.weights, dir.join(files::EMA), "inference loads the weight average");
-    privileged_run_learned(&dir, 15000, bounds);
+    privileged_run_learned(&dir, steps, bounds);
     (dir, run.cfg)
 }
 
@@ -269,6 +271,19 @@ fn shipped_unimpa_randomised_checkpoints_load_and_match_the_documented_commands(
         assert_eq!(cfg.data.augment.language.is_some(), language.is_some(), "{name}: instruction augmentation");
         assert_eq!(trained_frames(&dir), Some(66081.0), "{name}: not the 66,081 frames of data/mw-reach300-dr");
     }
+}
+
+/// The committed `checkpoints/unimpa-mw-reach300-drl2` (issue M item 4, docs/robustness.md): the
+/// `-drl` recipe on `data/mw-reach300-dr2` (the reach-300 data merged with 493 domain-randomised
+/// demonstrations recorded with seed 5, 42% of the episodes randomised), trained for 22000 steps.
+#[test]
+fn shipped_unimpa_twice_randomised_checkpoint_loads_and_matches_the_documented_command() {
+    let own =
+        ["stage2.bank=data/mw-reach300-dr2/features/bank-memory-small.umb", "train.steps=22000", COLOR_JITTER, LANGUAGE_AUG];
+    let (dir, cfg) =
+        shipped_head_run_falling("unimpa-mw-reach300-drl2", "unimpa-small.yml", &own, &UNIMPA_HEAD_RECIPE, (25.0, 0.015));
+    assert!(cfg.model.world.is_some() && cfg.data.augment.color.is_some() && cfg.data.augment.language.is_some());
+    assert_eq!(trained_frames(&dir), Some(83532.0), "not the 83,532 frames of data/mw-reach300-dr2");
 }
 
 /// The committed `checkpoints/small-mw-reach300-dr` and `-drl`: the baseline's recipe of
