@@ -19,8 +19,7 @@ pub fn train(
     until: Option<usize>,
     set: &[String],
 ) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(config).map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
-    let mut cfg = TrainConfig::from_yaml_with_overrides(&text, &config.display().to_string(), set)?;
+    let mut cfg = read_train_config(config, set)?;
     if let Some(s) = steps {
         cfg.train.steps = s;
     }
@@ -47,6 +46,12 @@ pub fn train(
         out.display()
     );
     Ok(())
+}
+
+/// A training config file with `--set` overrides applied (errors name the file and key).
+fn read_train_config(config: &Path, set: &[String]) -> anyhow::Result<TrainConfig> {
+    let text = std::fs::read_to_string(config).map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
+    TrainConfig::from_yaml_with_overrides(&text, &config.display().to_string(), set)
 }
 
 fn preset_or_file(preset: &str) -> anyhow::Result<PolicyConfig> {
@@ -250,8 +255,7 @@ pub fn run_config(dir: &Path) -> anyhow::Result<TrainConfig> {
 /// the next batch on a second thread, so the loader is off the step's path as
 /// long as its time stays under the step's.
 pub fn bench_loader(config: &Path, data: &Path, set: &[String], batches: usize, steps: usize) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(config).map_err(|e| anyhow::anyhow!("{}: {e}", config.display()))?;
-    let cfg = TrainConfig::from_yaml_with_overrides(&text, &config.display().to_string(), set)?;
+    let cfg = read_train_config(config, set)?;
     let ds = unimpa_datasets::LeRobotDataset::open(data)?;
     let batches = batches.max(1);
     let time_loader = |cfg: &TrainConfig| -> anyhow::Result<f64> {

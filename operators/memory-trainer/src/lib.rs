@@ -795,9 +795,10 @@ impl OnlineWriter {
             history: Tensor::from_slice(history, (1, 1, c.history, c.action_dim), &dev)?,
         };
         let (e, st) = mem.model.encoders.forward(&w, self.state.as_ref(), true)?;
-        // The loaded weights are `Var`s, so every output records the ops it came from:
-        // a state carried as is would keep every earlier frame's Mamba scan alive
-        // (1.1 GB of the memory writer's RSS after one 51-step rollout).
+        // A memory built over `Var`s (a `MemoryTrainer`'s, not `LoadedMemory::load`'s
+        // plain tensors) records the ops of every output: a state carried as is would keep
+        // every earlier frame's Mamba scan alive (1.1 GB of the memory writer's RSS after
+        // one 51-step rollout, before `load` built over plain tensors).
         self.state = Some(st.detach());
         let flat = |x: &Tensor| -> anyhow::Result<Vec<f32>> { Ok(x.flatten_all()?.to_vec1::<f32>()?) };
         let entry = Entry {
