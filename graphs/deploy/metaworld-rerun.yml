@@ -134,11 +134,13 @@ nodes:
   - id: rerun
     path: ../../nodes/rerun-view/rerun_view.py
     inputs:
-      image_corner4: sim/image_corner4
-      image_gripper: sim/image_gripper
-      text_instruction: sim/instruction
-      text_plan: broker/plan_request
-      series_action: safety/action
-      series_chunk: flow-denoiser/action_chunk
+      # backpressure: a viewer that stalls (a slow first frame, a busy machine) catches up
+      # instead of losing the oldest frames; the sim does not wait for it.
+      image_corner4: {source: sim/image_corner4, queue_size: 64, queue_policy: backpressure}
+      image_gripper: {source: sim/image_gripper, queue_size: 64, queue_policy: backpressure}
+      text_instruction: {source: sim/instruction, queue_size: 64, queue_policy: backpressure}
+      text_plan: {source: broker/plan_request, queue_size: 64, queue_policy: backpressure}
+      series_action: {source: safety/action, queue_size: 64, queue_policy: backpressure}
+      series_chunk: {source: flow-denoiser/action_chunk, queue_size: 64, queue_policy: backpressure}
     env:
       RRD: ""             # a .rrd file to write instead of opening the viewer

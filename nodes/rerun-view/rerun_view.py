@@ -59,6 +59,11 @@ class RerunView:
         rr.init(app_id, spawn=not rrd)
         if rrd:
             rr.save(rrd)
+        # The SDK's first log call sets itself up lazily: 0.26 s here idle, 1.5 s on
+        # 2 loaded cores, long enough for a 12-step episode to overflow a queue of 10
+        # (CI lost step 0 that way). One static log now, before the node registers
+        # with dora, pays that cost before any message waits on it.
+        rr.log("recording", rr.TextDocument(f"unimpa live view ({app_id})"), static=True)
         self.logged = 0
         self.dropped = 0
 
