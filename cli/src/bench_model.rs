@@ -28,6 +28,8 @@ pub struct BenchModelArgs {
     pub reference: Option<PathBuf>,
     pub json: Option<PathBuf>,
     pub export: Option<PathBuf>,
+    /// train-step: also time the step split over this many threads (`train.workers`); 1: not.
+    pub workers: usize,
 }
 
 #[derive(Clone, Copy, PartialEq)]
@@ -184,13 +186,33 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
         Kind::TrainStep => None,
     };
     // One timed run: total ms and its phases (train: forward, backward, optimizer).
-    let mut once_with = |fused_on: bool, tracked: bool| -> anyhow::Result<(f64, [f64; 3])> {
+    let vars = vm.all_vars();
+    let mut once_with = |fused_on: bool, tracked: bool, workers: usize| -> anyhow::Result<(f64, [f64; 3])> {
         let policy = if tracked { &policy } else { frozen.as_ref().unwrap_or(&policy) };
         fused::set_enabled(fused_on);
         let ms = |t: Instant| t.elapsed().as_secs_f64() * 1e3;
         let t0 = Instant::now();
         let mut phases = [0.0; 3];
         match kind {
+            Kind::TrainStep if workers > 1 => {
+                // What `unimpa train` runs with train.workers: forward and backward of each share
+                // on its own thread (phases[1] holds both), then one AdamW step.
+                let (_, grads, _) = train::split_backward(b, workers, &vars, |lo, len| {
+                    let future = x.future.as_ref().map(|f| f.narrow(0, lo, len)).transpose()?;
+                    let (l_act, l_lat) = policy.unimpa_loss(
+                        &x.obs.narrow(lo, len)?,
+                        &x.actions.narrow(0, lo, len)?,
+                        &x.noise.narrow(0, lo, len)?,
+                        &x.rho.narrow(0, lo, len)?,
+                        future.as_ref(),
+                    )?;
+                    Ok((l_lat.map_or(Ok(l_act.clone()), |l| &l_act + l)?, ()))
+                })?;
+                phases[1] = ms(t0);
+                let t2 = Instant::now();
+                opt.step(&grads, 1e-7, Some(1.0))?;
+                phases[2] = ms(t2);
+            }
             Kind::TrainStep => {
                 let (l_act, l_lat) = policy.unimpa_loss(&x.obs, &x.actions, &x.noise, &x.rho, x.future.as_ref())?;
                 let loss = match l_lat {
@@ -217,16 +239,23 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
     };
     let infer = kind == Kind::Infer;
     // Warm-up (page faults, thread pools), then alternate the modes.
+    let split = if infer { 1 } else { a.workers };
     for _ in 0..2 {
-        once_with(true, false)?;
-        once_with(false, false)?;
+        once_with(true, false, 1)?;
+        once_with(false, false, 1)?;
+        if split > 1 {
+            once_with(true, false, split)?;
+        }
     }
-    let (mut on, mut off, mut tracked) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut on, mut off, mut tracked, mut par) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     for _ in 0..a.reps {
-        off.push(once_with(false, false)?);
-        on.push(once_with(true, false)?);
+        off.push(once_with(false, false, 1)?);
+        on.push(once_with(true, false, 1)?);
         if infer {
-            tracked.push(once_with(true, true)?.0);
+            tracked.push(once_with(true, true, 1)?.0);
+        }
+        if split > 1 {
+            par.push(once_with(true, false, split)?);
         }
     }
     fused::set_enabled(true);
@@ -274,6 +303,18 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
         let vs = reference.map(|r| format!(" {:.2}x |", r / ms)).unwrap_or_default();
         println!("| {name} | {ms:.1} | {:.1} | {:.2}x |{split}{vs}", rate(ms), m_off / ms);
     }
+    if split > 1 {
+        let t = median(par.iter().map(|r| r.0).collect());
+        let ph = [phase(&par, 1), phase(&par, 2)];
+        let vs = reference.map(|r| format!(" {:.2}x |", r / t)).unwrap_or_default();
+        println!(
+            "| fused, batch split over {split} threads (train.workers) | {t:.1} | {:.1} | {:.2}x | fwd + bwd {:.1} / {:.1} |{vs}",
+            rate(t),
+            m_off / t,
+            ph[0],
+            ph[1]
+        );
+    }
     if infer {
         let t = median(tracked.clone());
         let vs = reference.map(|r| format!(" {:.2}x |", r / t)).unwrap_or_default();
@@ -288,6 +329,7 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
             "preset": cfg.preset, "params": params, "batch": b, "reps": a.reps, "machine": m,
             "composed_ms": m_off, "fused_ms": m_on, "composed_all_ms": off, "fused_all_ms": on,
             "fused_vars_all_ms": tracked,
+            "split_workers": split, "split_all_ms": par.iter().map(|r| r.0).collect::<Vec<_>>(),
             "phases_ms": {"names": ["forward", "backward", "adamw"], "composed": phases_off, "fused": phases_on},
             "pytorch_ms": reference,
         });

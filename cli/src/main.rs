@@ -489,6 +489,9 @@ enum BenchCmd {
         /// Write the weights, inputs and expected numbers for `benches/pytorch_reference.py --parity DIR`, then exit.
         #[arg(long)]
         export: Option<PathBuf>,
+        /// Also time the step with the batch split over this many threads (`train.workers`, what `unimpa train` runs); 1: not
+        #[arg(long, default_value_t = 2)]
+        workers: usize,
     },
     /// One plan at batch 1 (prefix + World Expert + Euler steps), fused kernels vs composed ops.
     Infer {
@@ -740,12 +743,12 @@ fn main() -> anyhow::Result<()> {
             policy::bench_loader(&config, &data, &set, batches, steps)
         }
         Cmd::Bench { cmd: BenchCmd::Denoise { preset, reps } } => policy::bench_denoise(&preset, reps),
-        Cmd::Bench { cmd: BenchCmd::TrainStep { preset, batch, reps, reference, json, export } } => {
-            let a = bench_model::BenchModelArgs { preset, batch, reps, reference, json, export };
+        Cmd::Bench { cmd: BenchCmd::TrainStep { preset, batch, reps, reference, json, export, workers } } => {
+            let a = bench_model::BenchModelArgs { preset, batch, reps, reference, json, export, workers };
             bench_model::run(bench_model::Kind::TrainStep, &a)
         }
         Cmd::Bench { cmd: BenchCmd::Infer { preset, reps, reference, json } } => {
-            let a = bench_model::BenchModelArgs { preset, batch: 1, reps, reference, json, export: None };
+            let a = bench_model::BenchModelArgs { preset, batch: 1, reps, reference, json, export: None, workers: 1 };
             bench_model::run(bench_model::Kind::Infer, &a)
         }
         Cmd::Bench { cmd: BenchCmd::Step { graph, checkpoint, task, episodes, max_steps, json, set } } => {

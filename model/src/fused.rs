@@ -31,6 +31,20 @@ use candle_core::{
 const GELU_C: f32 = 0.797_884_6; // sqrt(2/pi)
 const GELU_A: f32 = 0.044_715;
 
+/// `n` floats for a kernel's output, not zero-filled: `vec![0.0; n]` zero-fills through `memset`,
+/// which for outputs that are overwritten anyway was 3.5% of a training step under `perf`.
+/// candle's own CPU backend allocates its outputs this way (`alloc_uninit`).
+///
+/// # Safety
+/// The caller writes every element before any is read, and returns none unwritten.
+#[allow(clippy::uninit_vec)]
+unsafe fn output_buffer(n: usize) -> Vec<f32> {
+    let mut v = Vec::with_capacity(n);
+    // SAFETY: capacity n was just reserved; the caller's contract covers the contents.
+    unsafe { v.set_len(n) };
+    v
+}
+
 fn slice<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
     let Some((a, b)) = l.contiguous_offsets() else { bail!("{op}: input is not contiguous") };
     match s {
@@ -82,7 +96,38 @@ fn fusable(ts: &[&Tensor]) -> bool {
 /// `1 + tanh` and `1 - tanh^2`, where it is absolute error that counts).
 #[inline]
 pub(crate) fn tanh_via_exp(u: f32) -> f32 {
-    1.0 - 2.0 / ((2.0 * u).exp() + 1.0)
+    1.0 - 2.0 / (exp_f32(2.0 * u) + 1.0)
+}
+
+/// `e^x` without a branch or a call, so that loops over a row vectorise (glibc's `expf` is a
+/// scalar call: 6.4% of a training step under `perf`, from the softmax and GELU). Range
+/// reduction `x = n ln2 + r`, `|r| <= ln2 / 2`, with ln2 split in two (Cody-Waite), then a
+/// degree-6 polynomial for `e^r` and `2^n` put into the exponent bits. Relative error below
+/// 2.5e-7 (2 ulp) over f32's range (`exp_f32_matches_f64_exp` checks it against f64's `exp`).
+/// `x` is clamped to [-87.3, 88.3] (so the exponent stays normal): `e^x` below is 1.2e-38
+/// instead of a subnormal or 0, above 1.9e38 instead of `inf` (the softmax takes terms below
+/// `e^-87` as 0 itself; `tanh_via_exp` saturates to +-1 either way). NaN stays NaN.
+#[inline(always)]
+pub(crate) fn exp_f32(x: f32) -> f32 {
+    const LOG2E: f32 = std::f32::consts::LOG2_E;
+    const LN2_HI: f32 = 0.693_359_4; // 0.693359375: exact in 9 bits, so n * LN2_HI is exact
+    const LN2_LO: f32 = -2.121_944_4e-4;
+    // 1.5 * 2^23: adding it rounds to the nearest integer, which lands in the low mantissa bits.
+    const ROUND: f32 = 12_582_912.0;
+    let x = x.clamp(-87.3, 88.3);
+    let t = x * LOG2E + ROUND;
+    let n = t - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.987_569_1e-4;
+    let p = p * r + 1.398_199_9e-3;
+    let p = p * r + 8.333_452e-3;
+    let p = p * r + 4.166_579_6e-2;
+    let p = p * r + 0.166_666_65;
+    let p = p * r + 0.5;
+    let er = p * (r * r) + r + 1.0;
+    // n is in [-126, 127]: its integer is the low bits of t (an offset of 2^22 in them).
+    let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+    er * f32::from_bits((ni.wrapping_add(127) as u32) << 23)
 }
 
 #[inline]
@@ -122,7 +167,9 @@ struct RmsNormBwd {
 }
 
 fn rms_fwd(x: &[f32], w: Option<&[f32]>, d: usize, eps: f32) -> Vec<f32> {
-    let mut out = vec![0f32; x.len()];
+    // SAFETY: the rows below cover x.len() (a multiple of d: checked by the callers) and each
+    // writes all of its d elements.
+    let mut out = unsafe { output_buffer(x.len()) };
     for (xr, yr) in x.chunks_exact(d).zip(out.chunks_exact_mut(d)) {
         let s = rms_scale(xr, eps);
         match w {
@@ -179,12 +226,10 @@ fn rms_bwd(x: &[f32], w: Option<&[f32]>, g: &[f32], d: usize, eps: f32) -> Vec<f
         }
         // c = mean(g_w * x^)
         let c = gw.iter().zip(xr).map(|(g, x)| g * x * s).sum::<f32>() / d as f32;
-        for i in 0..d {
-            let xh = xr[i] * s;
-            dxr[i] = s * (gw[i] - xh * c);
-            if w.is_some() {
-                dw[i] += gr[i] * xh;
-            }
+        // Zips, not indices, so that both loops vectorise; the same expressions as one loop.
+        dxr.iter_mut().zip(xr).zip(&gw).for_each(|((dx, x), gw)| *dx = s * (gw - x * s * c));
+        if w.is_some() {
+            dw.iter_mut().zip(xr).zip(gr).for_each(|((dw, x), g)| *dw += g * (x * s));
         }
     }
     out
@@ -422,12 +467,17 @@ impl CustomOp3 for GeGluBwd {
     ) -> Result<(CpuStorage, Shape)> {
         let (a, b, g) = (slice(s1, l1, self.name())?, slice(s2, l2, self.name())?, slice(s3, l3, self.name())?);
         let n = a.len();
-        let mut out = vec![0f32; 2 * n];
+        if b.len() != n || g.len() != n {
+            bail!("fused-geglu-bwd: gate {:?}, up {:?} and gradient {:?} differ", l1.dims(), l2.dims(), l3.dims());
+        }
+        // SAFETY: the zip below runs over all n elements of both halves (lengths checked above).
+        let mut out = unsafe { output_buffer(2 * n) };
         let (da, db) = out.split_at_mut(n);
-        for i in 0..n {
-            let (y, dy) = gelu_and_grad(a[i]);
-            da[i] = g[i] * b[i] * dy;
-            db[i] = g[i] * y;
+        // Iterators, not indices: without bounds checks the loop vectorises (exp_f32 included).
+        for ((((a, b), g), da), db) in a.iter().zip(b).zip(g).zip(da.iter_mut()).zip(db.iter_mut()) {
+            let (y, dy) = gelu_and_grad(*a);
+            *da = g * b * dy;
+            *db = g * y;
         }
         Ok((CpuStorage::F32(out), Shape::from(2 * n)))
     }
@@ -490,13 +540,13 @@ const EXP_FLOOR: f32 = -87.0;
 #[inline]
 pub(crate) fn softmax_in_place(row: &mut [f32]) {
     let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0f32;
     for y in row.iter_mut() {
         let z = *y - max;
         // NaN fails the comparison and goes through exp to the output, as in the composition.
-        *y = if z < EXP_FLOOR { 0.0 } else { z.exp() };
-        sum += *y;
+        *y = if z < EXP_FLOOR { 0.0 } else { exp_f32(z) };
     }
+    // Summed in order after the (vectorised) exponentials: the same sum as a running one.
+    let sum = row.iter().sum::<f32>();
     // A fully masked row (all -inf) gives NaN, as the composition does (0/0).
     let inv = 1.0 / sum;
     row.iter_mut().for_each(|y| *y *= inv);
@@ -881,8 +931,10 @@ impl CustomOp3 for Attention {
             None => None,
         };
         let (rows, s, dh) = (d.rows(), d.s, d.dh);
-        let mut out = vec![0f32; q.len()];
-        let mut p_all = vec![0f32; d.b * d.hkv * rows * s];
+        // SAFETY: the (batch, group) blocks below tile both buffers, and each block is a whole
+        // product (matmul_into, accumulate = false): probabilities for p_all, P V for out.
+        let mut out = unsafe { output_buffer(q.len()) };
+        let mut p_all = unsafe { output_buffer(d.b * d.hkv * rows * s) };
         for bi in 0..d.b {
             for g in 0..d.hkv {
                 let p = &mut p_all[(bi * d.hkv + g) * rows * s..][..rows * s];
@@ -939,13 +991,15 @@ impl CustomOp3 for AttentionBwd {
         };
         let (rows, s, dh) = (d.rows(), d.s, d.dh);
         let (nq, nk) = (q.len(), k.len());
-        let mut out = vec![0f32; nq + 2 * nk];
+        // SAFETY: the (batch, group) blocks below tile dq, dk and dv, each block a whole product
+        // (matmul_into, accumulate = false); dp and p_buf are whole products before each read.
+        let mut out = unsafe { output_buffer(nq + 2 * nk) };
         let (dq, rest) = out.split_at_mut(nq);
         let (dk, dv) = rest.split_at_mut(nk);
-        let (mut p_buf, mut dp) = (Vec::new(), vec![0f32; rows * s]);
+        let (mut p_buf, mut dp) = (Vec::new(), unsafe { output_buffer(rows * s) });
         let kept = |all: &Vec<f32>| all.len() == d.b * d.hkv * rows * s;
         if !self.p.as_ref().is_some_and(kept) {
-            p_buf = vec![0f32; rows * s];
+            p_buf = unsafe { output_buffer(rows * s) };
         }
         for bi in 0..d.b {
             for g in 0..d.hkv {
@@ -1279,7 +1333,9 @@ struct LinearBwd {
 }
 
 fn linear_fwd(x: &[f32], w: &[f32], b: Option<&[f32]>, (n, o, k): (usize, usize, usize)) -> Result<Vec<f32>> {
-    let mut y = vec![0f32; n * o];
+    // SAFETY: every row is the bias, or (no bias) gemm writes the whole n x o product without
+    // reading it (accumulate = false; for k = 0 gemm_into writes zeros).
+    let mut y = unsafe { output_buffer(n * o) };
     if let Some(b) = b {
         y.chunks_exact_mut(o.max(1)).for_each(|r| r.copy_from_slice(b));
     }
@@ -1363,7 +1419,8 @@ impl CustomOp3 for LinearBwd {
             bail!("{op}: output gradient {:?} for {n} rows of {o}", l3.dims());
         }
         let nb = if self.bias { o } else { 0 };
-        let mut out = vec![0f32; n * k + o * k + nb];
+        // SAFETY: dx and dw are whole gemm products (accumulate = false), db the row sums.
+        let mut out = unsafe { output_buffer(n * k + o * k + nb) };
         let (dx, rest) = out.split_at_mut(n * k);
         let (dw, db) = rest.split_at_mut(o * k);
         gemm_into((n, k, o), dx, (g, o, 1), (w, k, 1), 1.0, false)?;
@@ -1425,7 +1482,9 @@ impl CustomOp1 for SwapMid {
         if block == 0 || src.len() % block != 0 || src.len() != self.out.elem_count() {
             bail!("fused-swap-heads: {:?} is not [B, {a1}, {a2}, {d}] for {:?}", l.dims(), self.out.dims());
         }
-        let mut out = vec![0f32; src.len()];
+        // SAFETY: src.len() is a multiple of the block (checked above), and within a block
+        // (i, j) -> (j, i) is a bijection of the a1 x a2 rows of d: every element is written.
+        let mut out = unsafe { output_buffer(src.len()) };
         for (sb, ob) in src.chunks_exact(block).zip(out.chunks_exact_mut(block)) {
             for i in 0..a1 {
                 for j in 0..a2 {
@@ -1640,6 +1699,18 @@ pub fn ema_update(shadow: &Tensor, theta: &Tensor, decay: f64) -> Result<()> {
     shadow.inplace_op2(&theta, &Moment { keep: decay as f32, scale: (1.0 - decay) as f32, square: false })
 }
 
+/// `sum(v^2)` in f64 over 8 running sums (so that the loop vectorises: one sequential sum was
+/// 1.2% of a training step), added up at the end.
+fn sum_sq_f64(v: &[f32]) -> f64 {
+    let mut acc = [0f64; 8];
+    let chunks = v.chunks_exact(8);
+    let tail = chunks.remainder().iter().map(|&x| (x as f64) * (x as f64)).sum::<f64>();
+    for c in chunks {
+        acc.iter_mut().zip(c).for_each(|(a, &x)| *a += (x as f64) * (x as f64));
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
 /// Sum of squares of an f32 CPU tensor in one pass (the gradient norm), f64 accumulation.
 pub fn sum_sq(t: &Tensor) -> Result<f64> {
     if !(t.device().is_cpu() && t.dtype() == DType::F32) {
@@ -1648,7 +1719,7 @@ pub fn sum_sq(t: &Tensor) -> Result<f64> {
     let t = t.contiguous()?;
     let (st, l) = t.storage_and_layout();
     match &*st {
-        candle_core::Storage::Cpu(s) => Ok(slice(s, l, "sum-sq")?.iter().map(|&v| (v as f64) * (v as f64)).sum()),
+        candle_core::Storage::Cpu(s) => Ok(sum_sq_f64(slice(s, l, "sum-sq")?)),
         _ => bail!("sum-sq: CPU tensors only"),
     }
 }
@@ -1709,5 +1780,59 @@ pub mod reference {
         const C: f64 = 0.797_884_560_802_865_4; // sqrt(2/pi)
         let inner = ((x.sqr()? * 0.044715)? + 1.0)?.mul(x)?.affine(C, 0.0)?;
         (x * 0.5)?.mul(&(inner.tanh()? + 1.0)?)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{exp_f32, softmax_in_place, tanh_via_exp};
+
+    /// Against f64's `exp` on a dense grid over the range the kernels use and at the edges:
+    /// at most 2 ulp (2.5e-7 relative), and the documented clamps, NaN and saturation.
+    #[test]
+    fn exp_f32_matches_f64_exp() {
+        let mut worst = 0f64;
+        let mut x = -87.0f32;
+        while x <= 88.0 {
+            let want = (x as f64).exp();
+            let rel = ((exp_f32(x) as f64) - want).abs() / want;
+            worst = worst.max(rel);
+            x += 1.0e-3;
+        }
+        for x in [0.0f32, -0.0, 1e-8, -1e-8, 0.5, -0.5, 1.0, 10.0, -10.0, 80.0, -80.0] {
+            let want = (x as f64).exp();
+            worst = worst.max(((exp_f32(x) as f64) - want).abs() / want);
+        }
+        assert!(worst < 2.5e-7, "worst relative error {worst:e}");
+        assert!(worst > 0.0, "the grid is not exercising anything");
+        assert_eq!(exp_f32(0.0), 1.0);
+        // Clamped: below -87.3 the value at -87.3 (a normal number), above 88.3 the value there.
+        assert_eq!(exp_f32(-1e30), exp_f32(-87.3));
+        assert!(exp_f32(-1e30) > 0.0 && exp_f32(-1e30).is_normal());
+        assert_eq!(exp_f32(f32::INFINITY), exp_f32(88.3));
+        assert!(exp_f32(88.3).is_finite() && exp_f32(88.3) > 1e38);
+        assert!(exp_f32(f32::NAN).is_nan());
+        assert_eq!(tanh_via_exp(100.0), 1.0);
+        assert_eq!(tanh_via_exp(-100.0), -1.0);
+        assert!((tanh_via_exp(0.3) as f64 - 0.3f64.tanh()).abs() < 2e-7);
+    }
+
+    /// The softmax keeps its contract with the new exponential: sums to 1, masked keys exactly 0,
+    /// NaN through, and the same values as f64 to 1e-6.
+    #[test]
+    fn softmax_in_place_with_exp_f32() {
+        let mut row = vec![0.3f32, -1.2, 2.5, -1e30, 0.0, 7.0];
+        let x64: Vec<f64> = row.iter().map(|&v| v as f64).collect();
+        softmax_in_place(&mut row);
+        let m = x64.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+        let z: f64 = x64.iter().map(|v| (v - m).exp()).sum();
+        for (y, x) in row.iter().zip(&x64) {
+            assert!((*y as f64 - (x - m).exp() / z).abs() < 1e-6, "{y} vs {}", (x - m).exp() / z);
+        }
+        assert_eq!(row[3], 0.0);
+        assert!((row.iter().map(|&v| v as f64).sum::<f64>() - 1.0).abs() < 1e-6);
+        let mut nan = vec![1.0f32, f32::NAN];
+        softmax_in_place(&mut nan);
+        assert!(nan.iter().all(|v| v.is_nan()));
     }
 }

@@ -55,6 +55,25 @@ impl Observation {
     pub fn batch(&self) -> Result<usize> {
         self.images.dim(0)
     }
+
+    /// Samples `lo .. lo + len` (views of the tensors, a copy of the token ids): one worker's
+    /// share of a training batch (`train::split_backward`).
+    pub fn narrow(&self, lo: usize, len: usize) -> Result<Observation> {
+        let b = self.batch()?.max(1);
+        let n = |t: &Tensor| t.narrow(0, lo, len);
+        let (tt, tv) = (self.text.len() / b, self.text_valid.len() / b);
+        if lo + len > b || self.text.len() != tt * b || self.text_valid.len() != tv * b {
+            candle_core::bail!("observation: samples {lo}..{} of a batch of {b} with {} text ids", lo + len, self.text.len());
+        }
+        Ok(Observation {
+            images: n(&self.images)?,
+            text: self.text[lo * tt..(lo + len) * tt].to_vec(),
+            text_valid: self.text_valid[lo * tv..(lo + len) * tv].to_vec(),
+            state: n(&self.state)?,
+            prior: self.prior.as_ref().map(n).transpose()?,
+            privileged: self.privileged.as_ref().map(n).transpose()?,
+        })
+    }
 }
 
 #[derive(Debug, Clone)]

@@ -126,6 +126,17 @@ pub struct OptimConfig {
     /// checkpoints a validation seed chooses from.
     #[serde(default, skip_serializing_if = "is_zero_usize")]
     pub snapshot_every: usize,
+    /// Threads a step's batch is split over (`1`: one pass on one thread). Each takes an equal
+    /// share of the samples through the forward and backward pass and the gradients are added,
+    /// weighted by share: the batch's gradient up to summation order, and about 1.9x the
+    /// samples/s on 2 cores (docs/benchmarks.md). Not with L_pix (`stage2.lambda_pix` > 0),
+    /// whose gated mean runs as one pass.
+    #[serde(default = "default_workers")]
+    pub workers: usize,
+}
+
+fn default_workers() -> usize {
+    2
 }
 
 fn is_zero_usize(x: &usize) -> bool {
@@ -544,6 +555,7 @@ pub fn tiny_train_config() -> TrainConfig {
             checkpoint_every: 10,
             ema: 0.0,
             snapshot_every: 0,
+            workers: default_workers(),
         },
         stage2: None,
     }

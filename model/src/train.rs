@@ -10,6 +10,86 @@ use candle_nn::{VarBuilder, VarMap};
 use std::collections::HashMap;
 use std::path::Path;
 
+/// The process's pool of `n` worker threads for [`split_backward`], built on first use.
+fn worker_pool(n: usize) -> anyhow::Result<&'static rayon::ThreadPool> {
+    use std::sync::{Mutex, OnceLock};
+    static POOLS: OnceLock<Mutex<HashMap<usize, &'static rayon::ThreadPool>>> = OnceLock::new();
+    let mut pools =
+        POOLS.get_or_init(|| Mutex::new(HashMap::new())).lock().map_err(|_| anyhow::anyhow!("worker pools poisoned"))?;
+    if let Some(p) = pools.get(&n) {
+        return Ok(p);
+    }
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .thread_name(|i| format!("train-worker-{}", i + 1))
+        .build()
+        .context("starting the training worker threads")?;
+    let pool: &'static rayon::ThreadPool = Box::leak(Box::new(pool));
+    pools.insert(n, pool);
+    Ok(pool)
+}
+
+/// Data parallelism on one machine (`train.workers`): a batch of `b` samples split into
+/// `workers` contiguous parts of nearly equal size, `loss(lo, len)` of each part built and
+/// differentiated on its own thread (the first on the calling one), each part's loss scaled by
+/// its share `len / b` before the backward pass, and the parts' gradients of `vars` added.
+/// For a loss that is a mean over samples this is the batch's gradient up to summation order.
+/// Returns the batch's loss (the sum of the scaled part losses), the gradients (the first
+/// part's store, holding the sums for `vars`) and each part's share and extra output `M`.
+pub fn split_backward<M: Send>(
+    b: usize,
+    workers: usize,
+    vars: &[Var],
+    loss: impl Fn(usize, usize) -> anyhow::Result<(Tensor, M)> + Sync,
+) -> anyhow::Result<(f64, GradStore, Vec<(f64, M)>)> {
+    let workers = workers.clamp(1, b.max(1));
+    let parts: Vec<(usize, usize)> = (0..workers).map(|i| (i * b / workers, (i + 1) * b / workers - i * b / workers)).collect();
+    let run = |&(lo, len): &(usize, usize)| -> anyhow::Result<(f64, GradStore, f64, M)> {
+        let share = len as f64 / b.max(1) as f64;
+        let (l, m) = loss(lo, len)?;
+        let l = if workers == 1 { l } else { (l * share)? };
+        Ok((l.to_scalar::<f32>()? as f64, l.backward()?, share, m))
+    };
+    let mut slots: Vec<Option<anyhow::Result<_>>> = (0..workers).map(|_| None).collect();
+    let (first, rest) = slots.split_at_mut(1);
+    if workers > 1 {
+        // Parts 1.. on the pool's threads, part 0 on this one. The threads live as long as the
+        // process: a thread spawned per step started with an empty allocator heap, and its
+        // page faults (`clear_page` in the kernel) were 10% of a split step under `perf`.
+        worker_pool(workers - 1)?.in_place_scope(|sc| {
+            let run = &run;
+            for (slot, p) in rest.iter_mut().zip(&parts[1..]) {
+                sc.spawn(move |_| *slot = Some(run(p)));
+            }
+            first[0] = Some(run(&parts[0]));
+        });
+    } else {
+        first[0] = Some(run(&parts[0]));
+    }
+    let mut results = slots
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("a training worker did not run"))))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let total: f64 = results.iter().map(|r| r.0).sum();
+    let (_, mut grads, share0, m0) = results.remove(0);
+    for var in vars {
+        let mut g = grads.get(var.as_tensor()).cloned();
+        for (_, other, _, _) in &results {
+            if let Some(o) = other.get(var.as_tensor()) {
+                g = Some(match g {
+                    Some(g) => (g + o)?,
+                    None => o.clone(),
+                });
+            }
+        }
+        if let Some(g) = g {
+            grads.insert(var.as_tensor(), g);
+        }
+    }
+    let extras = std::iter::once((share0, m0)).chain(results.into_iter().map(|(_, _, s, m)| (s, m))).collect();
+    Ok((total, grads, extras))
+}
+
 /// Variables of a VarMap, sorted by name (a stable order for init and the optimizer).
 pub fn sorted_vars(vm: &VarMap) -> Vec<(String, Var)> {
     let data = vm.data().lock().map(|d| d.clone()).unwrap_or_default();

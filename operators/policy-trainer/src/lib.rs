@@ -211,6 +211,80 @@ pub struct RawBatch {
     pub frames: Vec<usize>,
 }
 
+/// One step's model inputs over the whole batch (what [`part_loss`] reads), every tensor
+/// with the batch first.
+struct StepInputs {
+    obs: Observation,
+    actions: Tensor,
+    noise: Tensor,
+    rho: Tensor,
+    /// Stage 2's future features (L_lat's target).
+    future: Option<Tensor>,
+    /// The privileged head's targets and its loss weight.
+    privileged: Option<(Tensor, f64)>,
+}
+
+impl StepInputs {
+    /// Samples `lo .. lo + len` of every input.
+    fn part(&self, lo: usize, len: usize) -> candle_core::Result<StepInputs> {
+        let n = |t: &Tensor| t.narrow(0, lo, len);
+        Ok(StepInputs {
+            obs: self.obs.narrow(lo, len)?,
+            actions: n(&self.actions)?,
+            noise: n(&self.noise)?,
+            rho: n(&self.rho)?,
+            future: self.future.as_ref().map(n).transpose()?,
+            privileged: self.privileged.as_ref().map(|(t, w)| Ok::<_, candle_core::Error>((n(t)?, *w))).transpose()?,
+        })
+    }
+}
+
+#[derive(Clone, Copy)]
+struct LossWeights {
+    lambda_lat: f64,
+    /// Stage 2 (L_lat is part of the loss, its terms are logged).
+    stage2: bool,
+}
+
+/// What a step logs, from one part of the batch or averaged over the parts.
+#[derive(Default)]
+struct StepMetrics {
+    /// (L_act, L_lat) in stage 2.
+    terms: Option<(f64, f64)>,
+    /// (L_priv, the head's prediction and target, normalised).
+    privileged: Option<(f64, Vec<f32>, Vec<f32>)>,
+}
+
+struct PartLoss {
+    loss: Tensor,
+    z_tr: Option<Tensor>,
+    f_hat: Option<Tensor>,
+    metrics: StepMetrics,
+}
+
+/// The training loss of one part of a batch (all of it, or one worker's share): L_act
+/// (+ lambda_lat L_lat in stage 2) (+ the privileged head's weighted L_priv). Every term is a
+/// mean over the part's samples, so parts weighted by their size add up to the batch's loss.
+fn part_loss(policy: &Policy, inp: &StepInputs, w: LossWeights) -> anyhow::Result<PartLoss> {
+    let t2 = policy.unimpa_terms(&inp.obs, &inp.actions, &inp.noise, &inp.rho, inp.future.as_ref())?;
+    let mut metrics = StepMetrics::default();
+    let mut loss = if w.stage2 {
+        let l_lat = t2.l_lat.context("stage 2: the model gave no latent prediction")?;
+        metrics.terms = Some((t2.l_act.to_scalar::<f32>()? as f64, l_lat.to_scalar::<f32>()? as f64));
+        (t2.l_act + (l_lat * w.lambda_lat)?)?
+    } else {
+        t2.l_act
+    };
+    if let Some((target, weight)) = &inp.privileged {
+        let pred = policy.privileged(&t2.vision)?;
+        let l_priv = (&pred - target)?.sqr()?.mean_all()?;
+        let (pv, tv) = (pred.detach().flatten_all()?.to_vec1::<f32>()?, target.flatten_all()?.to_vec1::<f32>()?);
+        metrics.privileged = Some((l_priv.to_scalar::<f32>()? as f64, pv, tv));
+        loss = (loss + (l_priv * *weight)?)?;
+    }
+    Ok(PartLoss { loss, z_tr: t2.z_tr, f_hat: t2.f_hat, metrics })
+}
+
 /// Batches from a dataset in the sampler's seeded order.
 pub struct BatchSource<'a> {
     ds: &'a LeRobotDataset,
@@ -770,71 +844,120 @@ impl Learner {
         let t = &self.cfg.train;
         let lr = train::lr_at(self.step, t.lr, t.warmup, t.steps, t.final_lr_ratio);
         let clip = (t.grad_clip > 0.0).then_some(t.grad_clip);
-        let (mut obs, actions, mut noise, rho) = self.tensors(raw)?;
-        let (privileged_target, teacher) = self.privileged_inputs(raw)?;
-        obs.privileged = teacher;
-        let vision;
-        let mut loss = match (&self.stage2, &self.cfg.stage2) {
-            (Some(sd), Some(s2)) => {
-                let (future, prior) = self.stage2_tensors(sd, s2, raw)?;
-                match (prior, s2.prior_use) {
-                    (Some(p), PriorUse::Bias) => noise = (noise + (p * s2.lambda_p)?)?,
-                    (Some(p), PriorUse::Condition) => obs.prior = Some(p),
-                    (None, PriorUse::Condition) => bail!("stage 2: prior_use condition, but no priors were attached"),
-                    (None, PriorUse::Bias) => {}
-                }
-                let t2 = self.policy.unimpa_terms(&obs, &actions, &noise, &rho, Some(&future))?;
-                vision = Some(t2.vision.clone());
-                let l_lat = t2.l_lat.context("stage 2: the model gave no latent prediction")?;
-                self.last_terms = Some((t2.l_act.to_scalar::<f32>()? as f64, l_lat.to_scalar::<f32>()? as f64));
-                let mut loss = (t2.l_act + (l_lat * s2.lambda_lat)?)?;
-                if s2.lambda_pix > 0.0 {
-                    let (Some(z), Some(fh)) = (&t2.z_tr, &t2.f_hat) else { bail!("stage 2: no Z_tr / F_hat for L_pix") };
-                    let px = self.pixel_inputs(raw, fh)?;
-                    let pred = self.policy.pixel(z, &px.values)?;
-                    let l_pix = unimpa_model::pixel::pixel_loss(&pred, &px.target, &px.gate)?;
-                    let b = px.fired.len().max(1) as f64;
-                    self.last_pixel = Some((
-                        l_pix.to_scalar::<f32>()? as f64,
-                        px.fired.iter().filter(|m| **m).count() as f64 / b,
-                        px.best_sim.iter().map(|s| f64::from(*s)).sum::<f64>() / b,
-                    ));
-                    loss = (loss + (l_pix * s2.lambda_pix)?)?;
-                }
-                loss
-            }
-            (None, Some(_)) => bail!("stage 2: call Learner::attach_dataset before training"),
-            _ => {
-                let t = self.policy.unimpa_terms(&obs, &actions, &noise, &rho, None)?;
-                vision = Some(t.vision);
-                t.l_act
-            }
-        };
-        if let (Some(pd), Some(p), Some(target)) = (&self.privileged, &self.cfg.data.privileged, privileged_target) {
-            let vision = vision.context("privileged head: the forward gave no vision tokens")?;
-            let pred = self.policy.privileged(&vision)?;
-            let l_priv = (&pred - &target)?.sqr()?.mean_all()?;
-            // The same error in the feature's own units (metres for positions).
-            let (mut pv, mut tv) = (pred.detach().flatten_all()?.to_vec1::<f32>()?, target.flatten_all()?.to_vec1::<f32>()?);
-            pd.norm.unnormalize(&mut pv);
-            pd.norm.unnormalize(&mut tv);
-            let mse = pv.iter().zip(&tv).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / pv.len().max(1) as f64;
-            self.last_privileged = Some((l_priv.to_scalar::<f32>()? as f64, mse.sqrt()));
-            loss = (loss + (l_priv * p.weight)?)?;
-        } else if self.cfg.data.privileged.is_some() {
-            bail!("key 'data.privileged': call Learner::attach_dataset before training (it loads the targets)");
-        }
-        let lv = loss.to_scalar::<f32>()? as f64;
-        if !lv.is_finite() {
-            bail!("step {}: loss is {lv}", self.step);
-        }
-        let grads = loss.backward()?;
+        let (lv, grads) = self.loss_and_grads(raw)?;
         let gn = self.opt.step(&grads, lr, clip)?;
         if let Some(e) = &mut self.ema {
             e.update()?;
         }
         self.step += 1;
         Ok((lv, gn, lr))
+    }
+
+    /// The training loss of `raw` at this step and its gradients (over `train.workers`
+    /// threads), without stepping the optimiser; records the step's logged terms
+    /// (`last_terms`, `last_pixel`, `last_privileged`).
+    pub fn loss_and_grads(&mut self, raw: &RawBatch) -> anyhow::Result<(f64, candle_core::backprop::GradStore)> {
+        let t = &self.cfg.train;
+        let (mut obs, actions, mut noise, rho) = self.tensors(raw)?;
+        let (privileged_target, teacher) = self.privileged_inputs(raw)?;
+        obs.privileged = teacher;
+        let (mut future, mut lambda_lat, mut lambda_pix) = (None, 0.0, 0.0);
+        match (&self.stage2, &self.cfg.stage2) {
+            (Some(sd), Some(s2)) => {
+                let (f, prior) = self.stage2_tensors(sd, s2, raw)?;
+                match (prior, s2.prior_use) {
+                    (Some(p), PriorUse::Bias) => noise = (noise + (p * s2.lambda_p)?)?,
+                    (Some(p), PriorUse::Condition) => obs.prior = Some(p),
+                    (None, PriorUse::Condition) => bail!("stage 2: prior_use condition, but no priors were attached"),
+                    (None, PriorUse::Bias) => {}
+                }
+                (future, lambda_lat, lambda_pix) = (Some(f), s2.lambda_lat, s2.lambda_pix);
+            }
+            (None, Some(_)) => bail!("stage 2: call Learner::attach_dataset before training"),
+            _ => {}
+        }
+        let privileged = match (&self.privileged, &self.cfg.data.privileged, privileged_target) {
+            (Some(_), Some(p), Some(target)) => Some((target, p.weight)),
+            _ if self.cfg.data.privileged.is_some() => {
+                bail!("key 'data.privileged': call Learner::attach_dataset before training (it loads the targets)")
+            }
+            _ => None,
+        };
+        let inputs = StepInputs { obs, actions, noise, rho, future, privileged };
+        let weights = LossWeights { lambda_lat, stage2: self.cfg.stage2.is_some() };
+        // L_pix reads the model's own prediction back through the memory (pixel_inputs) and
+        // averages over the samples its gate fires on: it runs as one pass.
+        let workers = if lambda_pix > 0.0 { 1 } else { t.workers.clamp(1, raw.batch.max(1)) };
+        let (lv, grads, metrics) = if workers == 1 {
+            let out = part_loss(&self.policy, &inputs, weights)?;
+            let mut loss = out.loss;
+            if lambda_pix > 0.0 {
+                let (Some(z), Some(fh)) = (&out.z_tr, &out.f_hat) else { bail!("stage 2: no Z_tr / F_hat for L_pix") };
+                let px = self.pixel_inputs(raw, fh)?;
+                let pred = self.policy.pixel(z, &px.values)?;
+                let l_pix = unimpa_model::pixel::pixel_loss(&pred, &px.target, &px.gate)?;
+                let b = px.fired.len().max(1) as f64;
+                self.last_pixel = Some((
+                    l_pix.to_scalar::<f32>()? as f64,
+                    px.fired.iter().filter(|m| **m).count() as f64 / b,
+                    px.best_sim.iter().map(|s| f64::from(*s)).sum::<f64>() / b,
+                ));
+                loss = (loss + (l_pix * lambda_pix)?)?;
+            }
+            let lv = loss.to_scalar::<f32>()? as f64;
+            if !lv.is_finite() {
+                bail!("step {}: loss is {lv}", self.step);
+            }
+            (lv, loss.backward()?, out.metrics)
+        } else {
+            self.parallel_grads(&inputs, weights, workers)?
+        };
+        if let Some((l_act, l_lat)) = metrics.terms {
+            self.last_terms = Some((l_act, l_lat));
+        }
+        if let (Some(pd), Some((l_priv, pred, target))) = (&self.privileged, metrics.privileged) {
+            // The same error in the feature's own units (metres for positions).
+            let (mut pv, mut tv) = (pred, target);
+            pd.norm.unnormalize(&mut pv);
+            pd.norm.unnormalize(&mut tv);
+            let mse = pv.iter().zip(&tv).map(|(a, b)| f64::from(a - b).powi(2)).sum::<f64>() / pv.len().max(1) as f64;
+            self.last_privileged = Some((l_priv, mse.sqrt()));
+        }
+        Ok((lv, grads))
+    }
+
+    /// `train.workers` > 1: [`train::split_backward`] over the parts of `inputs`, each part's
+    /// [`part_loss`] on its own thread. Returns (loss, gradients, the metrics averaged by share).
+    fn parallel_grads(
+        &self,
+        inputs: &StepInputs,
+        w: LossWeights,
+        workers: usize,
+    ) -> anyhow::Result<(f64, candle_core::backprop::GradStore, StepMetrics)> {
+        let b = inputs.obs.batch()?;
+        let policy = &self.policy;
+        let (lv, grads, parts) = train::split_backward(b, workers, &self.vm.all_vars(), |lo, len| {
+            let out = part_loss(policy, &inputs.part(lo, len)?, w)?;
+            Ok((out.loss, out.metrics))
+        })?;
+        if !lv.is_finite() {
+            bail!("step {}: loss is {lv}", self.step);
+        }
+        // The logged terms: each part's, weighted by its share.
+        let mut metrics = StepMetrics::default();
+        for (share, m) in parts {
+            if let Some((a, l)) = m.terms {
+                let (sa, sl) = metrics.terms.unwrap_or((0.0, 0.0));
+                metrics.terms = Some((sa + share * a, sl + share * l));
+            }
+            if let Some((l, p, t)) = m.privileged {
+                let (sl, mut sp, mut st) = metrics.privileged.take().unwrap_or_default();
+                sp.extend(p);
+                st.extend(t);
+                metrics.privileged = Some((sl + share * l, sp, st));
+            }
+        }
+        Ok((lv, grads, metrics))
     }
 
     /// L_pix inputs of a batch from the latent head's prediction `f_hat`

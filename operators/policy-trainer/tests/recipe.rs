@@ -384,3 +384,47 @@ fn teacher_noise_feeds_blurred_targets_to_the_privileged_token() {
     let (target, teacher) = t.learner.privileged_inputs(&raw).unwrap();
     assert!(target.is_some() && teacher.is_none());
 }
+
+/// `train.workers`: the batch split over threads gives the batch's loss and gradient (up to
+/// summation order) for every variable, with the privileged head's term in the loss, for an
+/// even and an uneven split; the logged L_priv and RMSE are the batch's too.
+#[test]
+fn split_batch_gives_the_gradient_of_the_whole_batch() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = dataset(&tmp, 4);
+    let priv_key = ", privileged: {feature: observation.state, dims: [1, 0], weight: 2.0}";
+    let learner = |workers: usize, batch: usize| {
+        let sets = [format!("train.workers={workers}"), format!("train.batch_size={batch}")];
+        let cfg = TrainConfig::from_yaml_with_overrides(&config_text(priv_key, ""), "workers test", &sets).unwrap();
+        Trainer::new(cfg, &ds, &tmp.path().join(format!("run-{workers}-{batch}"))).unwrap()
+    };
+    for (batch, workers) in [(4, 2), (5, 2), (5, 3)] {
+        let mut one = learner(1, batch);
+        let mut split = learner(workers, batch);
+        let raw = one.source.next_batch().unwrap();
+        assert_eq!(split.source.next_batch().unwrap().frames, raw.frames);
+        let (l1, g1) = one.learner.loss_and_grads(&raw).unwrap();
+        let (l2, g2) = split.learner.loss_and_grads(&raw).unwrap();
+        assert!((l1 - l2).abs() <= 1e-6 * l1.abs(), "loss {l1} vs {l2} ({batch} over {workers})");
+        let (p1, p2) = (one.learner.last_privileged.unwrap(), split.learner.last_privileged.unwrap());
+        assert!((p1.0 - p2.0).abs() < 1e-6 * p1.0 && (p1.1 - p2.1).abs() < 1e-6 * p1.1, "{p1:?} vs {p2:?}");
+        let (mut vars, mut worst) = (0, 0f64);
+        // The variables themselves (their tensors share the variables' ids), sorted by name.
+        for ((n1, v1), (n2, v2)) in one.learner.weights().iter().zip(split.learner.weights().iter()) {
+            assert_eq!(n1, n2);
+            let a = g1.get(v1).map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let b = g2.get(v2).map(|g| g.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+            let (Some(a), Some(b)) = (a, b) else {
+                panic!("{n1}: a gradient in one run only ({batch} over {workers})");
+            };
+            // Relative to the variable's largest gradient, or 1e-3 where that is ~0 (the key
+            // biases: the softmax cancels them, their gradient is rounding noise).
+            let scale = a.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-3) as f64;
+            let diff = a.iter().zip(&b).fold(0f64, |m, (x, y)| m.max((x - y).abs() as f64));
+            worst = worst.max(diff / scale);
+            vars += 1;
+        }
+        assert!(vars > 20, "only {vars} variables compared");
+        assert!(worst < 1e-4, "largest gradient difference {worst:e} of the variable's largest ({batch} over {workers})");
+    }
+}
