@@ -25,7 +25,8 @@ DATA="${DATA:-data/mw100}"
 RUN="runs/curve/$NAME"
 mkdir -p runs/curve
 # shellcheck disable=SC2086
-$U train --config "$CONFIG" --data "$DATA" --out "$RUN" --set "train.snapshot_every=$EVERY" ${TRAIN_SET:-} \
+# One training thread (train.workers=1): the evaluations take the other core.
+$U train --config "$CONFIG" --data "$DATA" --out "$RUN" --set "train.snapshot_every=$EVERY" --set train.workers=1 ${TRAIN_SET:-} \
   > "runs/curve/$NAME.train.log" 2>&1 &
 TRAIN_PID=$!
 trap 'kill $TRAIN_PID 2>/dev/null || true' INT TERM

@@ -12,7 +12,8 @@
 //!   view, brightness x `[1-b, 1+b]`, contrast about the image's mean grey
 //!   x `[1-c, 1+c]`, saturation (blend with the grey image) x `[1-s, 1+s]`,
 //!   hue rotated by up to `h` turns in YIQ space, then Gaussian pixel noise of
-//!   up to `noise` (of 255), applied in that order after the shift.
+//!   up to `noise` (of 255; drawn from 4096 quantiles, [`gaussian_quantiles`]),
+//!   applied in that order after the shift.
 //!
 //! - **Instruction augmentation** (for the `language` perturbation of issue
 //!   M): per sample, with probability `p` the dataset's instruction is
@@ -191,6 +192,52 @@ impl ColorJitter {
     }
 }
 
+/// The standard normal's quantiles at `(i + 0.5) / 4096`, rescaled to variance 1: the pixel
+/// noise picks one by a uniform 12-bit index. A Box-Muller draw per value (`ln`, `sqrt`, `cos`)
+/// was ~80% of the colour jitter's time, 27 of the 34 ms it took per training batch; this is a
+/// normal truncated at +-3.7 sigma in 4096 equiprobable steps (the noise is rounded to whole
+/// levels of 255 after it). Built once per process from `erf`'s power series by bisection.
+pub fn gaussian_quantiles() -> &'static [f32; 4096] {
+    static TABLE: std::sync::OnceLock<[f32; 4096]> = std::sync::OnceLock::new();
+    TABLE.get_or_init(|| {
+        // Phi(x) = (1 + erf(x / sqrt 2)) / 2, erf(z) = 2 / sqrt(pi) sum_n (-1)^n z^(2n+1) / (n! (2n+1)),
+        // accurate in f64 for the |x| < 4 needed here.
+        let phi = |x: f64| {
+            let z = x / std::f64::consts::SQRT_2;
+            let (mut term, mut sum, mut n) = (z, z, 0.0);
+            while term.abs() > 1e-17 * sum.abs().max(1e-300) && n < 200.0 {
+                n += 1.0;
+                term *= -z * z / n;
+                sum += term / (2.0 * n + 1.0);
+            }
+            0.5 * (1.0 + 2.0 / std::f64::consts::PI.sqrt() * sum)
+        };
+        let mut upper = [0f64; 2048];
+        for (i, u) in upper.iter_mut().enumerate() {
+            let p = (2048.0 + i as f64 + 0.5) / 4096.0;
+            let (mut lo, mut hi) = (0.0f64, 5.0f64);
+            for _ in 0..60 {
+                let mid = 0.5 * (lo + hi);
+                if phi(mid) < p {
+                    lo = mid;
+                } else {
+                    hi = mid;
+                }
+            }
+            *u = 0.5 * (lo + hi);
+        }
+        // Symmetric (mean exactly 0), then unit variance.
+        let var = upper.iter().map(|x| x * x).sum::<f64>() / 2048.0;
+        let s = 1.0 / var.sqrt();
+        let mut t = [0f32; 4096];
+        for (i, u) in upper.iter().enumerate() {
+            t[2048 + i] = (u * s) as f32;
+            t[2047 - i] = (-u * s) as f32;
+        }
+        t
+    })
+}
+
 /// Applies one view's jitter to an RGB8 image in place (noise from `rng`).
 pub fn jitter_rgb8(img: &mut [u8], d: &JitterDraw, rng: &mut Rng) {
     let grey = |p: &[f32]| 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2];
@@ -217,7 +264,15 @@ pub fn jitter_rgb8(img: &mut [u8], d: &JitterDraw, rng: &mut Rng) {
         }
     }
     if d.noise_std > 0.0 {
-        x.iter_mut().for_each(|v| *v += d.noise_std * rng.normal() as f32);
+        // Five 12-bit indices into the normal's quantiles per 64-bit draw.
+        let q = gaussian_quantiles();
+        for five in x.chunks_mut(5) {
+            let mut bits = rng.next_u64();
+            for v in five {
+                *v += d.noise_std * q[(bits & 4095) as usize];
+                bits >>= 12;
+            }
+        }
     }
     for (o, v) in img.iter_mut().zip(x) {
         *o = v.round().clamp(0.0, 255.0) as u8;
@@ -483,5 +538,34 @@ mod tests {
         assert_eq!(aug.load().unwrap().0["push the puck to the goal"].len(), 2);
         assert!(LanguageAugment { word_dropout: 0.9, ..aug.clone() }.validate().unwrap_err().contains("word_dropout"));
         assert!(LanguageAugment { p: -0.1, ..aug }.validate().unwrap_err().contains("data.augment.language.p"));
+    }
+
+    /// The noise table: sorted, symmetric, mean 0 and variance 1, its quantiles the normal's
+    /// (1.96 at 97.5%, 1.0 at 84.1%, the largest ~3.7), and the noise it adds to a flat grey
+    /// image has the drawn standard deviation and no bias.
+    #[test]
+    fn pixel_noise_is_the_normal_of_the_drawn_deviation() {
+        let q = gaussian_quantiles();
+        assert!(q.windows(2).all(|w| w[0] < w[1]), "not increasing");
+        assert!(q.iter().zip(q.iter().rev()).all(|(a, b)| a == &-b), "not symmetric");
+        let var = q.iter().map(|&x| (x as f64).powi(2)).sum::<f64>() / 4096.0;
+        assert!((var - 1.0).abs() < 1e-6, "variance {var}");
+        // Index i sits at probability (i + 0.5) / 4096; rescaling moved the values by < 0.2%.
+        let at = |p: f64| q[(p * 4096.0 - 0.5).round() as usize] as f64;
+        assert!((at(0.975) - 1.959964).abs() < 0.01, "{}", at(0.975));
+        assert!((at(0.841345) - 1.0).abs() < 0.01, "{}", at(0.841345));
+        assert!((at(0.5 + 0.5 / 4096.0)).abs() < 1e-3);
+        assert!(q[4095] > 3.5 && q[4095] < 3.9, "largest {}", q[4095]);
+
+        let mut img = vec![128u8; 64 * 64 * 3];
+        let d = JitterDraw { brightness: 1.0, contrast: 1.0, saturation: 1.0, hue: 0.0, noise_std: 6.0 };
+        jitter_rgb8(&mut img, &d, &mut Rng::new(3));
+        let dev: Vec<f64> = img.iter().map(|&v| v as f64 - 128.0).collect();
+        let mean = dev.iter().sum::<f64>() / dev.len() as f64;
+        let sd = (dev.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / dev.len() as f64).sqrt();
+        assert!(mean.abs() < 0.1, "bias {mean}");
+        // Rounding to whole levels adds 1/12 to the variance.
+        assert!((sd - (36.0f64 + 1.0 / 12.0).sqrt()).abs() < 0.1, "standard deviation {sd}");
+        assert!(dev.iter().any(|v| v.abs() > 15.0), "no value beyond 2.5 sigma in 12288 draws");
     }
 }
