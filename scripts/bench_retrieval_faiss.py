@@ -35,9 +35,12 @@ def main(d: str) -> None:
             _, i = index.search(q[None], 1)
             top.append(int(i[0, 0]))
         single = (time.perf_counter() - t0) * 1000 / len(qn)
-        t0 = time.perf_counter()
-        index.search(qn, 1)
-        batch = (time.perf_counter() - t0) * 1000 / len(qn)
+        times = []
+        for _ in range(3):  # the median of 3 batches, as `unimpa bench retrieval` times its own
+            t0 = time.perf_counter()
+            index.search(qn, 1)
+            times.append((time.perf_counter() - t0) * 1000 / len(qn))
+        batch = sorted(times)[1]
         ours = json.load(open(os.path.join(d, f"ours_{m}.json")))
         nearest, c2f = ours["nearest"]["ms_per_query"], ours["coarse-to-fine (32)"]["ms_per_query"]
         ours_batch = ours.get("batched", {}).get("ms_per_query", float("nan"))

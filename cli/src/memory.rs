@@ -110,9 +110,16 @@ pub fn bench_retrieval(entries: &[usize], dim: usize, queries: usize, dump: Opti
         let mode = Mode::CoarseToFine { tau: 0.1, window: Window::Causal(32) };
         let flat = qs.concat();
         idx.retrieve_batch(&flat, mode).map_err(anyhow::Error::msg)?; // warm-up
-        let t0 = Instant::now();
-        let batch = idx.retrieve_batch(&flat, mode).map_err(anyhow::Error::msg)?;
-        let ms = t0.elapsed().as_secs_f64() * 1000.0 / queries as f64;
+                                                                      // The median of 3 passes (one pass wandered by up to 1.5x on this machine).
+        let mut times = Vec::with_capacity(3);
+        let mut batch = Vec::new();
+        for _ in 0..3 {
+            let t0 = Instant::now();
+            batch = idx.retrieve_batch(&flat, mode).map_err(anyhow::Error::msg)?;
+            times.push(t0.elapsed().as_secs_f64() * 1000.0 / queries as f64);
+        }
+        times.sort_by(f64::total_cmp);
+        let ms = times[1];
         let name = format!("c2f, batch of {queries}");
         println!("  {m:>9} {name:>22} {ms:>12.3} {:>16.3e}", m as f64 / (ms / 1000.0));
         // The same batch through the portable one-dot-at-a-time loop (the kernel before the blocked one).

@@ -81,26 +81,69 @@ fn normalise(v: &mut [f32]) {
     }
 }
 
-/// `out[q * rows + r] = keys[r] . qs[q]` for `rows` key rows and `nq` queries of
-/// `d` values: the AVX2 + FMA kernel when the CPU has them (checked at run
-/// time), the portable [`dot`] otherwise.
-pub fn sims_block(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32]) {
-    assert!(keys.len() >= rows * d && qs.len() >= nq * d && out.len() >= rows * nq, "sims_block: buffers too short");
-    #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
-        // SAFETY: the CPU has AVX2 and FMA (checked above), and the lengths were checked.
-        unsafe { avx2::sims_block(keys, rows, qs, nq, d, out) };
-        return;
-    }
-    sims_block_portable(keys, rows, qs, nq, d, out)
+/// `out[q * ldo + r] = keys[r] . qs[q]` for `rows` key rows and `nq` queries of
+/// `d` values (`ldo >= rows`: the output's row stride, `rows` for a dense block): the
+/// AVX2 + FMA kernel when the CPU has them (checked at run time), the portable [`dot`]
+/// otherwise.
+pub fn sims_block(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32], ldo: usize) {
+    check_block(keys, rows, qs, nq, d, out, ldo);
+    // SAFETY: the lengths were checked; `out` is exclusively borrowed.
+    unsafe { sims_block_raw(keys, rows, qs, nq, d, out.as_mut_ptr(), ldo) }
 }
 
 /// [`sims_block`] without SIMD intrinsics (CPUs without AVX2 + FMA; tests).
-pub fn sims_block_portable(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32]) {
+pub fn sims_block_portable(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32], ldo: usize) {
+    check_block(keys, rows, qs, nq, d, out, ldo);
+    // SAFETY: as above.
+    unsafe { sims_block_portable_raw(keys, rows, qs, nq, d, out.as_mut_ptr(), ldo) }
+}
+
+fn check_block(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &[f32], ldo: usize) {
+    let need = if nq == 0 || rows == 0 { 0 } else { (nq - 1) * ldo + rows };
+    assert!(ldo >= rows && keys.len() >= rows * d && qs.len() >= nq * d && out.len() >= need, "sims_block: buffers too short");
+}
+
+/// A similarity kernel writing through a raw output pointer (several threads fill disjoint
+/// column ranges of one `[nq, len]` buffer).
+type BlockKernel = unsafe fn(&[f32], usize, &[f32], usize, usize, *mut f32, usize);
+
+/// # Safety
+/// `keys` holds `rows * d` values, `qs` `nq * d`, and `op + q * ldo + r` (q < nq, r < rows) is
+/// writable and written by no one else meanwhile.
+unsafe fn sims_block_raw(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, op: *mut f32, ldo: usize) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma") {
+        // SAFETY: the CPU has AVX2 and FMA (checked above); the rest is the caller's contract.
+        unsafe { avx2::sims_block(keys, rows, qs, nq, d, op, ldo) };
+        return;
+    }
+    // SAFETY: the caller's contract.
+    unsafe { sims_block_portable_raw(keys, rows, qs, nq, d, op, ldo) }
+}
+
+/// # Safety
+/// As [`sims_block_raw`].
+unsafe fn sims_block_portable_raw(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, op: *mut f32, ldo: usize) {
     for r in 0..rows {
         for q in 0..nq {
-            out[q * rows + r] = dot(&keys[r * d..(r + 1) * d], &qs[q * d..(q + 1) * d]);
+            // SAFETY: the caller's contract.
+            unsafe { *op.add(q * ldo + r) = dot(&keys[r * d..(r + 1) * d], &qs[q * d..(q + 1) * d]) };
         }
+    }
+}
+
+/// The output pointer shared by the threads of one batched pass (each writes its own columns).
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: the threads holding it write disjoint elements (their own key rows' columns) and the
+// buffer outlives the scope they run in.
+unsafe impl Send for SharedOut {}
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// The pointer (a method, so that a closure captures the whole `Send` wrapper).
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
     }
 }
 
@@ -144,10 +187,11 @@ mod avx2 {
         s
     }
 
-    /// See [`super::sims_block`]; the caller checked the CPU features and the lengths.
+    /// See [`super::sims_block`]; the caller checked the CPU features and the lengths, and
+    /// owns `op + q * ldo + r` for q < nq, r < rows.
     #[target_feature(enable = "avx2,fma")]
-    pub unsafe fn sims_block(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, out: &mut [f32]) {
-        let (kp, qp, op) = (keys.as_ptr(), qs.as_ptr(), out.as_mut_ptr());
+    pub unsafe fn sims_block(keys: &[f32], rows: usize, qs: &[f32], nq: usize, d: usize, op: *mut f32, ldo: usize) {
+        let (kp, qp) = (keys.as_ptr(), qs.as_ptr());
         let d8 = d / 8 * 8;
         let mut r = 0;
         while r < rows {
@@ -155,22 +199,32 @@ mod avx2 {
             let mut q = 0;
             while q < nq {
                 let qb = (nq - q).min(QB);
+                // Fetch the key rows two blocks ahead into cache, a share of their lines per
+                // query block, so that the stream from memory runs ahead of the products:
+                // without it a pass waited on memory (one thread over 50,000 keys streamed from
+                // memory, 20 queries, in one run: 18-19 GMAC/s without, 27-28 with).
+                if r + 3 * KR <= rows {
+                    let base = kp.add((r + 2 * KR) * d);
+                    let (lines, nqb) = (KR * d / 16, nq.div_ceil(QB));
+                    let per = lines.div_ceil(nqb);
+                    let qi = q / QB;
+                    for line in qi * per..((qi + 1) * per).min(lines) {
+                        _mm_prefetch::<_MM_HINT_T0>(base.add(line * 16) as *const i8);
+                    }
+                }
                 if rb == KR && qb == QB {
                     let k = [kp.add(r * d), kp.add((r + 1) * d), kp.add((r + 2) * d), kp.add((r + 3) * d)];
                     let x = [qp.add(q * d), qp.add((q + 1) * d), qp.add((q + 2) * d)];
                     let mut acc = [_mm256_setzero_ps(); KR * QB];
                     let mut j = 0;
                     while j < d8 {
-                        let kv = [
-                            _mm256_loadu_ps(k[0].add(j)),
-                            _mm256_loadu_ps(k[1].add(j)),
-                            _mm256_loadu_ps(k[2].add(j)),
-                            _mm256_loadu_ps(k[3].add(j)),
-                        ];
                         let xv = [_mm256_loadu_ps(x[0].add(j)), _mm256_loadu_ps(x[1].add(j)), _mm256_loadu_ps(x[2].add(j))];
+                        // One key vector live at a time: 12 sums + 3 queries + 1 key fit the 16
+                        // AVX2 registers.
                         for a in 0..KR {
+                            let kv = _mm256_loadu_ps(k[a].add(j));
                             for b in 0..QB {
-                                acc[a * QB + b] = _mm256_fmadd_ps(kv[a], xv[b], acc[a * QB + b]);
+                                acc[a * QB + b] = _mm256_fmadd_ps(kv, xv[b], acc[a * QB + b]);
                             }
                         }
                         j += 8;
@@ -181,13 +235,13 @@ mod avx2 {
                             for t in d8..d {
                                 s += *k[a].add(t) * *x[b].add(t);
                             }
-                            *op.add((q + b) * rows + r + a) = s;
+                            *op.add((q + b) * ldo + r + a) = s;
                         }
                     }
                 } else {
                     for a in 0..rb {
                         for b in 0..qb {
-                            *op.add((q + b) * rows + r + a) = dot(kp.add((r + a) * d), qp.add((q + b) * d), d);
+                            *op.add((q + b) * ldo + r + a) = dot(kp.add((r + a) * d), qp.add((q + b) * d), d);
                         }
                     }
                 }
@@ -474,13 +528,17 @@ impl KeyIndex {
     /// the result is query `i`'s similarities, equal to
     /// [`KeyIndex::similarities`] up to the summation order (~1e-7).
     pub fn similarities_batch(&self, qs: &[f32]) -> Vec<Vec<f32>> {
-        self.similarities_batch_with(qs, sims_block)
+        let nq = qs.len() / self.dim.max(1);
+        let flat = self.similarities_flat(qs, sims_block_raw);
+        (0..nq).map(|q| flat[q * self.len()..(q + 1) * self.len()].to_vec()).collect()
     }
 
     /// [`KeyIndex::similarities_batch`] with the portable kernel (one dot
     /// product at a time, no SIMD intrinsics): the baseline of `unimpa bench retrieval`.
     pub fn similarities_batch_portable(&self, qs: &[f32]) -> Vec<Vec<f32>> {
-        self.similarities_batch_with(qs, sims_block_portable)
+        let nq = qs.len() / self.dim.max(1);
+        let flat = self.similarities_flat(qs, sims_block_portable_raw);
+        (0..nq).map(|q| flat[q * self.len()..(q + 1) * self.len()].to_vec()).collect()
     }
 
     /// One pass over the key matrix that only reads it (the sum of every value,
@@ -513,9 +571,13 @@ impl KeyIndex {
         })
     }
 
-    fn similarities_batch_with(&self, qs: &[f32], kernel: fn(&[f32], usize, &[f32], usize, usize, &mut [f32])) -> Vec<Vec<f32>> {
+    /// The similarities of `n` queries as one `[n, len]` buffer (query q's at `q * len`), each
+    /// thread's kernel writing its key rows' columns in place: no per-block buffers to fill
+    /// and then copy into per-query vectors (that copy was a fifth of a batch at 1e5 entries).
+    fn similarities_flat(&self, qs: &[f32], kernel: BlockKernel) -> Vec<f32> {
         let d = self.dim.max(1);
         let nq = qs.len() / d;
+        let len = self.len();
         let qn: Vec<f32> = qs
             .chunks_exact(d)
             .flat_map(|q| {
@@ -524,34 +586,23 @@ impl KeyIndex {
                 v
             })
             .collect();
-        // One list of `(rows, similarities [nq, rows])` per run, each piece inside one block.
-        let parts: Vec<Vec<(usize, Vec<f32>)>> = std::thread::scope(|sc| {
-            let handles: Vec<_> = self
-                .keys
-                .runs(cores(), 4096)
-                .into_iter()
-                .map(|run| {
-                    let qn = &qn;
-                    sc.spawn(move || {
-                        run.iter()
-                            .map(|(_, chunk_keys)| {
-                                let rows = chunk_keys.len() / d;
-                                let mut local = vec![0f32; nq * rows];
-                                kernel(chunk_keys, rows, qn, nq, d, &mut local);
-                                (rows, local)
-                            })
-                            .collect::<Vec<_>>()
-                    })
-                })
-                .collect();
-            handles.into_iter().map(|h| h.join().unwrap_or_default()).collect()
-        });
-        let mut out = vec![Vec::with_capacity(self.len()); nq];
-        for (rows, part) in parts.iter().flatten() {
-            for (qi, o) in out.iter_mut().enumerate() {
-                o.extend_from_slice(&part[qi * rows..(qi + 1) * rows]);
+        let mut out = vec![0f32; nq * len];
+        let shared = SharedOut(out.as_mut_ptr());
+        std::thread::scope(|sc| {
+            for run in self.keys.runs(cores(), 4096) {
+                let qn = &qn;
+                sc.spawn(move || {
+                    for (row, chunk_keys) in run {
+                        let rows = chunk_keys.len() / d;
+                        // SAFETY: rows `row..row + rows` of the bank are this run's alone (the
+                        // runs partition the rows), so the columns written here, at
+                        // `q * len + row + r`, are written by this thread only and lie inside
+                        // `out` (nq x len); `out` outlives the scope.
+                        unsafe { kernel(chunk_keys, rows, qn, nq, d, shared.at(row), len) };
+                    }
+                });
             }
-        }
+        });
         out
     }
 
@@ -563,17 +614,19 @@ impl KeyIndex {
         if self.is_empty() {
             return Err("retrieval from an empty bank".into());
         }
-        let sims = self.similarities_batch(qs);
+        let len = self.len();
+        let sims = self.similarities_flat(qs, sims_block_raw);
+        let nq = qs.len() / self.dim;
         // The coarse and fine stages scan each query's similarities once (~2 ms per query at
         // 1e6 entries): the queries are independent, so they are split across the cores too.
-        let threads = cores().min(sims.len()).max(1);
-        let per = sims.len().div_ceil(threads);
+        let threads = cores().min(nq).max(1);
+        let per = nq.div_ceil(threads).max(1);
         std::thread::scope(|sc| {
             let hs: Vec<_> = sims
-                .chunks(per.max(1))
-                .map(|part| sc.spawn(move || part.iter().map(|s| self.weights_from(s, mode)).collect::<Vec<_>>()))
+                .chunks(per * len)
+                .map(|part| sc.spawn(move || part.chunks(len).map(|s| self.weights_from(s, mode)).collect::<Vec<_>>()))
                 .collect();
-            let mut out = Vec::with_capacity(sims.len());
+            let mut out = Vec::with_capacity(nq);
             for h in hs {
                 out.extend(h.join().map_err(|_| "retrieval worker panicked".to_string())?);
             }

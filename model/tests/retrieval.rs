@@ -283,7 +283,9 @@ fn excluding_an_episode_retrieves_from_the_others() {
 
 /// The blocked batch kernel against an f64 reference, on shapes that hit every
 /// edge: rows not a multiple of its 4-row block, queries not a multiple of 3,
-/// dimensions below, at and off a multiple of 8 (the SIMD width), and 512.
+/// dimensions below, at and off a multiple of 8 (the SIMD width), and 512. The
+/// output has a row stride 3 past `rows` (as when threads fill their columns of one
+/// `[queries, bank]` buffer): the gaps must stay as they were.
 #[test]
 fn blocked_similarity_kernel_matches_an_f64_reference() {
     use unimpa_model::retrieval::{sims_block, sims_block_portable};
@@ -291,19 +293,23 @@ fn blocked_similarity_kernel_matches_an_f64_reference() {
     for (rows, nq, d) in [(1, 1, 1), (5, 2, 7), (8, 3, 8), (9, 4, 17), (13, 7, 33), (64, 20, 512), (7, 5, 513)] {
         let keys = rng.normals(rows * d);
         let qs = rng.normals(nq * d);
-        let (mut fast, mut portable) = (vec![f32::NAN; rows * nq], vec![f32::NAN; rows * nq]);
-        sims_block(&keys, rows, &qs, nq, d, &mut fast);
-        sims_block_portable(&keys, rows, &qs, nq, d, &mut portable);
+        let ldo = rows + 3;
+        let (mut fast, mut portable) = (vec![f32::NAN; ldo * nq], vec![f32::NAN; ldo * nq]);
+        sims_block(&keys, rows, &qs, nq, d, &mut fast, ldo);
+        sims_block_portable(&keys, rows, &qs, nq, d, &mut portable, ldo);
         for q in 0..nq {
             for r in 0..rows {
                 let want: f64 = (0..d).map(|t| f64::from(keys[r * d + t]) * f64::from(qs[q * d + t])).sum();
                 let tol = 1e-5 * (d as f64).sqrt().max(1.0);
-                for (name, got) in [("fast", fast[q * rows + r]), ("portable", portable[q * rows + r])] {
+                for (name, got) in [("fast", fast[q * ldo + r]), ("portable", portable[q * ldo + r])] {
                     assert!(
                         (f64::from(got) - want).abs() < tol,
                         "{name} ({rows} x {nq} x {d}) key {r} query {q}: {got} vs {want}"
                     );
                 }
+            }
+            for r in rows..ldo {
+                assert!(fast[q * ldo + r].is_nan() && portable[q * ldo + r].is_nan(), "gap ({rows} x {nq} x {d}) written");
             }
         }
     }
