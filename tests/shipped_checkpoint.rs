@@ -343,9 +343,11 @@ fn shipped_dart_checkpoint_loads_and_matches_the_documented_command() {
     assert_eq!(trained_frames(&dir), Some(34950.0), "not the 34,950 frames of data/mw100-dart");
 }
 
-/// The preallocated sampler (`denoise_plan`, what the flow-denoiser node runs) gives the
-/// candle-op sampler's chunks bit for bit on the two shipped main-job checkpoints, the UniMPA
-/// one with its World Expert's K/V in the cache: the closed loop is the same step for step.
+/// The preallocated sampler (`denoise_plan`, what the flow-denoiser node runs, with the weights
+/// packed once as the node packs them) gives the candle-op sampler's chunks to rounding on the
+/// two shipped main-job checkpoints, the UniMPA one with its World Expert's K/V in the cache
+/// (its products and softmax sum in another order; the closed-loop check is in
+/// docs/benchmarks.md, "Benchmark: cached denoising").
 #[test]
 fn shipped_policies_sample_the_same_chunks_through_the_preallocated_plan() {
     use candle_core::{Device, Tensor};
@@ -369,10 +371,17 @@ fn shipped_policies_sample_the_same_chunks_through_the_preallocated_plan() {
         };
         let cache = p.plan_cache(&obs).unwrap();
         assert!(DenoisePlan::new(p, &cache, &obs.state, None, 1).unwrap().is_some(), "{name}: the plan path applies");
+        let layout = unimpa_model::denoise_plan::ExpertLayout::new(p).unwrap().expect("a layout for the plan path");
         for seed in 0..3 {
             let noise =
                 Tensor::from_vec(rng.normals(cfg.chunk * cfg.action_dim), (1, cfg.chunk, cfg.action_dim), &Device::Cpu).unwrap();
-            let a = p.sample(&cache, &obs.state, &noise).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let a = p
+                .sample_with_layout(Some(&layout), &cache, &obs.state, None, &noise)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap();
             let b = p
                 .sample_with_prior_ops(&cache, &obs.state, None, &noise)
                 .unwrap()
@@ -380,7 +389,9 @@ fn shipped_policies_sample_the_same_chunks_through_the_preallocated_plan() {
                 .unwrap()
                 .to_vec1::<f32>()
                 .unwrap();
-            assert!(a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()), "{name}, noise {seed}: {a:?} vs {b:?}");
+            let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            // The chunks are O(1) (normalised actions): 1e-5 is ~100 ulps, far below any action's scale.
+            assert!(worst <= 1e-5, "{name}, noise {seed}: max |plan - candle ops| = {worst:e}");
             assert!(a.iter().all(|v| v.is_finite()));
         }
     }

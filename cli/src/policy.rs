@@ -5,7 +5,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
 use std::path::Path;
 use std::time::Instant;
-use unimpa_model::denoise_plan::DenoisePlan;
+use unimpa_model::denoise_plan::{DenoisePlan, ExpertLayout};
 use unimpa_model::run::TrainConfig;
 use unimpa_model::tokenizer::WordHashTokenizer;
 use unimpa_model::{Observation, Policy, PolicyConfig, Rng};
@@ -110,6 +110,31 @@ pub(crate) fn random_obs(cfg: &PolicyConfig, b: usize, rng: &mut Rng) -> anyhow:
     Ok(Observation { images, text: t.ids.repeat(b), text_valid: t.valid.repeat(b), state, prior: None, privileged: None })
 }
 
+/// `reps` rounds (after one warm-up round) of every function once, in order: the times in ms,
+/// one vector per function.
+pub(crate) fn interleaved_ms(
+    fs: &mut [Box<dyn FnMut() -> anyhow::Result<()> + '_>],
+    reps: usize,
+) -> anyhow::Result<Vec<Vec<f64>>> {
+    let mut out = vec![Vec::with_capacity(reps); fs.len()];
+    for round in 0..=reps {
+        for (f, v) in fs.iter_mut().zip(out.iter_mut()) {
+            let t = Instant::now();
+            f()?;
+            if round > 0 {
+                v.push(t.elapsed().as_secs_f64() * 1e3);
+            }
+        }
+    }
+    Ok(out)
+}
+
+pub(crate) fn median(v: &[f64]) -> f64 {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
 pub(crate) fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) -> anyhow::Result<f64> {
     f()?; // warm-up
     let mut v = Vec::with_capacity(reps);
@@ -154,39 +179,54 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
     p.velocity_full(&obs, &noise, &rho)?;
     let slow = probe.elapsed().as_secs_f64() > 2.0;
     let reps = if slow { 1 } else { reps };
-    let one = median_ms(|| p.velocity_full(&obs, &noise, &rho).map(drop).map_err(Into::into), reps)?;
-    let prefix = median_ms(|| p.prefix_cache(&obs).map(drop).map_err(Into::into), reps)?;
     let cache = p.prefix_cache(&obs)?;
-    let step = median_ms(|| p.velocity(&cache, &obs.state, &noise, &rho).map(drop).map_err(Into::into), reps)?;
-    // The sampler the denoiser runs (the preallocated plan, `denoise_plan`) and the same
-    // integration as candle ops, both from a fresh prefix as a plan is.
-    let cached = median_ms(
-        || {
-            let c = p.prefix_cache(&obs)?;
-            drop(p.sample(&c, &obs.state, &noise)?);
-            Ok(())
-        },
-        reps,
-    )?;
-    let cached_ops = median_ms(
-        || {
+    // The flow-denoiser packs the expert's weights once, when it loads (`ExpertLayout`), and
+    // every plan reads them: so does the deployed row here.
+    let layout = ExpertLayout::new(&p)?;
+    let mut plan = match &layout {
+        Some(l) => DenoisePlan::with_layout(&p, l, &cache, &obs.state, None, 1)?,
+        None => None,
+    };
+    // Every row timed once per round, the rounds interleaved, so that each ratio to the forward
+    // pairs measurements taken within milliseconds of each other: on this machine one row's
+    // median moved by up to 1.5x between runs seconds apart, which made ratios of separately
+    // timed rows wander from 1.1x to 1.8x.
+    let mut rows: Vec<Box<dyn FnMut() -> anyhow::Result<()> + '_>> = vec![
+        Box::new(|| p.velocity_full(&obs, &noise, &rho).map(drop).map_err(Into::into)),
+        Box::new(|| p.prefix_cache(&obs).map(drop).map_err(Into::into)),
+        Box::new(|| p.velocity(&cache, &obs.state, &noise, &rho).map(drop).map_err(Into::into)),
+        // The sampler the denoiser runs (the preallocated plan, `denoise_plan`) and the same
+        // integration as candle ops, both from a fresh prefix as a plan is.
+        Box::new(|| {
             let c = p.prefix_cache(&obs)?;
             drop(p.sample_with_prior_ops(&c, &obs.state, None, &noise)?);
             Ok(())
-        },
-        reps,
-    )?;
-    let plan_setup = median_ms(
-        || {
-            drop(DenoisePlan::new(&p, &cache, &obs.state, None, 1)?);
+        }),
+        Box::new(|| {
+            if let Some(l) = &layout {
+                drop(DenoisePlan::with_layout(&p, l, &cache, &obs.state, None, 1)?);
+            }
             Ok(())
-        },
-        reps,
-    )?;
-    let plan_steps = match DenoisePlan::new(&p, &cache, &obs.state, None, 1)? {
-        Some(mut plan) => median_ms(|| plan.sample(&noise).map(drop).map_err(Into::into), reps)?,
-        None => f64::NAN,
-    };
+        }),
+        Box::new(|| match plan.as_mut() {
+            Some(plan) => plan.sample(&noise).map(drop).map_err(Into::into),
+            None => Ok(()),
+        }),
+        Box::new(|| {
+            let c = p.prefix_cache(&obs)?;
+            drop(p.sample_with_layout(layout.as_ref(), &c, &obs.state, None, &noise)?);
+            Ok(())
+        }),
+        Box::new(|| ExpertLayout::new(&p).map(drop).map_err(Into::into)),
+    ];
+    let times = interleaved_ms(&mut rows, reps)?;
+    drop(rows);
+    let has_plan = plan.is_some();
+    let med = |i: usize| median(&times[i]);
+    // Each row's time over the same round's forward, the median over the rounds.
+    let ratio = |i: usize| median(&times[i].iter().zip(&times[0]).map(|(t, f)| t / f).collect::<Vec<_>>());
+    let (one, prefix, step, cached_ops, plan_setup, cached, packing) = (med(0), med(1), med(2), med(3), med(4), med(6), med(7));
+    let plan_steps = if has_plan { med(5) } else { f64::NAN };
     let plan_vs_ops = p
         .sample(&cache, &obs.state, &noise)?
         .sub(&p.sample_with_prior_ops(&cache, &obs.state, None, &noise)?)?
@@ -194,6 +234,18 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
         .flatten_all()?
         .max(0)?
         .to_scalar::<f32>()?;
+    // Multiply-adds of each part (the fused kernels' products, counted once, outside the timing).
+    let macs = |f: &mut dyn FnMut() -> anyhow::Result<()>| -> anyhow::Result<f64> {
+        let before = unimpa_model::fused::product_macs();
+        f()?;
+        Ok((unimpa_model::fused::product_macs() - before) as f64)
+    };
+    let mac_one = macs(&mut || p.velocity_full(&obs, &noise, &rho).map(drop).map_err(Into::into))?;
+    let mac_prefix = macs(&mut || p.prefix_cache(&obs).map(drop).map_err(Into::into))?;
+    let mac_steps = match plan.as_mut() {
+        Some(plan) => macs(&mut || plan.sample(&noise).map(drop).map_err(Into::into))?,
+        None => f64::NAN,
+    };
     let n = cfg.denoise_steps;
     let (naive, naive_note, d) = if slow {
         (one * n as f64, "(estimated: n x one forward)", f32::NAN)
@@ -221,19 +273,36 @@ pub fn bench_denoise(preset: &str, reps: usize) -> anyhow::Result<()> {
     println!("| measurement                                  | median ms | ratio |");
     println!("|----------------------------------------------|----------:|------:|");
     println!("| one uncached forward (prefix + action block) | {one:>9.2} |  1.00 |");
-    println!("| prefix only (vlm-prefix)                     | {prefix:>9.2} | {:>5.2} |", prefix / one);
-    println!("| one cached action-block step, candle ops     | {step:>9.2} | {:>5.2} |", step / one);
-    println!("| cached sampling, candle ops: prefix + {n:>2} steps | {cached_ops:>9.2} | {:>5.2} |", cached_ops / one);
-    println!("| preallocated plan: its setup                 | {plan_setup:>9.2} | {:>5.2} |", plan_setup / one);
-    println!("| preallocated plan: its {n:>2} steps              | {plan_steps:>9.2} | {:>5.2} |", plan_steps / one);
-    println!("| cached sampling, preallocated plan (deployed) | {cached:>9.2} | {:>5.2} |", cached / one);
+    println!("| prefix only (vlm-prefix)                     | {prefix:>9.2} | {:>5.2} |", ratio(1));
+    println!("| one cached action-block step, candle ops     | {step:>9.2} | {:>5.2} |", ratio(2));
+    println!("| cached sampling, candle ops: prefix + {n:>2} steps | {cached_ops:>9.2} | {:>5.2} |", ratio(3));
+    println!("| expert weights packed (once, at load)        | {packing:>9.2} | {:>5.2} |", ratio(7));
+    println!("| preallocated plan: its setup                 | {plan_setup:>9.2} | {:>5.2} |", ratio(4));
+    println!("| preallocated plan: its {n:>2} steps              | {plan_steps:>9.2} | {:>5.2} |", ratio(5));
+    println!("| cached sampling, preallocated plan (deployed) | {cached:>9.2} | {:>5.2} |", ratio(6));
     println!("| naive sampling: {n:>2} full forwards              | {naive:>9.2} | {:>5.2} | {naive_note}", naive / one);
     println!(
-        "cached / one forward = {:.2}x (goal <= 1.5x; candle ops {:.2}x); naive / cached = {:.2}x faster (goal >= 5x); \
-         max |cached - naive| = {d:.2e}; max |plan - candle ops| = {plan_vs_ops:.2e}",
-        cached / one,
-        cached_ops / one,
+        "cached / one forward = {:.2}x (goal <= 1.5x; candle ops {:.2}x; medians of per-round ratios); \
+         naive / cached = {:.2}x faster (goal >= 5x); max |cached - naive| = {d:.2e}; max |plan - candle ops| = {plan_vs_ops:.2e}",
+        ratio(6),
+        ratio(3),
         naive / cached
+    );
+    // The arithmetic floor of the ratio: were every multiply-add as cheap in the 10 small steps
+    // as in one forward, cached sampling would cost (prefix + steps) / forward of them.
+    let rate = |m: f64, ms: f64| m / ms / 1e6;
+    println!(
+        "multiply-adds in products: one forward {:.1} M, prefix {:.1} M, {n} plan steps {:.1} M ({:.2} M each); \
+         at the forward's cost per multiply-add, cached / one forward = {:.2}x; \
+         rates: forward {:.1}, prefix {:.1}, plan steps {:.1} GMAC/s",
+        mac_one / 1e6,
+        mac_prefix / 1e6,
+        mac_steps / 1e6,
+        mac_steps / n as f64 / 1e6,
+        (mac_prefix + mac_steps) / mac_one,
+        rate(mac_one, one),
+        rate(mac_prefix, prefix),
+        rate(mac_steps, plan_steps)
     );
     Ok(())
 }

@@ -1,31 +1,33 @@
 //! The cached sampler's preallocated path (issue L item 2): the Euler steps of one plan
 //! (Eq. flow_sampling) run over buffers laid out once per plan, not as candle ops.
 //!
-//! At the CPU sizes an action-expert step is ~11 tokens through 4 layers of width 64: a few
-//! million multiply-adds, as ~150 candle ops, each allocating its output and checking its
-//! layouts. Everything that does not change between the steps of one plan is done once in
-//! [`DenoisePlan::new`]: the expert's weights are read in place (their storage held for reading
-//! while the plan lives), the cache's K/V copied into per-layer key/value buffers with room
-//! for the action tokens, and the attention mask, the RoPE tables, the state token, the prior's
-//! projection and every step's time condition (and from it each adaptive norm's scale, shift and
-//! gate) computed. A step then runs the same kernels the fused candle ops run (`gemm` with the
-//! same shapes and strides, the same softmax, GELU and norm loops, in the same order), writing
-//! into buffers it reuses, so its chunk equals [`Policy::sample_with_prior_ops`]'s bit for bit
-//! (tested in `model/tests/policy.rs`). Measured (docs/benchmarks.md, "Benchmark: cached
-//! denoising"): the 10 steps run 1.3-1.9x faster than as candle ops; what remains is the
-//! products themselves.
+//! At the CPU sizes an action-expert step is ~11 tokens through 4 layers of width 64: 2.6 M
+//! multiply-adds, as ~150 candle ops, each allocating its output and checking its layouts.
+//! Everything that does not change between the steps of one plan is done once in
+//! [`DenoisePlan::new`]: the expert's weights packed transposed into panels for the products
+//! ([`ExpertLayout`]; the flow-denoiser packs them once when it loads), the cache's keys
+//! transposed and its values copied into per-layer buffers with room for the action tokens,
+//! and the attention mask, the RoPE tables, the state token, the prior's projection and every
+//! step's time condition (and from it each adaptive norm's scale, shift and gate, all steps in
+//! one product) computed. A step then runs `small_gemm`'s kernels (no packing per product,
+//! a softmax and a GELU 8 lanes at a time) into buffers it reuses. Its products and softmax
+//! sum in another order than the candle ops' `gemm`, so its chunk equals
+//! [`Policy::sample_with_prior_ops`]'s to rounding (2.4e-7 at most over the tested variants;
+//! `model/tests/policy.rs`). Measured (docs/benchmarks.md, "Benchmark: cached denoising"): the
+//! plan's steps do their multiply-adds at the rate the prefix does, and cached sampling costs
+//! 1.48-1.49x one uncached forward at `small`.
 //!
 //! Used by [`Policy::sample_with_prior`] when the fused kernels are on (CPU, f32) and the policy
 //! conditions time through adaptive norms (pi0.5; every preset); otherwise the candle-op path.
 
-use crate::fused::{gelu_and_grad, gemm_into, matmul_into, rms_scale, softmax_in_place};
+use crate::fused::{gemm_into, rms_scale};
 use crate::multistream::{KvCache, MASKED};
 use crate::nn::{Linear, Norm};
 use crate::policy::{Policy, TimeMlp, ACTION_EXPERT};
+use crate::small_gemm::{gelu_times, masked_softmax, pack_panels, rows_by_panels, rows_by_vectors};
 use candle_core::{bail, Context, CpuStorage, Device, Module, Result, Storage, Tensor};
 
-/// A weight read in place: the tensor's storage held for reading while the plan lives (no copy;
-/// a training step that updates the weights waits for the plan to end).
+/// A weight read in place: the tensor's storage held for reading while it is packed or read.
 struct Weight<'a> {
     storage: parking_lot::RwLockReadGuard<'a, Storage>,
     start: usize,
@@ -81,6 +83,35 @@ impl<'a> Lin<'a> {
     }
 }
 
+/// A linear layer of the steps, `x W^T + b`, with `W^T [K, O]` packed into panels of 16
+/// columns ([`pack_panels`]) for [`rows_by_panels`].
+#[derive(Clone)]
+struct LinT {
+    panels: Vec<f32>,
+    b: Option<Vec<f32>>,
+    o: usize,
+    k: usize,
+}
+
+impl LinT {
+    fn new(l: &Linear) -> Result<Self> {
+        let lin = Lin::new(l)?;
+        let (o, k) = (lin.o, lin.k);
+        // W [O, K] read as W^T [K, O]: row stride 1, column stride K.
+        let panels = pack_panels(lin.w.get(), (k, o), (1, k));
+        Ok(Self { panels, b: lin.b.as_ref().map(|b| b.get().to_vec()), o, k })
+    }
+
+    /// `out[n, O] = x[n, K] W^T + b`.
+    fn apply(&self, x: &[f32], n: usize, out: &mut [f32]) {
+        let out = &mut out[..n * self.o];
+        if let Some(b) = &self.b {
+            out.chunks_exact_mut(self.o.max(1)).for_each(|r| r.copy_from_slice(b));
+        }
+        rows_by_panels((n, self.o, self.k), (x, self.k), &self.panels, (out, self.o), 1.0, self.b.is_some());
+    }
+}
+
 /// One norm of the action expert: Gemma's RMSNorm (`1 + w`) or the adaptive one, whose
 /// per-step modulation `[B, 3W]` (scale | shift | gate) is computed once per plan.
 enum NormPlan {
@@ -89,7 +120,8 @@ enum NormPlan {
 }
 
 impl NormPlan {
-    fn new(n: &Norm, conds: &[Vec<f32>], b: usize) -> Result<Self> {
+    /// `conds`: every step's time condition, `[steps * B, W]` (step-major).
+    fn new(n: &Norm, conds: &[f32], steps: usize, b: usize) -> Result<Self> {
         Ok(match n {
             Norm::Rms(r) => Self::Rms { w1: (r.weight.clone() + 1.0)?.flatten_all()?.to_vec1()?, eps: r.eps as f32 },
             Norm::Ada(a) => {
@@ -97,14 +129,10 @@ impl NormPlan {
                 if dense.o != 3 * a.dim {
                     bail!("adaptive norm: dense output {} is not 3 x {}", dense.o, a.dim);
                 }
-                let per_step = conds
-                    .iter()
-                    .map(|c| {
-                        let mut m = vec![0f32; b * dense.o];
-                        dense.apply(c, b, &mut m)?;
-                        Ok(m)
-                    })
-                    .collect::<Result<Vec<_>>>()?;
+                // All steps' modulations in one product, then one `[B, 3W]` slab per step.
+                let mut all = vec![0f32; steps * b * dense.o];
+                dense.apply(conds, steps * b, &mut all)?;
+                let per_step = all.chunks_exact(b * dense.o).map(<[f32]>::to_vec).collect();
                 Self::Ada { eps: a.eps as f32, per_step }
             }
         })
@@ -152,18 +180,112 @@ fn residual(x: &mut [f32], y: &[f32], gate: Option<&[f32]>, t: usize, w: usize) 
     }
 }
 
-struct LayerPlan<'a> {
+/// One layer's step weights, packed.
+#[derive(Clone)]
+struct LayerWeights {
+    q: LinT,
+    k: LinT,
+    v: LinT,
+    o: LinT,
+    gate: LinT,
+    up: LinT,
+    down: LinT,
+}
+
+/// The action expert's step weights packed for the plan's products (`W^T` in panels): what a
+/// plan copies out of the policy. A plan packs them itself ([`DenoisePlan::new`]); a caller
+/// whose weights no longer change (the flow-denoiser, after loading) builds this once and
+/// passes it to every plan ([`DenoisePlan::with_layout`], [`Policy::sample_with_layout`]). It
+/// is a copy: after the policy's weights change it must be built again. A layout is refused
+/// for a policy other than the one it was built from (it records its weight tensors' ids).
+#[derive(Clone)]
+pub struct ExpertLayout {
+    layers: Vec<LayerWeights>,
+    action_in: LinT,
+    action_out: LinT,
+    sources: Vec<candle_core::TensorId>,
+}
+
+impl ExpertLayout {
+    /// None where the plan does not apply (see [`DenoisePlan::new`]).
+    pub fn new(policy: &Policy) -> Result<Option<Self>> {
+        if !plan_applies(policy) {
+            return Ok(None);
+        }
+        let stream = &policy.transformer.streams[ACTION_EXPERT];
+        let layers = stream
+            .layers
+            .iter()
+            .map(|l| {
+                let (Some(q), Some((o, _, mlp))) = (&l.q_proj, &l.post) else {
+                    bail!("denoise plan: the action expert's layers must all produce outputs")
+                };
+                Ok(LayerWeights {
+                    q: LinT::new(q)?,
+                    k: LinT::new(&l.k_proj)?,
+                    v: LinT::new(&l.v_proj)?,
+                    o: LinT::new(o)?,
+                    gate: LinT::new(&mlp.gate_proj)?,
+                    up: LinT::new(&mlp.up_proj)?,
+                    down: LinT::new(&mlp.down_proj)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let action_in = LinT::new(&policy.action_in_proj)?;
+        let action_out = LinT::new(&policy.action_out_proj)?;
+        Ok(Some(Self { layers, action_in, action_out, sources: layout_sources(policy) }))
+    }
+}
+
+/// The ids of the weight tensors a layout copies, in a fixed order.
+fn layout_sources(policy: &Policy) -> Vec<candle_core::TensorId> {
+    let mut ids = vec![policy.action_in_proj.weight().id(), policy.action_out_proj.weight().id()];
+    for l in &policy.transformer.streams[ACTION_EXPERT].layers {
+        ids.extend([l.k_proj.weight().id(), l.v_proj.weight().id()]);
+        ids.extend(l.q_proj.as_ref().map(|q| q.weight().id()));
+        if let Some((o, _, mlp)) = &l.post {
+            ids.extend([o.weight().id(), mlp.gate_proj.weight().id(), mlp.up_proj.weight().id(), mlp.down_proj.weight().id()]);
+        }
+    }
+    ids
+}
+
+/// The plan's conditions on the policy: fused kernels on, adaRMS time, a final norm, and every
+/// weight the steps read a contiguous f32 CPU tensor.
+fn plan_applies(policy: &Policy) -> bool {
+    if !matches!(policy.time, TimeMlp::Ada { .. }) || !crate::fused::enabled() {
+        return false;
+    }
+    let stream = &policy.transformer.streams[ACTION_EXPERT];
+    let Some(norm) = &stream.norm else { return false };
+    let mut lins = vec![&policy.action_in_proj, &policy.action_out_proj];
+    fn dense(n: &Norm) -> Option<&Linear> {
+        match n {
+            Norm::Ada(a) => Some(&a.dense),
+            Norm::Rms(_) => None,
+        }
+    }
+    lins.extend(dense(norm));
+    for l in &stream.layers {
+        lins.extend([&l.k_proj, &l.v_proj]);
+        lins.extend(&l.q_proj);
+        lins.extend(dense(&l.input_layernorm));
+        if let Some((o, ln2, mlp)) = &l.post {
+            lins.extend([o, &mlp.gate_proj, &mlp.up_proj, &mlp.down_proj]);
+            lins.extend(dense(ln2));
+        }
+    }
+    lins.iter().all(|l| Weight::new(l.weight()).is_some() && l.bias().is_none_or(|b| Weight::new(b).is_some()))
+}
+
+struct LayerPlan {
     ln1: NormPlan,
-    q: Lin<'a>,
-    k: Lin<'a>,
-    v: Lin<'a>,
-    o: Lin<'a>,
     ln2: NormPlan,
-    gate: Lin<'a>,
-    up: Lin<'a>,
-    down: Lin<'a>,
-    /// `[B, Hkv, S, Dh]`: the cache's K (RoPE applied) then this step's action tokens.
-    keys: Vec<f32>,
+
+    /// `[B, Hkv, Dh, S8]`: K transposed, the cache's keys (RoPE applied) then this step's action
+    /// tokens in columns `s_cache..s`, each row padded to `S8` (a multiple of 8) with zeros.
+    keys_t: Vec<f32>,
+    /// `[B, Hkv, S, Dh]` (+ 8 values of slack: the kernel reads whole vectors of each row).
     values: Vec<f32>,
 }
 
@@ -230,15 +352,15 @@ pub struct DenoisePlan<'a> {
     h: usize,
     hkv: usize,
     dh: usize,
-    /// cached keys; `s = s_cache + t` keys in all
+    /// cached keys; `s = s_cache + t` keys in all, `s8` rounded up to a multiple of 8
     s_cache: usize,
     s: usize,
+    s8: usize,
     scale: f32,
     steps: usize,
-    layers: Vec<LayerPlan<'a>>,
+    layers: Vec<LayerPlan>,
     final_norm: NormPlan,
-    action_in: Lin<'a>,
-    action_out: Lin<'a>,
+    weights: std::borrow::Cow<'a, ExpertLayout>,
     /// `[B, W]` state token, or None (state in the prefix)
     state_tok: Option<Vec<f32>>,
     /// `[B * K, W]` the prior's projection added to the action tokens (prior_condition)
@@ -252,8 +374,9 @@ pub struct DenoisePlan<'a> {
 }
 
 impl<'a> DenoisePlan<'a> {
-    /// Lays out one plan for `policy` reading `cache`; None when this policy or device takes the
-    /// candle-op path (fused kernels off, not CPU f32, time concatenated instead of adaRMS).
+    /// Lays out one plan for `policy` reading `cache`, packing the expert's weights for it; None
+    /// when this policy or device takes the candle-op path (fused kernels off, not CPU f32, time
+    /// concatenated instead of adaRMS).
     pub fn new(
         policy: &'a Policy,
         cache: &KvCache,
@@ -261,37 +384,51 @@ impl<'a> DenoisePlan<'a> {
         prior: Option<&Tensor>,
         batch: usize,
     ) -> Result<Option<Self>> {
-        if !matches!(policy.time, TimeMlp::Ada { .. }) {
+        if !Self::inputs_apply(cache, state) {
             return Ok(None);
         }
+        match ExpertLayout::new(policy)? {
+            Some(l) => Self::build(policy, std::borrow::Cow::Owned(l), cache, state, prior, batch).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    /// [`DenoisePlan::new`] reading the packed weights from `layout`, built once from this
+    /// `policy` ([`ExpertLayout::new`]); an error for a layout of another policy.
+    pub fn with_layout(
+        policy: &'a Policy,
+        layout: &'a ExpertLayout,
+        cache: &KvCache,
+        state: &Tensor,
+        prior: Option<&Tensor>,
+        batch: usize,
+    ) -> Result<Option<Self>> {
+        if !Self::inputs_apply(cache, state) || !plan_applies(policy) {
+            return Ok(None);
+        }
+        if layout.sources != layout_sources(policy) {
+            bail!("denoise plan: the expert layout was built from another policy's weights");
+        }
+        Self::build(policy, std::borrow::Cow::Borrowed(layout), cache, state, prior, batch).map(Some)
+    }
+
+    fn inputs_apply(cache: &KvCache, state: &Tensor) -> bool {
+        let on_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == candle_core::DType::F32;
+        on_cpu(state) && cache.layers.first().map(|l| &l.0).is_none_or(on_cpu)
+    }
+
+    fn build(
+        policy: &'a Policy,
+        weights: std::borrow::Cow<'a, ExpertLayout>,
+        cache: &KvCache,
+        state: &Tensor,
+        prior: Option<&Tensor>,
+        batch: usize,
+    ) -> Result<Self> {
         let cfg = &policy.cfg;
         let ms = &policy.transformer;
         let stream = &ms.streams[ACTION_EXPERT];
-        let on_cpu = |t: &Tensor| t.device().is_cpu() && t.dtype() == candle_core::DType::F32;
-        let first_k = cache.layers.first().map(|l| &l.0);
-        let Some(norm) = &stream.norm else { return Ok(None) };
-        if !crate::fused::enabled() || !on_cpu(state) || !first_k.is_none_or(on_cpu) {
-            return Ok(None);
-        }
-        // Every weight the steps read must be readable in place (contiguous f32 on the CPU).
-        let mut lins = vec![&policy.action_in_proj, &policy.action_out_proj];
-        let dense = |n: &'a Norm| match n {
-            Norm::Ada(a) => Some(&a.dense),
-            Norm::Rms(_) => None,
-        };
-        lins.extend(dense(norm));
-        for l in &stream.layers {
-            lins.extend([&l.k_proj, &l.v_proj]);
-            lins.extend(&l.q_proj);
-            lins.extend(dense(&l.input_layernorm));
-            if let Some((o, ln2, mlp)) = &l.post {
-                lins.extend([o, &mlp.gate_proj, &mlp.up_proj, &mlp.down_proj]);
-                lins.extend(dense(ln2));
-            }
-        }
-        if !lins.iter().all(|l| Weight::new(l.weight()).is_some() && l.bias().is_none_or(|b| Weight::new(b).is_some())) {
-            return Ok(None);
-        }
+        let Some(norm) = &stream.norm else { bail!("denoise plan: the action expert has no final norm") };
         let (b, k, d, w) = (batch, cfg.chunk, cfg.action_dim, stream.cfg.width);
         let (h, hkv, dh) = (ms.num_heads, ms.num_kv_heads, ms.head_dim);
         if cache.layers.len() != ms.depth || cache.batch() != b {
@@ -306,13 +443,13 @@ impl<'a> DenoisePlan<'a> {
         // Every step's time condition, as embed_suffix computes it.
         let n = cfg.denoise_steps;
         let dt = 1.0 / n as f64;
-        let conds = (0..n)
-            .map(|i| {
-                let rho = Tensor::full((1.0 - i as f64 * dt) as f32, b, &dev)?;
-                let cond = policy.time_condition(&rho)?.context("adaRMS time condition")?;
-                cond.flatten_all()?.to_vec1::<f32>()
-            })
-            .collect::<Result<Vec<_>>>()?;
+        // Every step's time condition in one pass: rho of step i for each batch row, `[n * B]`.
+        let rho: Vec<f32> = (0..n).flat_map(|i| std::iter::repeat_n((1.0 - i as f64 * dt) as f32, b)).collect();
+        let conds = policy
+            .time_condition(&Tensor::from_vec(rho, n * b, &dev)?)?
+            .context("adaRMS time condition")?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let state_tok = match &policy.state_proj {
             Some(sp) => Some(sp.forward(state)?.flatten_all()?.to_vec1::<f32>()?),
             None => None,
@@ -323,6 +460,7 @@ impl<'a> DenoisePlan<'a> {
         };
         let t = k + usize::from(state_tok.is_some());
         let (s_cache, s) = (cache.len(), cache.len() + t);
+        let s8 = s.div_ceil(8) * 8;
         // Mask and positions exactly as MultiStream::forward builds them for this one block.
         let block = policy.action_block();
         let mut mask = vec![0f32; b * t * s];
@@ -344,44 +482,46 @@ impl<'a> DenoisePlan<'a> {
             .iter()
             .zip(&cache.layers)
             .map(|(l, (ck, cv))| {
-                let (Some(q), Some((o, ln2, mlp))) = (&l.q_proj, &l.post) else {
+                let Some((_, ln2, _)) = &l.post else {
                     bail!("denoise plan: the action expert's layers must all produce outputs")
                 };
-                let lay = |c: &Tensor| -> Result<Vec<f32>> {
+                let read = |c: &Tensor| -> Result<Vec<f32>> {
                     let c = c.contiguous()?.flatten_all()?.to_vec1::<f32>()?;
                     if c.len() != b * hkv * s_cache * dh {
                         bail!("denoise plan: cached K/V of {} values, expected {}", c.len(), b * hkv * s_cache * dh);
                     }
-                    let mut all = vec![0f32; b * hkv * s * dh];
-                    for bg in 0..b * hkv {
-                        all[bg * s * dh..][..s_cache * dh].copy_from_slice(&c[bg * s_cache * dh..][..s_cache * dh]);
-                    }
-                    Ok(all)
+                    Ok(c)
                 };
+                let (ck, cv) = (read(ck)?, read(cv)?);
+                let mut keys_t = vec![0f32; b * hkv * dh * s8];
+                let mut values = vec![0f32; b * hkv * s * dh + 8];
+                for bg in 0..b * hkv {
+                    let src = &ck[bg * s_cache * dh..][..s_cache * dh];
+                    let dst = &mut keys_t[bg * dh * s8..][..dh * s8];
+                    for (j, row) in src.chunks_exact(dh).enumerate() {
+                        for (d, v) in row.iter().enumerate() {
+                            dst[d * s8 + j] = *v;
+                        }
+                    }
+                    values[bg * s * dh..][..s_cache * dh].copy_from_slice(&cv[bg * s_cache * dh..][..s_cache * dh]);
+                }
                 Ok(LayerPlan {
-                    ln1: NormPlan::new(&l.input_layernorm, &conds, b)?,
-                    q: Lin::new(q)?,
-                    k: Lin::new(&l.k_proj)?,
-                    v: Lin::new(&l.v_proj)?,
-                    o: Lin::new(o)?,
-                    ln2: NormPlan::new(ln2, &conds, b)?,
-                    gate: Lin::new(&mlp.gate_proj)?,
-                    up: Lin::new(&mlp.up_proj)?,
-                    down: Lin::new(&mlp.down_proj)?,
-                    keys: lay(ck)?,
-                    values: lay(cv)?,
+                    ln1: NormPlan::new(&l.input_layernorm, &conds, n, b)?,
+                    ln2: NormPlan::new(ln2, &conds, n, b)?,
+                    keys_t,
+                    values,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        let final_norm = NormPlan::new(norm, &conds, b)?;
-        let mlp_dim = layers.first().map_or(0, |l| l.gate.o);
+        let final_norm = NormPlan::new(norm, &conds, n, b)?;
+        let mlp_dim = weights.layers.first().map_or(0, |l| l.gate.o);
         let scratch = Scratch {
             x: vec![0.0; b * t * w],
             y: vec![0.0; b * t * w],
             proj: vec![0.0; b * t * h * dh],
             q: vec![0.0; b * t * h * dh],
             kv: vec![0.0; b * t * hkv * dh],
-            p: vec![0.0; h / hkv * t * s],
+            p: vec![0.0; h / hkv * t * s8],
             att: vec![0.0; b * h * t * dh],
             merged: vec![0.0; b * t * h * dh],
             out: vec![0.0; b * t * w],
@@ -390,7 +530,10 @@ impl<'a> DenoisePlan<'a> {
             head_in: vec![0.0; b * k * w],
             v: vec![0.0; b * k * d],
         };
-        Ok(Some(Self {
+        if weights.layers.len() != layers.len() {
+            bail!("denoise plan: a layout of {} layers for {}", weights.layers.len(), layers.len());
+        }
+        Ok(Self {
             b,
             t,
             k,
@@ -401,29 +544,30 @@ impl<'a> DenoisePlan<'a> {
             dh,
             s_cache,
             s,
+            s8,
             scale: (1.0 / (dh as f64).sqrt()) as f32,
             steps: n,
             layers,
             final_norm,
-            action_in: Lin::new(&policy.action_in_proj)?,
-            action_out: Lin::new(&policy.action_out_proj)?,
+            weights,
             state_tok,
             prior_add,
             mask,
             cos: cos.flatten_all()?.to_vec1()?,
             sin: sin.flatten_all()?.to_vec1()?,
             scratch,
-        }))
+        })
     }
 
     /// One velocity `[B * K * D]` (into the scratch's `v`) for noisy actions `x` at Euler step `step`.
     fn velocity(&mut self, x: &[f32], step: usize) -> Result<()> {
         let (b, t, k, w) = (self.b, self.t, self.k, self.w);
-        let (h, hkv, dh, s, s_cache) = (self.h, self.hkv, self.dh, self.s, self.s_cache);
+        let (h, hkv, dh, s, s8, s_cache) = (self.h, self.hkv, self.dh, self.s, self.s8, self.s_cache);
         let rope = Rope { b, t, dh, cos: &self.cos, sin: &self.sin };
         let sc = &mut self.scratch;
         // Action tokens: [state token;] action_in_proj(x) (+ the prior's projection).
-        self.action_in.apply(x, b * k, &mut sc.out)?;
+        let lw = &*self.weights;
+        lw.action_in.apply(x, b * k, &mut sc.out);
         if let Some(pa) = &self.prior_add {
             sc.out[..b * k * w].iter_mut().zip(pa).for_each(|(a, p)| *a += p);
         }
@@ -436,34 +580,45 @@ impl<'a> DenoisePlan<'a> {
             sc.x[at..at + k * w].copy_from_slice(&sc.out[bi * k * w..][..k * w]);
         }
         let rows = h / hkv * t;
-        for l in &mut self.layers {
+        for (l, wl) in self.layers.iter_mut().zip(&lw.layers) {
             let gate = l.ln1.apply(&sc.x, &mut sc.y, (b, t, w), step);
-            l.q.apply(&sc.y, b * t, &mut sc.proj)?;
+            wl.q.apply(&sc.y, b * t, &mut sc.proj);
             rope.heads(&sc.proj, &mut sc.q, h, true);
-            // K and V of the action tokens go after the cache's in this layer's buffers.
-            for (lin, rotate, dst) in [(&l.k, true, &mut l.keys), (&l.v, false, &mut l.values)] {
-                lin.apply(&sc.y, b * t, &mut sc.proj)?;
-                rope.heads(&sc.proj, &mut sc.kv, hkv, rotate);
-                for bg in 0..b * hkv {
-                    dst[(bg * s + s_cache) * dh..][..t * dh].copy_from_slice(&sc.kv[bg * t * dh..][..t * dh]);
+            // K and V of the action tokens go after the cache's in this layer's buffers (K into
+            // the columns s_cache.. of its transpose).
+            wl.k.apply(&sc.y, b * t, &mut sc.proj);
+            rope.heads(&sc.proj, &mut sc.kv, hkv, true);
+            for bg in 0..b * hkv {
+                let dst = &mut l.keys_t[bg * dh * s8..][..dh * s8];
+                for (ti, row) in sc.kv[bg * t * dh..][..t * dh].chunks_exact(dh).enumerate() {
+                    for (d, v) in row.iter().enumerate() {
+                        dst[d * s8 + s_cache + ti] = *v;
+                    }
                 }
+            }
+            wl.v.apply(&sc.y, b * t, &mut sc.proj);
+            rope.heads(&sc.proj, &mut sc.kv, hkv, false);
+            for bg in 0..b * hkv {
+                l.values[(bg * s + s_cache) * dh..][..t * dh].copy_from_slice(&sc.kv[bg * t * dh..][..t * dh]);
             }
             // Grouped-query attention, as fused::attention_gqa: per K/V group its query heads
             // stacked over the tokens, scores, mask, softmax, then the values.
             for bi in 0..b {
                 for g in 0..hkv {
-                    let qg = &sc.q[(bi * hkv + g) * rows * dh..][..rows * dh];
-                    let kg = &l.keys[(bi * hkv + g) * s * dh..][..s * dh];
-                    let vg = &l.values[(bi * hkv + g) * s * dh..][..s * dh];
-                    let p = &mut sc.p[..rows * s];
-                    matmul_into((rows, s, dh), p, (qg, dh, 1), (kg, 1, dh), self.scale)?;
-                    for (r, row) in p.chunks_exact_mut(s).enumerate() {
+                    let bg = bi * hkv + g;
+                    let qg = &sc.q[bg * rows * dh..][..rows * dh];
+                    let kt = &l.keys_t[bg * dh * s8..][..dh * s8];
+                    // From the group's first value to the buffer's end: the kernel reads whole
+                    // vectors of each row (the slack covers the last row's).
+                    let vg = &l.values[bg * s * dh..];
+                    let p = &mut sc.p[..rows * s8];
+                    rows_by_vectors((rows, s, dh), (qg, dh), (kt, s8), (p, s8), self.scale, false);
+                    for (r, row) in p.chunks_exact_mut(s8).enumerate() {
                         let m = &self.mask[(bi * t + r % t) * s..][..s];
-                        row.iter_mut().zip(m).for_each(|(x, m)| *x += m);
-                        softmax_in_place(row);
+                        masked_softmax(&mut row[..s], m);
                     }
-                    let og = &mut sc.att[(bi * hkv + g) * rows * dh..][..rows * dh];
-                    matmul_into((rows, dh, s), og, (p, s, 1), (vg, dh, 1), 1.0)?;
+                    let og = &mut sc.att[bg * rows * dh..][..rows * dh];
+                    rows_by_vectors((rows, dh, s), (p, s8), (vg, dh), (og, dh), 1.0, false);
                 }
             }
             // [B, H, T, Dh] -> [B, T, H * Dh]
@@ -475,21 +630,22 @@ impl<'a> DenoisePlan<'a> {
                     }
                 }
             }
-            l.o.apply(&sc.merged, b * t, &mut sc.out)?;
+            wl.o.apply(&sc.merged, b * t, &mut sc.out);
             residual(&mut sc.x, &sc.out[..b * t * w], gate, t, w);
             let g2 = l.ln2.apply(&sc.x, &mut sc.y, (b, t, w), step);
-            l.gate.apply(&sc.y, b * t, &mut sc.g)?;
-            l.up.apply(&sc.y, b * t, &mut sc.u)?;
-            let n = b * t * l.gate.o;
-            sc.g[..n].iter_mut().zip(&sc.u[..n]).for_each(|(a, u)| *a = gelu_and_grad(*a).0 * u);
-            l.down.apply(&sc.g, b * t, &mut sc.out)?;
+            wl.gate.apply(&sc.y, b * t, &mut sc.g);
+            wl.up.apply(&sc.y, b * t, &mut sc.u);
+            let n = b * t * wl.gate.o;
+            gelu_times(&mut sc.g[..n], &sc.u[..n]);
+            wl.down.apply(&sc.g, b * t, &mut sc.out);
             residual(&mut sc.x, &sc.out[..b * t * w], g2, t, w);
         }
         self.final_norm.apply(&sc.x, &mut sc.y, (b, t, w), step);
         for bi in 0..b {
             sc.head_in[bi * k * w..][..k * w].copy_from_slice(&sc.y[(bi * t + t - k) * w..][..k * w]);
         }
-        self.action_out.apply(&sc.head_in, b * k, &mut sc.v)
+        lw.action_out.apply(&sc.head_in, b * k, &mut sc.v);
+        Ok(())
     }
 
     /// A_t from `noise` `[B, K, D]` by the plan's Euler steps (`x <- x - dt v`).

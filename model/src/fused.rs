@@ -28,8 +28,8 @@ use candle_core::{
     bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, DType, InplaceOp2, InplaceOp3, Layout, Result, Shape, Tensor, D,
 };
 
-const GELU_C: f32 = 0.797_884_6; // sqrt(2/pi)
-const GELU_A: f32 = 0.044_715;
+pub(crate) const GELU_C: f32 = 0.797_884_6; // sqrt(2/pi)
+pub(crate) const GELU_A: f32 = 0.044_715;
 
 /// `n` floats for a kernel's output, not zero-filled: `vec![0.0; n]` zero-fills through `memset`,
 /// which for outputs that are overwritten anyway was 3.5% of a training step under `perf`.
@@ -753,6 +753,20 @@ pub(crate) fn matmul_into(
     gemm_into((m, n, k), dst, lhs, rhs, alpha, false)
 }
 
+static PRODUCT_MACS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Multiply-adds done by the fused kernels' matrix products ([`gemm_into`]: every linear layer,
+/// attention score and value product, forward and backward) since the process started, over all
+/// threads: `unimpa bench denoise` reads it around one call to count what each part computes.
+pub fn product_macs() -> u64 {
+    PRODUCT_MACS.load(std::sync::atomic::Ordering::Relaxed)
+}
+
+/// Counts `macs` multiply-adds into [`product_macs`] (products computed outside [`gemm_into`]).
+pub(crate) fn count_macs(macs: usize) {
+    PRODUCT_MACS.fetch_add(macs as u64, std::sync::atomic::Ordering::Relaxed);
+}
+
 /// [`matmul_into`], adding to what `dst` holds when `accumulate` (`dst += alpha lhs rhs`). Uses
 /// candle's matmul thread count (1 unless `RAYON_NUM_THREADS` says otherwise).
 pub(crate) fn gemm_into(
@@ -776,6 +790,7 @@ pub(crate) fn gemm_into(
     if lhs.0.len() < reach(m, k, lhs.1, lhs.2) || rhs.0.len() < reach(k, n, rhs.1, rhs.2) {
         bail!("fused matmul: a {m}x{k} by {k}x{n} product does not fit its inputs");
     }
+    PRODUCT_MACS.fetch_add((m * n * k) as u64, std::sync::atomic::Ordering::Relaxed);
     let threads = candle_core::utils::get_num_threads();
     let parallelism = if threads > 1 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
     // SAFETY: the checks above keep every element gemm reads or writes inside the three slices

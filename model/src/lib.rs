@@ -45,6 +45,7 @@ pub mod retrieval;
 pub mod rng;
 pub mod run;
 pub mod shapes;
+mod small_gemm;
 pub mod tokenizer;
 pub mod train;
 pub mod trigger;

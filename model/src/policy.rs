@@ -500,10 +500,31 @@ impl Policy {
     /// [`sample`](Self::sample) with the action prior P_a [B, K, D] as a
     /// condition at every step (`prior_condition`; the source stays `noise`).
     /// Runs the preallocated path ([`DenoisePlan`](crate::denoise_plan::DenoisePlan)) where it
-    /// applies (fused kernels on, CPU f32, adaRMS time): the same chunk as
-    /// [`sample_with_prior_ops`](Self::sample_with_prior_ops), bit for bit.
+    /// applies (fused kernels on, CPU f32, adaRMS time): the chunk of
+    /// [`sample_with_prior_ops`](Self::sample_with_prior_ops) to rounding (its products and
+    /// softmax sum in another order; `model/tests/policy.rs` bounds the difference).
     pub fn sample_with_prior(&self, cache: &KvCache, state: &Tensor, prior: Option<&Tensor>, noise: &Tensor) -> Result<Tensor> {
-        match crate::denoise_plan::DenoisePlan::new(self, cache, state, prior, noise.dim(0)?)? {
+        self.sample_with_layout(None, cache, state, prior, noise)
+    }
+
+    /// [`sample_with_prior`](Self::sample_with_prior) with the action expert's weights already
+    /// packed for the plan (`layout`, built once from this policy while its weights stay as
+    /// they are: the flow-denoiser after loading); `None` packs them for this plan.
+    pub fn sample_with_layout(
+        &self,
+        layout: Option<&crate::denoise_plan::ExpertLayout>,
+        cache: &KvCache,
+        state: &Tensor,
+        prior: Option<&Tensor>,
+        noise: &Tensor,
+    ) -> Result<Tensor> {
+        use crate::denoise_plan::DenoisePlan;
+        let b = noise.dim(0)?;
+        let plan = match layout {
+            Some(l) => DenoisePlan::with_layout(self, l, cache, state, prior, b)?,
+            None => DenoisePlan::new(self, cache, state, prior, b)?,
+        };
+        match plan {
             Some(mut plan) => plan.sample(noise),
             None => self.sample_with_prior_ops(cache, state, prior, noise),
         }

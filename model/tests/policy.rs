@@ -785,19 +785,23 @@ fn privileged_token_reads_given_values_in_place_of_the_estimate() {
 }
 
 /// The preallocated sampler (issue L item 2, `denoise_plan`) gives the candle-op sampler's
-/// chunk bit for bit: every adaRMS variant (multi-query and multi-head attention, state token or
-/// state in the prefix, the hMLP stem), the World Expert's cache, the prior as a condition, a
-/// batch of 3; a plan reused on other noise still does; the pi0-style time MLP (time
-/// concatenated to the actions) keeps the candle path.
+/// chunk to rounding (its products and softmax sum in another order), on every adaRMS variant
+/// (multi-query and multi-head attention, state token or state in the prefix, the hMLP stem),
+/// the World Expert's cache, the prior as a condition, a batch of 3. A plan reading a layout
+/// packed once gives the same bits as one packing its own; a plan reused on other noise still
+/// matches; a layout of another policy is refused; the pi0-style time MLP (time concatenated to
+/// the actions) keeps the candle path. The bound (2e-6) is 1000x below the gap between two
+/// policies of the same shapes (checked: > 1e-3).
 #[test]
-fn preallocated_sampler_equals_the_candle_op_sampler_bit_for_bit() {
-    use unimpa_model::denoise_plan::DenoisePlan;
+fn preallocated_sampler_equals_the_candle_op_sampler_to_rounding() {
+    use unimpa_model::denoise_plan::{DenoisePlan, ExpertLayout};
     let mut cfgs = variants();
     let mut world = PolicyConfig::preset("unimpa-tiny").unwrap();
     cfgs.push(world.clone());
     world.prior_condition = true;
     cfgs.push(world);
     let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+    let mut worst = 0f32;
     for cfg in cfgs {
         let (_vm, p) = build(&cfg, 51);
         let o = obs(&cfg, 3, 52);
@@ -806,20 +810,38 @@ fn preallocated_sampler_equals_the_candle_op_sampler_bit_for_bit() {
         let cache = p.plan_cache(&o).unwrap();
         let noise = randn(shape, 54);
         let plan = DenoisePlan::new(&p, &cache, &o.state, prior.as_ref(), 3).unwrap();
-        assert_eq!(plan.is_some(), cfg.time_conditioning == TimeConditioning::AdaRms, "{:?}", cfg.time_conditioning);
+        let adarms = cfg.time_conditioning == TimeConditioning::AdaRms;
+        assert_eq!(plan.is_some(), adarms, "{:?}", cfg.time_conditioning);
         let a = p.sample_with_prior(&cache, &o.state, prior.as_ref(), &noise).unwrap();
         let b = p.sample_with_prior_ops(&cache, &o.state, prior.as_ref(), &noise).unwrap();
         assert_eq!(a.dims(), &[3, cfg.chunk, cfg.action_dim]);
-        assert!(bits(&a) == bits(&b), "{:?}/{:?}: max diff {}", cfg.preset, cfg.state_encoding, max_abs_diff(&a, &b));
+        let d = max_abs_diff(&a, &b);
+        worst = worst.max(d);
+        assert!(d <= 2e-6, "{:?}/{:?}: max |plan - candle ops| = {d:e}", cfg.preset, cfg.state_encoding);
         assert!(max_abs_diff(&a, &noise) > 1e-3, "the chunk moved from the noise");
-        if let Some(mut plan) = plan {
+        let layout = ExpertLayout::new(&p).unwrap();
+        assert_eq!(layout.is_some(), adarms);
+        if let (Some(mut plan), Some(layout)) = (plan, layout) {
+            let l = p.sample_with_layout(Some(&layout), &cache, &o.state, prior.as_ref(), &noise).unwrap();
+            assert!(bits(&l) == bits(&a), "a packed-once layout differs from the plan's own packing");
             for seed in [55, 56] {
                 let n2 = randn(shape, seed);
                 let want = p.sample_with_prior_ops(&cache, &o.state, prior.as_ref(), &n2).unwrap();
-                assert!(bits(&plan.sample(&n2).unwrap()) == bits(&want), "a reused plan differs (noise seed {seed})");
+                let d = max_abs_diff(&plan.sample(&n2).unwrap(), &want);
+                assert!(d <= 2e-6, "a reused plan differs by {d:e} (noise seed {seed})");
             }
             let e = plan.sample(&randn((2, cfg.chunk, cfg.action_dim), 57)).unwrap_err().to_string();
             assert!(e.contains("expected [3, "), "{e}");
+            // Another policy of the same shapes: its layout is refused here.
+            let (_vm2, other) = build(&cfg, 99);
+            let theirs = ExpertLayout::new(&other).unwrap().unwrap();
+            let e = DenoisePlan::with_layout(&p, &theirs, &cache, &o.state, prior.as_ref(), 3).err().expect("refused");
+            assert!(e.to_string().contains("another policy"), "{e}");
+            // ... and what it would give, were it used (its own policy's chunk), is far off.
+            let c2 = other.plan_cache(&o).unwrap();
+            let wrong = other.sample_with_layout(Some(&theirs), &c2, &o.state, prior.as_ref(), &noise).unwrap();
+            assert!(max_abs_diff(&wrong, &a) > 1e-3, "another policy's chunk is indistinguishable");
         }
     }
+    eprintln!("largest |plan - candle ops| over the variants: {worst:e}");
 }

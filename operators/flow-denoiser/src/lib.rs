@@ -62,6 +62,9 @@ const MAX_PLANS: usize = 8;
 
 pub struct FlowDenoiser {
     run: LoadedRun,
+    /// The action expert's weights packed once for the cached sampler (the loaded weights do not
+    /// change while the node runs); None where the sampler takes the candle-op path.
+    layout: Option<unimpa_model::denoise_plan::ExpertLayout>,
     seed: u64,
     /// `NOISE_SCALE`: the source is `noise_scale * eps` (1 = as trained).
     noise_scale: f32,
@@ -92,8 +95,10 @@ impl FlowDenoiser {
         let dev = Device::Cpu;
         let run = load_run(checkpoint, &dev)?;
         tracing::info!(checkpoint = %checkpoint.display(), preset = %run.cfg.model.preset, step = run.step, "flow-denoiser loaded");
+        let layout = unimpa_model::denoise_plan::ExpertLayout::new(&run.policy)?;
         Ok(Self {
             run,
+            layout,
             seed,
             noise_scale: 1.0,
             chunks: 0,
@@ -201,7 +206,7 @@ impl FlowDenoiser {
             (Some(p), true) => Some(Tensor::from_slice(p, (1, m.chunk, m.action_dim), &self.dev)?),
             _ => None,
         };
-        let a = self.run.policy.sample_with_prior(cache, state, cond.as_ref(), &noise)?;
+        let a = self.run.policy.sample_with_layout(self.layout.as_ref(), cache, state, cond.as_ref(), &noise)?;
         let v = a.flatten_all()?.to_vec1::<f32>()?;
         if v.iter().any(|x| !x.is_finite()) {
             bail!("denoised chunk for episode {episode} step {step} is not finite; not sent");
