@@ -9,22 +9,22 @@
 //! transposed and its values copied into per-layer buffers with room for the action tokens,
 //! and the attention mask, the RoPE tables, the state token, the prior's projection and every
 //! step's time condition (and from it each adaptive norm's scale, shift and gate, all steps in
-//! one product) computed. A step then runs `small_gemm`'s kernels (no packing per product,
-//! a softmax and a GELU 8 lanes at a time) into buffers it reuses. Its products and softmax
+//! one product) computed. A step then runs `plan_kernels`'s kernels (no packing per product,
+//! the softmax, the GELU and the norms' sums 8 lanes at a time) into buffers it reuses. Its products and softmax
 //! sum in another order than the candle ops' `gemm`, so its chunk equals
-//! [`Policy::sample_with_prior_ops`]'s to rounding (2.4e-7 at most over the tested variants;
+//! [`Policy::sample_with_prior_ops`]'s to rounding (4.8e-7 at most over the tested variants;
 //! `model/tests/policy.rs`). Measured (docs/benchmarks.md, "Benchmark: cached denoising"): the
-//! plan's steps do their multiply-adds at the rate the prefix does, and cached sampling costs
-//! 1.48-1.49x one uncached forward at `small`.
+//! plan's steps do their multiply-adds 1.2-1.3x faster than the prefix does its own, and cached
+//! sampling costs 1.41-1.45x one uncached forward at `small`.
 //!
 //! Used by [`Policy::sample_with_prior`] when the fused kernels are on (CPU, f32) and the policy
 //! conditions time through adaptive norms (pi0.5; every preset); otherwise the candle-op path.
 
-use crate::fused::{gemm_into, rms_scale};
+use crate::fused::gemm_into;
 use crate::multistream::{KvCache, MASKED};
 use crate::nn::{Linear, Norm};
+use crate::plan_kernels::{gelu_times, masked_softmax, pack_panels, rms_scale8, rows_by_panels, rows_by_vectors};
 use crate::policy::{Policy, TimeMlp, ACTION_EXPERT};
-use crate::small_gemm::{gelu_times, masked_softmax, pack_panels, rows_by_panels, rows_by_vectors};
 use candle_core::{bail, Context, CpuStorage, Device, Module, Result, Storage, Tensor};
 
 /// A weight read in place: the tensor's storage held for reading while it is packed or read.
@@ -144,7 +144,7 @@ impl NormPlan {
         match self {
             Self::Rms { w1, eps } => {
                 for (xr, yr) in x.chunks_exact(w).zip(y.chunks_exact_mut(w)) {
-                    let s = rms_scale(xr, *eps);
+                    let s = rms_scale8(xr, *eps);
                     yr.iter_mut().zip(xr).zip(w1).for_each(|((y, x), w)| *y = x * s * w);
                 }
                 None
@@ -152,7 +152,7 @@ impl NormPlan {
             Self::Ada { eps, per_step } => {
                 let m = &per_step[step];
                 for (i, (xr, yr)) in x.chunks_exact(w).zip(y.chunks_exact_mut(w)).enumerate().take(b * t) {
-                    let s = rms_scale(xr, *eps);
+                    let s = rms_scale8(xr, *eps);
                     let row = &m[(i / t) * 3 * w..][..3 * w];
                     let (sc, sh) = (&row[..w], &row[w..2 * w]);
                     for j in 0..w {
@@ -365,7 +365,7 @@ pub struct DenoisePlan<'a> {
     state_tok: Option<Vec<f32>>,
     /// `[B * K, W]` the prior's projection added to the action tokens (prior_condition)
     prior_add: Option<Vec<f32>>,
-    /// `[B, T, S]` additive mask
+    /// `[B, T, S8]` additive mask (the padding keys s.. masked)
     mask: Vec<f32>,
     /// `[B, T, Dh]` RoPE tables of the action tokens
     cos: Vec<f32>,
@@ -463,11 +463,14 @@ impl<'a> DenoisePlan<'a> {
         let s8 = s.div_ceil(8) * 8;
         // Mask and positions exactly as MultiStream::forward builds them for this one block.
         let block = policy.action_block();
-        let mut mask = vec![0f32; b * t * s];
+        // Rows padded to s8 keys: the padding keys masked, so that every softmax runs over
+        // whole vectors (the padding columns of K^T are zeros, their weights exp(-1e30) = 0).
+        let mut mask = vec![0f32; b * t * s8];
         let mut pos = Vec::with_capacity(b * t);
         for r in 0..b {
             for qi in 0..t {
-                let row = &mut mask[(r * t + qi) * s..][..s];
+                let row = &mut mask[(r * t + qi) * s8..][..s8];
+                row[s..].iter_mut().for_each(|m| *m = MASKED);
                 for (kk, slot) in row[..s_cache].iter_mut().enumerate() {
                     if !(cache.valid[r * s_cache + kk] && cache.blocks[kk] <= block) {
                         *slot = MASKED;
@@ -612,10 +615,9 @@ impl<'a> DenoisePlan<'a> {
                     // vectors of each row (the slack covers the last row's).
                     let vg = &l.values[bg * s * dh..];
                     let p = &mut sc.p[..rows * s8];
-                    rows_by_vectors((rows, s, dh), (qg, dh), (kt, s8), (p, s8), self.scale, false);
+                    rows_by_vectors((rows, s8, dh), (qg, dh), (kt, s8), (p, s8), self.scale, false);
                     for (r, row) in p.chunks_exact_mut(s8).enumerate() {
-                        let m = &self.mask[(bi * t + r % t) * s..][..s];
-                        masked_softmax(&mut row[..s], m);
+                        masked_softmax(row, &self.mask[(bi * t + r % t) * s8..][..s8]);
                     }
                     let og = &mut sc.att[bg * rows * dh..][..rows * dh];
                     rows_by_vectors((rows, dh, s), (p, s8), (vg, dh), (og, dh), 1.0, false);

@@ -1,12 +1,14 @@
-//! The cached sampler's matrix products (issue L item 2), without gemm's packing.
+//! The cached sampler's kernels (issue L item 2): matrix products without gemm's packing, and
+//! the softmax, GELU and RMS scale of a step 8 lanes at a time.
 //!
 //! A denoising step multiplies ~11 action tokens by the action expert's weights and 44 query
 //! rows (4 heads x 11 tokens) by the cached keys and values. For products that small `gemm`
 //! spends about as long packing its operands as multiplying (`perf` of the plan's steps:
 //! `gemm_common::..::vectorize` 31%, its microkernels 33%). [`rows_by_vectors`] reads both
 //! operands where they lie: 6 rows of A broadcast, scalar by scalar, against 2 AVX2 vectors of
-//! B's row, 12 accumulators. B must be row-major, so [`crate::denoise_plan`] lays out the
-//! weights transposed (`W^T`) and the keys transposed (`K^T`), once per plan.
+//! B's row, 12 accumulators. B must be row-major, so [`crate::denoise_plan`] packs the
+//! weights as `W^T` in panels of 16 columns ([`pack_panels`]: once per load in the
+//! flow-denoiser, `ExpertLayout`) and keeps the cached keys transposed (`K^T`).
 //!
 //! Every output is one sequential FMA sum over `k` (then times `alpha`): its rounding differs
 //! from gemm's by a few ulps.
@@ -87,6 +89,21 @@ pub(crate) fn gelu_times(g: &mut [f32], u: &[f32]) {
     g.iter_mut().zip(u).for_each(|(a, u)| *a = crate::fused::gelu_and_grad(*a).0 * u);
 }
 
+/// `1 / sqrt(mean(row^2) + eps)` with the squares summed in 8 lanes (`fused::rms_scale`'s
+/// running sum over a 64-wide row is a chain of dependent adds; this rounds differently).
+pub(crate) fn rms_scale8(row: &[f32], eps: f32) -> f32 {
+    let mut acc = [0f32; 8];
+    let chunks = row.chunks_exact(8);
+    let tail: f32 = chunks.remainder().iter().map(|v| v * v).sum();
+    for c in chunks {
+        for l in 0..8 {
+            acc[l] += c[l] * c[l];
+        }
+    }
+    let ms = (acc.iter().sum::<f32>() + tail) / row.len() as f32;
+    1.0 / (ms + eps).sqrt()
+}
+
 /// Exponents below this give 0 in the softmax (`fused::softmax_in_place`'s floor).
 const SOFTMAX_FLOOR: f32 = -87.0;
 
@@ -100,7 +117,7 @@ pub(crate) const PANEL: usize = 16;
 pub(crate) fn pack_panels(b: &[f32], (k, n): (usize, usize), (ldb, cs): (usize, usize)) -> Vec<f32> {
     let panels = n.div_ceil(PANEL);
     let mut out = vec![0f32; panels * k * PANEL];
-    if k == 0 {
+    if k == 0 || n == 0 {
         return out;
     }
     #[cfg(target_arch = "x86_64")]
