@@ -12,7 +12,7 @@
 #   BASELINE=1  the pi0.5-style baseline instead (graphs/deploy/metaworld-baseline.yml,
 #             checkpoints/small-mw-reach300-dart, the same data and head)
 #   TRAIN=1   (baseline) first record the demonstrations (data/demo) and train
-#             `small` into runs/small (~55 min on 2 cores), then evaluate that run
+#             `small` into runs/small (14 min on 2 cores with a warm build), then evaluate that run
 set -euo pipefail
 cd "$(dirname "$0")/.."
 U=./target/debug/unimpa
