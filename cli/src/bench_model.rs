@@ -12,6 +12,7 @@
 //! weights, inputs and the numbers they give here (losses, gradient norm, one inference chunk), so
 //! the PyTorch reference can show it computes the same network (`--parity DIR`) before it is timed.
 
+use crate::policy::median;
 use anyhow::Context;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
@@ -140,11 +141,6 @@ fn export(
     Ok(())
 }
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(|a, b| a.total_cmp(b));
-    v[v.len() / 2]
-}
-
 /// Machine facts for the table header.
 pub fn machine() -> serde_json::Value {
     let cpu = crate::bench_step::cpu_model();
@@ -259,11 +255,11 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
         }
     }
     fused::set_enabled(true);
-    let phase = |v: &[(f64, [f64; 3])], i: usize| median(v.iter().map(|r| r.1[i]).collect());
+    let phase = |v: &[(f64, [f64; 3])], i: usize| median(&v.iter().map(|r| r.1[i]).collect::<Vec<_>>());
     let phases_on = [phase(&on, 0), phase(&on, 1), phase(&on, 2)];
     let phases_off = [phase(&off, 0), phase(&off, 1), phase(&off, 2)];
     let (on, off): (Vec<f64>, Vec<f64>) = (on.iter().map(|r| r.0).collect(), off.iter().map(|r| r.0).collect());
-    let (m_on, m_off) = (median(on.clone()), median(off.clone()));
+    let (m_on, m_off) = (median(&on), median(&off));
     let what = match kind {
         Kind::TrainStep => "train step (fwd + bwd + AdamW)",
         Kind::Infer => "inference (one plan: prefix + world + Euler steps)",
@@ -304,7 +300,7 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
         println!("| {name} | {ms:.1} | {:.1} | {:.2}x |{split}{vs}", rate(ms), m_off / ms);
     }
     if split > 1 {
-        let t = median(par.iter().map(|r| r.0).collect());
+        let t = median(&par.iter().map(|r| r.0).collect::<Vec<_>>());
         let ph = [phase(&par, 1), phase(&par, 2)];
         let vs = reference.map(|r| format!(" {:.2}x |", r / t)).unwrap_or_default();
         println!(
@@ -316,7 +312,7 @@ pub fn run(kind: Kind, a: &BenchModelArgs) -> anyhow::Result<()> {
         );
     }
     if infer {
-        let t = median(tracked.clone());
+        let t = median(&tracked);
         let vs = reference.map(|r| format!(" {:.2}x |", r / t)).unwrap_or_default();
         println!("| fused, weights as training Vars (ops recorded) | {t:.1} | {:.1} | {:.2}x |{vs}", rate(t), m_off / t);
     }

@@ -143,8 +143,7 @@ pub(crate) fn median_ms(mut f: impl FnMut() -> anyhow::Result<()>, reps: usize) 
         f()?;
         v.push(t.elapsed().as_secs_f64() * 1e3);
     }
-    v.sort_by(f64::total_cmp);
-    Ok(v[v.len() / 2])
+    Ok(median(&v))
 }
 
 /// `unimpa bench denoise --preset <p>`: one observation (batch 1), measured in one run:

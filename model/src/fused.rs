@@ -109,26 +109,32 @@ pub(crate) fn tanh_via_exp(u: f32) -> f32 {
 /// `e^-87` as 0 itself; `tanh_via_exp` saturates to +-1 either way). NaN stays NaN.
 #[inline(always)]
 pub(crate) fn exp_f32(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    const LN2_HI: f32 = 0.693_359_4; // 0.693359375: exact in 9 bits, so n * LN2_HI is exact
-    const LN2_LO: f32 = -2.121_944_4e-4;
-    // 1.5 * 2^23: adding it rounds to the nearest integer, which lands in the low mantissa bits.
-    const ROUND: f32 = 12_582_912.0;
-    let x = x.clamp(-87.3, 88.3);
-    let t = x * LOG2E + ROUND;
-    let n = t - ROUND;
-    let r = x - n * LN2_HI - n * LN2_LO;
-    let p = 1.987_569_1e-4;
-    let p = p * r + 1.398_199_9e-3;
-    let p = p * r + 8.333_452e-3;
-    let p = p * r + 4.166_579_6e-2;
-    let p = p * r + 0.166_666_65;
-    let p = p * r + 0.5;
+    let x = x.clamp(EXP_CLAMP.0, EXP_CLAMP.1);
+    let t = x * EXP_LOG2E + EXP_ROUND;
+    let n = t - EXP_ROUND;
+    let r = x - n * EXP_LN2_HI - n * EXP_LN2_LO;
+    let mut p = EXP_POLY[0];
+    for c in &EXP_POLY[1..] {
+        p = p * r + c;
+    }
     let er = p * (r * r) + r + 1.0;
     // n is in [-126, 127]: its integer is the low bits of t (an offset of 2^22 in them).
-    let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+    let ni = (t.to_bits() as i32).wrapping_sub(EXP_ROUND.to_bits() as i32);
     er * f32::from_bits((ni.wrapping_add(127) as u32) << 23)
 }
+
+// The constants of [`exp_f32`], shared with the cached sampler's 8-lane form
+// (`plan_kernels`), which must give the same values.
+pub(crate) const EXP_LOG2E: f32 = std::f32::consts::LOG2_E;
+/// 0.693359375: exact in 9 bits, so `n * EXP_LN2_HI` is exact (Cody-Waite).
+pub(crate) const EXP_LN2_HI: f32 = 0.693_359_4;
+pub(crate) const EXP_LN2_LO: f32 = -2.121_944_4e-4;
+/// 1.5 * 2^23: adding it rounds to the nearest integer, which lands in the low mantissa bits.
+pub(crate) const EXP_ROUND: f32 = 12_582_912.0;
+/// The input range kept normal.
+pub(crate) const EXP_CLAMP: (f32, f32) = (-87.3, 88.3);
+/// `e^r - 1 - r = r^2 (c0 r^5 + c1 r^4 + ... + c5)`, Horner from `c0`.
+pub(crate) const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5];
 
 #[inline]
 pub(crate) fn gelu_and_grad(x: f32) -> (f32, f32) {
@@ -534,7 +540,7 @@ impl MaskRows {
 /// as 0: glibc's `expf` handles underflow on a slow path that also sets `errno` (with the -1e30 of
 /// masked keys, 6% of a training step under `perf`), and a term below 1e-38 does not change a sum
 /// that is at least 1.
-const EXP_FLOOR: f32 = -87.0;
+pub(crate) const EXP_FLOOR: f32 = -87.0;
 
 /// `row = softmax(row)` in place (max-subtracted).
 #[inline]

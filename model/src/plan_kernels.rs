@@ -104,9 +104,6 @@ pub(crate) fn rms_scale8(row: &[f32], eps: f32) -> f32 {
     1.0 / (ms + eps).sqrt()
 }
 
-/// Exponents below this give 0 in the softmax (`fused::softmax_in_place`'s floor).
-const SOFTMAX_FLOOR: f32 = -87.0;
-
 /// Columns per panel of [`pack_panels`].
 pub(crate) const PANEL: usize = 16;
 
@@ -285,7 +282,7 @@ mod avx2 {
     unsafe fn exp8_floored(z: __m256) -> __m256 {
         let e = exp8(z);
         // z < floor (false for NaN) -> 0.
-        let below = _mm256_cmp_ps::<_CMP_LT_OQ>(z, _mm256_set1_ps(super::SOFTMAX_FLOOR));
+        let below = _mm256_cmp_ps::<_CMP_LT_OQ>(z, _mm256_set1_ps(crate::fused::EXP_FLOOR));
         _mm256_blendv_ps(e, _mm256_setzero_ps(), below)
     }
 
@@ -293,22 +290,19 @@ mod avx2 {
     /// the scalar form has none): the same value for every input.
     #[target_feature(enable = "avx2,fma")]
     unsafe fn exp8(z: __m256) -> __m256 {
-        const LOG2E: f32 = std::f32::consts::LOG2_E;
-        const LN2_HI: f32 = 0.693_359_4;
-        const LN2_LO: f32 = -2.121_944_4e-4;
-        const ROUND: f32 = 12_582_912.0;
+        use crate::fused::{EXP_CLAMP, EXP_LN2_HI, EXP_LN2_LO, EXP_LOG2E, EXP_POLY, EXP_ROUND};
         let set = _mm256_set1_ps;
         // max/min return their second operand when one is NaN: NaN stays NaN, as `clamp` keeps it.
-        let x = _mm256_min_ps(set(88.3), _mm256_max_ps(set(-87.3), z));
-        let t = _mm256_add_ps(_mm256_mul_ps(x, set(LOG2E)), set(ROUND));
-        let n = _mm256_sub_ps(t, set(ROUND));
-        let r = _mm256_sub_ps(_mm256_sub_ps(x, _mm256_mul_ps(n, set(LN2_HI))), _mm256_mul_ps(n, set(LN2_LO)));
-        let mut p = set(1.987_569_1e-4);
-        for c in [1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 0.166_666_65, 0.5] {
-            p = _mm256_add_ps(_mm256_mul_ps(p, r), set(c));
+        let x = _mm256_min_ps(set(EXP_CLAMP.1), _mm256_max_ps(set(EXP_CLAMP.0), z));
+        let t = _mm256_add_ps(_mm256_mul_ps(x, set(EXP_LOG2E)), set(EXP_ROUND));
+        let n = _mm256_sub_ps(t, set(EXP_ROUND));
+        let r = _mm256_sub_ps(_mm256_sub_ps(x, _mm256_mul_ps(n, set(EXP_LN2_HI))), _mm256_mul_ps(n, set(EXP_LN2_LO)));
+        let mut p = set(EXP_POLY[0]);
+        for c in &EXP_POLY[1..] {
+            p = _mm256_add_ps(_mm256_mul_ps(p, r), set(*c));
         }
         let er = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(p, _mm256_mul_ps(r, r)), r), set(1.0));
-        let ni = _mm256_sub_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(ROUND.to_bits() as i32));
+        let ni = _mm256_sub_epi32(_mm256_castps_si256(t), _mm256_set1_epi32(EXP_ROUND.to_bits() as i32));
         let scale = _mm256_castsi256_ps(_mm256_slli_epi32::<23>(_mm256_add_epi32(ni, _mm256_set1_epi32(127))));
         _mm256_mul_ps(er, scale)
     }
